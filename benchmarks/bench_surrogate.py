@@ -6,12 +6,18 @@ Default run (about 1-2 minutes on two busy CPU cores):
 * Chamfer forward+backward at batch 8, 1024 points: ours (kd-tree search and matmul
   search) against ``torch.cdist`` + min and against the broadcast reference, with the
   largest value and gradient differences;
-* kNN (3-D and 64-D features) against the broadcast + argsort reference;
+* kNN (3-D and 64-D features) against the broadcast + argsort reference and against the
+  public DGCNN code's form (full matmul + sorted ``topk``);
 * one EdgeConv layer forward+backward against the public DGCNN form (concatenated edge
   features through a 1x1 Conv2d);
 * a full surrogate training step (forward, Chamfer, backward, Adam) at batch 8 for 512
-  and 1024 points, fast against naive at the same architecture and weights: iterations/s,
-  ratio, output difference, and achieved GFLOP/s (FLOPs counted by
+  and 1024 points, at the same architecture and weights, in three forms: ours; the
+  straightforward autoencoder of the public code ("public": concatenated edge features
+  through 1x1 convolutions, kNN by full matmul + sorted topk in every layer,
+  ``torch.cdist`` + min Chamfer), the baseline the speed-up (``speedup``) is stated
+  against; and the public layers with our kNN and Chamfer ("naive layers",
+  ``speedup_vs_naive_layers``), which isolates the layer rewrite. Iterations/s, ratios,
+  output differences, and achieved GFLOP/s (FLOPs counted by
   ``torch.utils.flop_counter``) next to the dense matmul GFLOP/s;
 * peak RSS, and the seconds of one quick-preset trial (``--no-trial`` skips it).
 
@@ -41,7 +47,7 @@ from autosynth.config import load_preset
 from autosynth.fitness import peak_rss_mb, run_trial
 from autosynth.io import provenance, write_json
 from autosynth.nn.chamfer import chamfer, chamfer_cdist, chamfer_naive
-from autosynth.nn.dgcnn import EdgeConv, knn, knn_naive
+from autosynth.nn.dgcnn import EdgeConv, knn, knn_naive, knn_public
 from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec, init_parameters
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -120,9 +126,13 @@ def bench_knn(repeat: int) -> dict:
 
         fast = timeit(lambda: knn(x, k), repeat)
         slow = timeit(naive, 1)
-        same = bool(torch.equal(knn(x, k).sort(-1).values, naive().sort(-1).values))
-        out[f"B=8 N={n} C={c} k={k}"] = {"ours_ms": fast * 1e3, "naive_ms": slow * 1e3,
-                                          "speedup": slow / fast, "same_neighbours": same}
+        public = timeit(lambda: knn_public(x, k), repeat)
+        ref = naive().sort(-1).values
+        same = bool(torch.equal(knn(x, k).sort(-1).values, ref)
+                    and torch.equal(knn_public(x, k).sort(-1).values, ref))
+        out[f"B=8 N={n} C={c} k={k}"] = {"ours_ms": fast * 1e3, "naive_ms": slow * 1e3, "public_ms": public * 1e3,
+                                          "speedup": slow / fast, "speedup_vs_public": public / fast,
+                                          "same_neighbours": same}
     return out
 
 
@@ -161,37 +171,56 @@ def _count_flops(model, x) -> float:
     return float(fc.get_total_flops())
 
 
+#: the forms of a training step timed by `bench_step`: (EdgeConv/embedding form naive?,
+#: kNN as the public code?, Chamfer function)
+STEP_FORMS = {
+    "ours": (False, False, chamfer),
+    # the straightforward autoencoder of the issue: public DGCNN/DCP layers and kNN
+    # (full matmul + sorted topk in every layer) and a torch.cdist + min Chamfer
+    "public": (True, True, chamfer_cdist),
+    # the public layers alone, with our kNN and Chamfer: what the EdgeConv rewrite and
+    # the compiled neighbour max/sum buy on their own
+    "naive layers": (True, False, chamfer),
+}
+
+
 def bench_step(arch: dict, repeat: int, matmul_gflops: float) -> dict:
     out = {}
     for points in (512, 1024):
         spec = SurrogateSpec.from_config({**arch, "points": points})
         model = SurrogateAE(spec)
         init_parameters(model, torch.Generator().manual_seed(0))
-        naive = copy.deepcopy(model)
-        naive.set_naive(True)
         x = torch.rand(8, points, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1
         row = {}
-        for name, m in (("ours", model), ("naive", naive)):
+        for name, (naive, public_knn, loss_fn) in STEP_FORMS.items():
+            m = copy.deepcopy(model)
+            m.set_naive(naive, public_knn=public_knn)
             m.train()
             opt = torch.optim.Adam(m.parameters(), lr=1e-3)
 
             def step():
-                loss = chamfer(m(x), x).mean()
+                loss = loss_fn(m(x), x).mean()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
 
             s = timeit(step, repeat)
-            row[name] = {"s_per_step": s, "iters_per_s": 1 / s}
-        # same outputs: fresh copies with identical weights, one forward each
-        a = copy.deepcopy(model)
-        b = copy.deepcopy(a)
-        b.set_naive(True)
-        with torch.no_grad():
-            ya, yb = a(x), b(x)
+            # same outputs: a fresh copy with the initial weights, one forward
+            a = copy.deepcopy(model)
+            a.set_naive(naive, public_knn=public_knn)
+            with torch.no_grad():
+                y = a(x)
+            row[name] = {"s_per_step": s, "iters_per_s": 1 / s, "_y": y}
+        y0 = row["ours"].pop("_y")
+        for name in STEP_FORMS:
+            if name != "ours":
+                row[name]["max_output_diff_vs_ours"] = float((row[name].pop("_y") - y0).abs().max())
         flops = _count_flops(copy.deepcopy(model), x)
-        row["max_output_diff"] = float((ya - yb).abs().max())
-        row["speedup"] = row["naive"]["s_per_step"] / row["ours"]["s_per_step"]
+        # "naive" = the public-code step, the baseline the 3x target is stated against
+        row["naive"] = row["public"]
+        row["max_output_diff"] = row["public"]["max_output_diff_vs_ours"]
+        row["speedup"] = row["public"]["s_per_step"] / row["ours"]["s_per_step"]
+        row["speedup_vs_naive_layers"] = row["naive layers"]["s_per_step"] / row["ours"]["s_per_step"]
         row["gflop_per_step_ours"] = flops / 1e9
         row["achieved_gflops_ours"] = flops / 1e9 / row["ours"]["s_per_step"]
         row["matmul_gflops"] = matmul_gflops
@@ -218,17 +247,21 @@ def main_speed(args) -> dict:
                 + [(k, v["ms"], v["speedup_vs_cdist"], f"{v['max_value_diff']:.1e}", f"{v['max_grad_diff']:.1e}")
                    for k, v in res["chamfer"].items()])
     res["knn"] = bench_knn(args.repeat)
-    print_table("kNN (incl. self), ours vs broadcast+argsort",
-                [("case", "ours ms", "naive ms", "speedup", "same")]
-                + [(k, v["ours_ms"], v["naive_ms"], v["speedup"], str(v["same_neighbours"])) for k, v in res["knn"].items()])
+    print_table("kNN (incl. self), ours vs broadcast+argsort and vs the public code (matmul + sorted topk)",
+                [("case", "ours ms", "naive ms", "speedup", "public ms", "x public", "same")]
+                + [(k, v["ours_ms"], v["naive_ms"], v["speedup"], v["public_ms"], v["speedup_vs_public"],
+                    str(v["same_neighbours"])) for k, v in res["knn"].items()])
     res["edgeconv"] = bench_edgeconv(args.repeat)
     print_table("EdgeConv fwd+bwd, ours vs public form (concat + Conv2d 1x1)",
                 [("case", "ours ms", "naive ms", "speedup", "out diff")]
                 + [(k, v["ours_ms"], v["naive_ms"], v["speedup"], f"{v['max_output_diff']:.1e}") for k, v in res["edgeconv"].items()])
     res["step"] = bench_step(arch, args.repeat, mm)
-    print_table(f"surrogate training step, batch 8, {args.arch} architecture",
-                [("points", "ours s", "naive s", "speedup", "ours it/s", "GFLOP/s", "mm GFLOP/s", "out diff")]
-                + [(k, v["ours"]["s_per_step"], v["naive"]["s_per_step"], v["speedup"], v["ours"]["iters_per_s"],
+    print_table(f"surrogate training step, batch 8, {args.arch} architecture "
+                "(public = public DGCNN layers + kNN + torch.cdist Chamfer; naive layers = public layers, our kNN/Chamfer)",
+                [("points", "ours s", "public s", "x public", "naive-lay s", "x naive-lay", "ours it/s", "GFLOP/s",
+                  "mm GFLOP/s", "out diff")]
+                + [(k, v["ours"]["s_per_step"], v["public"]["s_per_step"], v["speedup"],
+                    v["naive layers"]["s_per_step"], v["speedup_vs_naive_layers"], v["ours"]["iters_per_s"],
                     v["achieved_gflops_ours"], v["matmul_gflops"], f"{v['max_output_diff']:.1e}")
                    for k, v in res["step"].items()])
     if not args.no_trial:

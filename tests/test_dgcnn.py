@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from autosynth.nn.dgcnn import DGCNN, EdgeConv, gather_neighbors, knn, knn_naive, neighbor_max_sum
+from autosynth.nn.dgcnn import DGCNN, EdgeConv, gather_neighbors, knn, knn_naive, knn_public, neighbor_max_sum
 from autosynth.nn.surrogate import init_parameters
 
 
@@ -27,6 +27,11 @@ def test_knn_matches_naive(b, n, c, k, method):
     assert (got == torch.arange(n).view(1, n, 1)).any(dim=2).all()
 
 
+def test_knn_public_form_matches_naive():
+    x = _x(2, 120, 16, seed=21)
+    assert torch.equal(knn_public(x, 9).sort(dim=2).values, knn_naive(x, 9).sort(dim=2).values)
+
+
 def test_knn_chunked_and_channels_first():
     x = _x(2, 150, 8, seed=5)
     a = knn(x, 7, method="matmul")
@@ -43,12 +48,15 @@ def test_knn_bad_input():
         knn(torch.zeros(1, 4, 3), 5)
 
 
-def test_neighbor_max_sum_matches_autograd_reference():
-    p = _x(2, 40, 6, seed=2).requires_grad_()
+@pytest.mark.parametrize("impl", ["cpu", "torch"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_neighbor_max_sum_matches_autograd_reference(impl, dtype):
+    p = _x(2, 40, 6, seed=2, dtype=dtype).requires_grad_()
     idx = knn(_x(2, 40, 3, seed=3), 5)
-    wm = _x(2, 40, 6, seed=4)
-    ws = _x(2, 40, 6, seed=6)
-    pmax, psum = neighbor_max_sum(p, idx)
+    wm = _x(2, 40, 6, seed=4, dtype=dtype)
+    ws = _x(2, 40, 6, seed=6, dtype=dtype)
+    pmax, psum = neighbor_max_sum(p, idx, impl=impl)
+    assert pmax.dtype == psum.dtype == dtype
     (gp,) = torch.autograd.grad((pmax * wm).sum() + (psum * ws).sum(), p)
     g = gather_neighbors(p, idx)
     rmax, rsum = g.max(dim=2).values, g.sum(dim=2)
@@ -108,14 +116,61 @@ def test_dgcnn_fast_equals_naive(dynamic):
         torch.testing.assert_close(a, r, rtol=1e-7, atol=1e-7)
 
 
-def test_neighbor_max_sum_one_output_used():
+@pytest.mark.parametrize("impl", ["cpu", "torch"])
+def test_neighbor_max_sum_one_output_used(impl):
     p = _x(1, 30, 4, seed=8).requires_grad_()
     idx = knn(_x(1, 30, 3, seed=9), 4)
-    pmax, _ = neighbor_max_sum(p, idx)
+    pmax, _ = neighbor_max_sum(p, idx, impl=impl)
     (gp,) = torch.autograd.grad(pmax.sum(), p)
     (rp,) = torch.autograd.grad(gather_neighbors(p, idx).max(dim=2).values.sum(), p)
     torch.testing.assert_close(gp, rp)
-    _, psum = neighbor_max_sum(p, idx)
+    _, psum = neighbor_max_sum(p, idx, impl=impl)
     (gp,) = torch.autograd.grad(psum.sum(), p)
     (rp,) = torch.autograd.grad(gather_neighbors(p, idx).sum(dim=2).sum(), p)
     torch.testing.assert_close(gp, rp)
+
+
+def test_neighbor_max_sum_impls_agree_and_bad_impl():
+    p = _x(3, 70, 9, seed=11, dtype=torch.float32).requires_grad_()
+    idx = knn(_x(3, 70, 3, seed=12), 6)
+    outs = []
+    for impl in ("cpu", "torch"):
+        pmax, psum = neighbor_max_sum(p, idx, impl=impl)
+        (gp,) = torch.autograd.grad(pmax.square().sum() + psum.sum(), p)
+        outs.append((pmax, psum, gp))
+    for a, r in zip(*outs):
+        torch.testing.assert_close(a, r, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError):
+        neighbor_max_sum(p, idx, impl="gpu")
+    with pytest.raises(ValueError):
+        neighbor_max_sum(p.detach().to(torch.float16), idx, impl="cpu")
+
+
+@pytest.mark.parametrize("n,k", [(1, 1), (5, 5), (33, 1), (200, 7), (513, 40)])
+def test_select_k_smallest_matches_sort(n, k):
+    import numpy as np
+
+    from autosynth.nn._kernels import select_k_smallest
+
+    rng = np.random.default_rng(n * 100 + k)
+    for dtype in (np.float32, np.float64):
+        d = rng.standard_normal((17, n)).astype(dtype)
+        d[3] = 0.5  # a row of ties: the lowest columns win
+        out = np.empty((17, k), dtype=np.int64)
+        select_k_smallest(d, k, out)
+        ref = np.argsort(d, axis=1, kind="stable")[:, :k]
+        assert np.array_equal(out, ref)
+
+
+def test_select_k_smallest_nan_rows_stay_in_range():
+    import numpy as np
+
+    from autosynth.nn._kernels import select_k_smallest
+
+    d = np.random.default_rng(0).standard_normal((4, 64)).astype(np.float32)
+    d[1, :] = np.nan
+    d[2, ::2] = np.nan
+    out = np.full((4, 5), -7, dtype=np.int64)
+    select_k_smallest(d, 5, out)
+    assert ((out >= 0) & (out < 64)).all()
+    assert np.array_equal(out[2], np.argsort(np.where(np.isnan(d[2]), np.inf, d[2]), kind="stable")[:5])

@@ -52,10 +52,11 @@ def test_seeded_initialisation_is_reproducible():
     assert any(not torch.equal(pa, pc) for pa, pc in zip(a.parameters(), c.parameters()))
 
 
-def test_fast_model_equals_naive_model():
+@pytest.mark.parametrize("public_knn", [False, True])
+def test_fast_model_equals_naive_model(public_knn):
     fast = _model(3).double()
     naive = copy.deepcopy(fast)
-    naive.set_naive(True)
+    naive.set_naive(True, public_knn=public_knn)
     x = torch.rand(4, 64, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 2 - 1
     y1, y2 = fast(x), naive(x)
     torch.testing.assert_close(y1, y2, rtol=1e-9, atol=1e-9)

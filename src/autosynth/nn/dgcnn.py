@@ -88,6 +88,8 @@ def _knn_matmul(x: torch.Tensor, k: int, chunk_elems: int) -> torch.Tensor:
     b, n, _ = x.shape
     xx = (x * x).sum(-1)  # (B, N)
     xt = x.transpose(1, 2)
+    if x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64):
+        return _knn_matmul_cpu(x, xx, xt, k, chunk_elems)
     rows = max(1, min(n, int(chunk_elems) // max(1, b * n)))
     out = torch.empty(b, n, k, dtype=torch.long, device=x.device)
     for s in range(0, n, rows):
@@ -96,6 +98,43 @@ def _knn_matmul(x: torch.Tensor, k: int, chunk_elems: int) -> torch.Tensor:
         d = torch.baddbmm(xx[:, None, :], x[:, s:e], xt, alpha=-2.0)
         out[:, s:e] = d.topk(k, dim=2, largest=False, sorted=False).indices
     return out
+
+
+#: bound on one (rows, N) distance block on the CPU: small enough to stay in cache
+CPU_BLOCK_ELEMS = 1 << 18
+
+
+def _knn_matmul_cpu(x, xx, xt, k: int, chunk_elems: int) -> torch.Tensor:
+    """CPU kNN: per-item row blocks of the distance matrix (BLAS), then the compiled
+    k-smallest selection of `autosynth.nn._kernels` (one pass per row, where
+    ``torch.topk`` costs several: see the kNN rows of benchmarks/bench_surrogate.py).
+    Blocks of at most ``CPU_BLOCK_ELEMS`` keep each distance block in cache.
+    """
+    from ._kernels import select_k_smallest  # numba: imported on first use
+
+    b, n, _ = x.shape
+    out = np.empty((b, n, k), dtype=np.int64)
+    rows = max(1, min(n, min(int(chunk_elems), CPU_BLOCK_ELEMS) // max(1, n)))
+    for i in range(b):
+        for s in range(0, n, rows):
+            e = min(n, s + rows)
+            d = torch.addmm(xx[i][None, :], x[i, s:e], xt[i], alpha=-2.0).numpy()
+            select_k_smallest(d, k, out[i, s:e])
+    return torch.from_numpy(out)
+
+
+def knn_public(x: torch.Tensor, k: int) -> torch.Tensor:
+    """kNN as the public DGCNN/DCP code computes it: the full (B, N, N) matrix of
+    -|x_i - x_j|^2 from one matmul, then a sorted ``topk`` of every row. x (B, N, C).
+
+    The baseline of benchmarks/bench_surrogate.py's "public code" step; `knn` is the
+    fast form (same neighbour sets, see the tests).
+    """
+    with torch.no_grad():
+        xt = x.transpose(1, 2)
+        inner = -2 * torch.matmul(x, xt)
+        xx = (xt ** 2).sum(dim=1, keepdim=True)
+        return (-xx - inner - xx.transpose(2, 1)).topk(k=k, dim=-1)[1]
 
 
 def knn_naive(x: torch.Tensor, k: int) -> torch.Tensor:
@@ -192,8 +231,8 @@ class EdgeConv(nn.Module):
         return y.max(dim=-1)[0].permute(0, 2, 1)
 
 
-class _NeighborMaxSum(torch.autograd.Function):
-    """(max_j p[idx], sum_j p[idx]) over the k neighbours, with a fused backward."""
+class _NeighborMaxSumTorch(torch.autograd.Function):
+    """(max_j p[idx], sum_j p[idx]) over the k neighbours in PyTorch ops (any device)."""
 
     @staticmethod
     def forward(ctx, p, idx):
@@ -222,13 +261,60 @@ class _NeighborMaxSum(torch.autograd.Function):
         return grad_p.view(b, n, f), None
 
 
-def neighbor_max_sum(p: torch.Tensor, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+class _NeighborMaxSumCPU(torch.autograd.Function):
+    """The same on the CPU with the compiled loops of `autosynth.nn._kernels`.
+
+    The max's gradient goes to the first neighbour attaining it (as ``max(dim)`` in
+    the public code); the torch form splits it over ties, which are measure-zero.
+    """
+
+    @staticmethod
+    def forward(ctx, p, idx):
+        from . import _kernels
+
+        b, n, f = p.shape
+        k = idx.shape[2]
+        offset = (torch.arange(b) * n).view(b, 1, 1)
+        nbr = (idx + offset).reshape(b * n, k).numpy()
+        pn = p.detach().reshape(b * n, f).numpy()
+        pmax = np.empty((b * n, f), dtype=pn.dtype)
+        psum = np.empty((b * n, f), dtype=pn.dtype)
+        src = np.empty((b * n, f), dtype=np.int64)
+        _kernels.neighbor_max_sum_forward(pn, nbr, pmax, psum, src)
+        ctx.nbr, ctx.src, ctx.shape = nbr, src, (b, n, f)
+        return torch.from_numpy(pmax).view(b, n, f), torch.from_numpy(psum).view(b, n, f)
+
+    @staticmethod
+    def backward(ctx, g_max, g_sum):
+        from . import _kernels
+
+        b, n, f = ctx.shape
+        ref = g_max if g_max is not None else g_sum
+        g_max = torch.zeros_like(ref) if g_max is None else g_max
+        g_sum = torch.zeros_like(ref) if g_sum is None else g_sum
+        grad_p = np.zeros((b * n, f), dtype=ref.detach().numpy().dtype)
+        _kernels.neighbor_max_sum_backward(g_max.detach().reshape(b * n, f).contiguous().numpy(),
+                                           g_sum.detach().reshape(b * n, f).contiguous().numpy(),
+                                           ctx.nbr, ctx.src, grad_p)
+        return torch.from_numpy(grad_p).view(b, n, f), None
+
+
+def neighbor_max_sum(p: torch.Tensor, idx: torch.Tensor, impl: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
     """Max and sum of p (B, N, F) over each point's neighbours idx (B, N, k): (B, N, F) each.
 
-    The backward sends the max's gradient to every neighbour attaining the max (ties
-    are measure-zero for real data) and the sum's gradient to all neighbours.
+    ``impl``: ``auto`` (compiled CPU loops for float32/float64 CPU tensors, else torch),
+    ``cpu`` or ``torch``. The backward sends the max's gradient to the neighbour
+    attaining the max (ties are measure-zero for real data) and the sum's gradient to
+    all neighbours.
     """
-    return _NeighborMaxSum.apply(p, idx)
+    if impl not in ("auto", "cpu", "torch"):
+        raise ValueError(f"unknown neighbor_max_sum impl {impl!r}; valid: auto, cpu, torch")
+    cpu_ok = p.device.type == "cpu" and p.dtype in (torch.float32, torch.float64)
+    if impl == "cpu" and not cpu_ok:
+        raise ValueError(f"impl='cpu' needs a float32/float64 CPU tensor, got {p.dtype} on {p.device}")
+    if impl == "cpu" or (impl == "auto" and cpu_ok):
+        return _NeighborMaxSumCPU.apply(p, idx)
+    return _NeighborMaxSumTorch.apply(p, idx)
 
 
 def _edge_stats(p: torch.Tensor, q: torch.Tensor, psum: torch.Tensor, idx: torch.Tensor):
@@ -310,19 +396,27 @@ class DGCNN(nn.Module):
         self.embed = PointLinear(sum(widths), int(embedding))
         self.set_naive(naive)
 
-    def set_naive(self, naive: bool) -> None:
-        """Switch every layer between the fast form and the public code's form."""
+    def set_naive(self, naive: bool, public_knn: bool = False) -> None:
+        """Switch every layer between the fast form and the public code's form.
+
+        ``public_knn`` also computes every kNN graph as the public code does
+        (`knn_public`) instead of with `knn`.
+        """
         for m in self.modules():
             if isinstance(m, (EdgeConv, PointLinear)):
                 m.naive = bool(naive)
+        self.public_knn = bool(public_knn)
+
+    def _knn(self, h: torch.Tensor) -> torch.Tensor:
+        return knn_public(h, self.k) if getattr(self, "public_knn", False) else knn(h, self.k)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        idx = knn(x, self.k)
+        idx = self._knn(x)
         feats = []
         h = x
         for i, conv in enumerate(self.convs):
             if i > 0 and self.dynamic:
-                idx = knn(h, self.k)
+                idx = self._knn(h)
             h = conv(h, idx)
             feats.append(h)
         return self.embed(torch.cat(feats, dim=2))

@@ -93,9 +93,10 @@ class SurrogateAE(nn.Module):
         layers.append(nn.Linear(prev, spec.points * 3))
         self.decoder = nn.Sequential(*layers)
 
-    def set_naive(self, naive: bool) -> None:
-        """Use the public DGCNN form (reference, benchmarks) or the fast form."""
-        self.encoder.set_naive(naive)
+    def set_naive(self, naive: bool, public_knn: bool = False) -> None:
+        """Use the public DGCNN form (reference, benchmarks) or the fast form;
+        ``public_knn`` also builds the kNN graphs as the public code does."""
+        self.encoder.set_naive(naive, public_knn=public_knn)
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, N, 3) -> latent codes (B, latent)."""

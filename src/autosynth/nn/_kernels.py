@@ -1,0 +1,120 @@
+"""CPU kernels for the surrogate's DGCNN, compiled with Numba (serial, deterministic).
+
+Two loops that PyTorch only offers as several full passes over a (rows, k, F) tensor:
+
+* `select_k_smallest`: the k smallest entries of every row of a distance block (the
+  kNN selection). A k-slot insertion buffer per row: one compare per entry, a shift
+  only when the entry beats the current k-th best, so about N + k ln(N/k) k operations
+  per row instead of ``torch.topk``'s partial sort.
+* `neighbor_max_sum_forward` / `neighbor_max_sum_backward`: per point i and channel f,
+  the max and the sum of p[j, f] over i's k neighbours j, the source row of the max, and
+  the backward that sends the max's gradient to that row and the sum's gradient to every
+  neighbour. No (rows, k, F) tensor is formed.
+
+Each kernel has a reference in plain PyTorch in `autosynth.nn.dgcnn` (``torch.topk``,
+gather + amax/sum) and the tests compare them. Ties: the earliest index wins (kNN: the
+lower column; max: the first neighbour in ``idx`` order), as the public code's
+``max(dim)`` picks one index. Compiled functions are cached on disk (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+#: entries scanned per block in `select_k_smallest` before testing against the k-th best
+_BLOCK = 16
+
+
+@njit(cache=True, nogil=True)
+def select_k_smallest(d: np.ndarray, k: int, out: np.ndarray) -> None:
+    """out[r, :] = column indices of the k smallest d[r, :] (ascending), d (R, N).
+
+    Per row: the minima of blocks of ``_BLOCK`` entries give a bound T (the k-th
+    smallest block minimum: k blocks hold an entry <= T, so the k-th smallest entry is
+    <= T); one more pass inserts only entries <= T into a k-slot sorted buffer. Both
+    passes are a compare per entry, the second rarely taken. NaN entries are never
+    selected while k finite entries exist; indices stay in range whatever the input.
+    """
+    rows, n = d.shape
+    nb = (n + _BLOCK - 1) // _BLOCK
+    vals = np.empty(k, dtype=d.dtype)
+    idx = np.empty(k, dtype=np.int64)
+    mins = np.empty(nb, dtype=d.dtype)
+    inf = np.inf
+    for r in range(rows):
+        row = d[r]
+        bound = inf
+        if nb >= k:
+            for b in range(nb):
+                s = b * _BLOCK
+                e = min(n, s + _BLOCK)
+                m = row[s]
+                for t in range(s + 1, e):
+                    m = min(m, row[t])
+                mins[b] = m
+            # k-th smallest block minimum (insertion into vals, reused as scratch)
+            for t in range(k):
+                vals[t] = inf
+            for b in range(nb):
+                v = mins[b]
+                if v < vals[k - 1]:
+                    u = k - 1
+                    while u > 0 and vals[u - 1] > v:
+                        vals[u] = vals[u - 1]
+                        u -= 1
+                    vals[u] = v
+            bound = vals[k - 1]
+        for t in range(k):
+            vals[t] = inf
+            idx[t] = t
+        for j in range(n):
+            v = row[j]
+            if v <= bound and v < vals[k - 1]:
+                u = k - 1
+                while u > 0 and vals[u - 1] > v:
+                    vals[u] = vals[u - 1]
+                    idx[u] = idx[u - 1]
+                    u -= 1
+                vals[u] = v
+                idx[u] = j
+        for t in range(k):
+            out[r, t] = idx[t]
+
+
+@njit(cache=True, nogil=True)
+def neighbor_max_sum_forward(p: np.ndarray, nbr: np.ndarray, pmax: np.ndarray, psum: np.ndarray,
+                             src: np.ndarray) -> None:
+    """p (M, F); nbr (R, k) row indices into p -> pmax, psum (R, F), src (R, F) argmax rows."""
+    rows, k = nbr.shape
+    f = p.shape[1]
+    for i in range(rows):
+        j0 = nbr[i, 0]
+        for c in range(f):
+            v = p[j0, c]
+            pmax[i, c] = v
+            psum[i, c] = v
+            src[i, c] = j0
+        for t in range(1, k):
+            j = nbr[i, t]
+            for c in range(f):
+                v = p[j, c]
+                psum[i, c] += v
+                if v > pmax[i, c]:
+                    pmax[i, c] = v
+                    src[i, c] = j
+
+
+@njit(cache=True, nogil=True)
+def neighbor_max_sum_backward(g_max: np.ndarray, g_sum: np.ndarray, nbr: np.ndarray, src: np.ndarray,
+                              grad_p: np.ndarray) -> None:
+    """grad_p (M, F) += max gradient at src rows + sum gradient at every neighbour row."""
+    rows, k = nbr.shape
+    f = grad_p.shape[1]
+    for i in range(rows):
+        for t in range(k):
+            j = nbr[i, t]
+            for c in range(f):
+                grad_p[j, c] += g_sum[i, c]
+        for c in range(f):
+            grad_p[src[i, c], c] += g_max[i, c]
