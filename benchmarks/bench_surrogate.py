@@ -196,7 +196,7 @@ def bench_step(arch: dict, repeat: int, matmul_gflops: float) -> dict:
             m = copy.deepcopy(model)
             m.set_naive(naive, public_knn=public_knn)
             m.train()
-            opt = torch.optim.Adam(m.parameters(), lr=1e-3)
+            opt = torch.optim.Adam(m.parameters(), lr=1e-3, foreach=True)  # as fitness.train_surrogate, every form
 
             def step():
                 loss = loss_fn(m(x), x).mean()

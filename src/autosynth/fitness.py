@@ -101,7 +101,8 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
     n = len(data)
     bs = int(batch_size)
     x_all = torch.from_numpy(np.array(data, dtype=np.float32)).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=float(lr))
+    # foreach: one multi-tensor update per step instead of a dozen small ops per parameter
+    opt = torch.optim.Adam(model.parameters(), lr=float(lr), foreach=True)
     rng = seeding.rng(seed, "batches")
     order = np.empty(0, dtype=np.int64)
     model.train()
