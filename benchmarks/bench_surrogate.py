@@ -215,6 +215,15 @@ def bench_step(arch: dict, repeat: int, matmul_gflops: float) -> dict:
         for name in STEP_FORMS:
             if name != "ours":
                 row[name]["max_output_diff_vs_ours"] = float((row[name].pop("_y") - y0).abs().max())
+        # in float64 too: float32 rounding can flip a near-tie neighbour of a dynamic
+        # graph, which moves the output by ~1e-3 although both forms compute the same map
+        ys = []
+        for naive, public_knn in ((False, False), (True, True)):
+            a = copy.deepcopy(model).double()
+            a.set_naive(naive, public_knn=public_knn)
+            with torch.no_grad():
+                ys.append(a(x.double()))
+        row["max_output_diff_float64"] = float((ys[0] - ys[1]).abs().max())
         flops = _count_flops(copy.deepcopy(model), x)
         # "naive" = the public-code step, the baseline the 3x target is stated against
         row["naive"] = row["public"]
@@ -259,10 +268,11 @@ def main_speed(args) -> dict:
     print_table(f"surrogate training step, batch 8, {args.arch} architecture "
                 "(public = public DGCNN layers + kNN + torch.cdist Chamfer; naive layers = public layers, our kNN/Chamfer)",
                 [("points", "ours s", "public s", "x public", "naive-lay s", "x naive-lay", "ours it/s", "GFLOP/s",
-                  "mm GFLOP/s", "out diff")]
+                  "mm GFLOP/s", "diff f32", "diff f64")]
                 + [(k, v["ours"]["s_per_step"], v["public"]["s_per_step"], v["speedup"],
                     v["naive layers"]["s_per_step"], v["speedup_vs_naive_layers"], v["ours"]["iters_per_s"],
-                    v["achieved_gflops_ours"], v["matmul_gflops"], f"{v['max_output_diff']:.1e}")
+                    v["achieved_gflops_ours"], v["matmul_gflops"], f"{v['max_output_diff']:.1e}",
+                    f"{v['max_output_diff_float64']:.1e}")
                    for k, v in res["step"].items()])
     if not args.no_trial:
         cfg = load_preset("quick", [f"threads={torch.get_num_threads()}"])

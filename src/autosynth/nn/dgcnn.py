@@ -14,7 +14,9 @@ two facts: the linear map distributes over the gather (``W [x_j - x_i; x_i] =
 Wa x_j + (Wb - Wa) x_i``, so one per-point matmul replaces a matmul per edge), and
 batch norm is a per-channel affine map whose sign is the sign of its scale, so
 ``max_j LeakyReLU(BN(e_j)) = LeakyReLU(BN'(max_j s e_j))`` with ``s = sign(gamma)``: the
-normalised, activated (B, N, k, F) tensor is never formed. ``naive=True`` runs the public
+normalised, activated (B, N, k, F) tensor is never formed. On the CPU the neighbour
+max/sum and the kNN selection run as compiled loops (`autosynth.nn._kernels`, Numba), so
+no (B, N, k, F) tensor is formed at all; elsewhere they are torch ops. ``naive=True`` runs the public
 code's form (concatenated edge features through a 1x1 Conv2d, BatchNorm2d, LeakyReLU, max)
 on the same parameters; the tests check both forms agree.
 """
@@ -106,8 +108,8 @@ CPU_BLOCK_ELEMS = 1 << 18
 
 def _knn_matmul_cpu(x, xx, xt, k: int, chunk_elems: int) -> torch.Tensor:
     """CPU kNN: per-item row blocks of the distance matrix (BLAS), then the compiled
-    k-smallest selection of `autosynth.nn._kernels` (one pass per row, where
-    ``torch.topk`` costs several: see the kNN rows of benchmarks/bench_surrogate.py).
+    k-smallest selection of `autosynth.nn._kernels` (two compare-only passes per row;
+    see the kNN rows of benchmarks/bench_surrogate.py for ``torch.topk`` next to it).
     Blocks of at most ``CPU_BLOCK_ELEMS`` keep each distance block in cache.
     """
     from ._kernels import select_k_smallest  # numba: imported on first use
