@@ -26,6 +26,18 @@ from numba import njit
 _BLOCK = 16
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _insert(vals: np.ndarray, idx: np.ndarray, k: int, v, j: int) -> None:
+    """Insert (v, j) into the ascending k-slot buffer, dropping its last entry."""
+    u = k - 1
+    while u > 0 and vals[u - 1] > v:
+        vals[u] = vals[u - 1]
+        idx[u] = idx[u - 1]
+        u -= 1
+    vals[u] = v
+    idx[u] = j
+
+
 @njit(cache=True, nogil=True)
 def select_k_smallest(d: np.ndarray, k: int, out: np.ndarray) -> None:
     """out[r, :] = column indices of the k smallest d[r, :] (ascending), d (R, N).
@@ -53,17 +65,12 @@ def select_k_smallest(d: np.ndarray, k: int, out: np.ndarray) -> None:
                 for t in range(s + 1, e):
                     m = min(m, row[t])
                 mins[b] = m
-            # k-th smallest block minimum (insertion into vals, reused as scratch)
+            # k-th smallest block minimum (vals and idx used as scratch)
             for t in range(k):
                 vals[t] = inf
             for b in range(nb):
-                v = mins[b]
-                if v < vals[k - 1]:
-                    u = k - 1
-                    while u > 0 and vals[u - 1] > v:
-                        vals[u] = vals[u - 1]
-                        u -= 1
-                    vals[u] = v
+                if mins[b] < vals[k - 1]:
+                    _insert(vals, idx, k, mins[b], b)
             bound = vals[k - 1]
         for t in range(k):
             vals[t] = inf
@@ -71,13 +78,7 @@ def select_k_smallest(d: np.ndarray, k: int, out: np.ndarray) -> None:
         for j in range(n):
             v = row[j]
             if v <= bound and v < vals[k - 1]:
-                u = k - 1
-                while u > 0 and vals[u - 1] > v:
-                    vals[u] = vals[u - 1]
-                    idx[u] = idx[u - 1]
-                    u -= 1
-                vals[u] = v
-                idx[u] = j
+                _insert(vals, idx, k, v, j)
         for t in range(k):
             out[r, t] = idx[t]
 
