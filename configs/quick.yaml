@@ -71,6 +71,7 @@ registration:         # pairs, BPNet, IDAM (issue 5); sizes in the README's regi
     noise_std: 0.0        # Gaussian sensor noise on target points, metres
     outlier_ratio: 0.0    # fraction of target points replaced by outliers
     min_visible: 32       # fewest visible pixels; otherwise the view is redrawn
+    min_visib_fract: 0.1  # BOP training splits (bop:...): instances at least this visible
   bpnet:
     k: 10
     widths: [32, 32, 64, 128]

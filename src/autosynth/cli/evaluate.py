@@ -54,21 +54,29 @@ def render_bop_cmd(
     scenes: Optional[int] = typer.Option(None, "--scenes", help="Scenes (default eval.render.scenes)."),
     images_per_scene: Optional[int] = typer.Option(None, "--images-per-scene", help="Images per scene "
                                                    "(default eval.render.images_per_scene)."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed (default: the preset's seed)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset folder."),
+    split: str = typer.Option("test", "--split", help="Split folder to write: test (default; with "
+                              "test_targets_bop19.json) or a training split such as train, train_real, train_pbr, "
+                              "train_primesense (no targets file). A split can be added to an existing "
+                              "OUT/DATASET rendered from the same models."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed (default: the preset's seed). Splits other than "
+                                       "test draw their scenes from (seed, split), so a train split never repeats "
+                                       "the test scenes; use a different seed as well."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing split folder (other splits "
+                                   "are kept)."),
     preset: str = PresetOpt,
     sets: Optional[list[str]] = SetOpt,
 ) -> None:
-    """Render BOP-format test scenes of real object models at known poses.
+    """Render BOP-format scenes (test or training split) of real object models at known poses.
 
     Ray-cast depth with the sensor noise of eval.render (noise_std_mm at 1 m growing with
     z^2, edge_dropout, dropout), masks, scene_camera/scene_gt/scene_gt_info.json,
-    test_targets_bop19.json and the models, under OUT/DATASET (mm, as BOP).
+    test_targets_bop19.json (test split only) and the models, under OUT/DATASET/SPLIT
+    (mm, as BOP). A training split feeds `autosynth train NET --data bop:OUT/DATASET/SPLIT`.
     """
     from ..eval.bop_writer import render_from_config
 
     cfg = load_config(preset, sets)
     paths = render_from_config(cfg, out, models=models, dataset=dataset, scenes=scenes,
-                               images_per_scene=images_per_scene, seed=seed, overwrite=overwrite)
+                               images_per_scene=images_per_scene, seed=seed, overwrite=overwrite, split=split)
     for p in paths:
         typer.echo(f"wrote {p}")

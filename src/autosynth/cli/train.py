@@ -14,21 +14,30 @@ from .common import PresetOpt, SetOpt, load_config
 @app.command("train")
 def train_cmd(
     net: str = typer.Argument(..., help="Network to train: bpnet or idam."),
-    data: Path = typer.Option(..., "--data", help="Training shapes: a D.h5 from `autosynth generate`, a folder of "
-                              "meshes (*.off/*.obj/*.ply/*.stl, searched recursively) or a POLICY.json; data:REL = the shared data folder."),
+    data: str = typer.Option(..., "--data", help="Training data: a D.h5 from `autosynth generate`, a folder of "
+                             "meshes (*.off/*.obj/*.ply/*.stl, searched recursively), a POLICY.json, or a BOP split "
+                             "bop:ROOT/DATASET/SPLIT (e.g. from `autosynth render-bop --split train`; a plain path to "
+                             "a split folder works too): real depth crops in the visible masks, the dataset's models, "
+                             "GT poses. data:REL = the shared data folder."),
     out: Path = typer.Option(..., "--out", help="Run folder to create (best.pt, last.pt, log.csv, metrics.json, config.yaml)."),
     preset: str = PresetOpt,
     seed: Optional[int] = typer.Option(None, "--seed", help="Run seed (default: the preset's seed)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Fine-tune: start from the weights of this run folder's "
+                                        "best.pt (or this checkpoint file), with a fresh optimizer, in a new --out; the "
+                                        "checkpoint must hold the same network and registration.NET config. The "
+                                        "provenance records its path and SHA-256. Not with --resume."),
     device: Optional[str] = typer.Option(None, "--device", help="auto, cpu, cuda or cuda:N (default: the preset's)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     sets: Optional[list[str]] = SetOpt,
 ) -> None:
     """Train BPNet or IDAM on registration pairs rendered from --data.
 
-    Objects are scaled to 0.05-0.3 m (registration.pairs.object_size); the iteration
-    budget is registration.train.iterations. Prints the run folder and the best
-    validation rotation metrics (R@10deg = fraction of held-out pairs under 10 degrees).
+    Synthetic objects are scaled to 0.05-0.3 m (registration.pairs.object_size); BOP
+    objects keep their real size and poses (instances at least
+    registration.pairs.min_visib_fract visible). The iteration budget is
+    registration.train.iterations. Prints the run folder and the best validation rotation
+    metrics (R@10deg = fraction of held-out pairs under 10 degrees).
     """
     from ..errors import InputError
     from ..registration.models import get_net
@@ -37,15 +46,21 @@ def train_cmd(
     if net not in ("bpnet", "idam"):
         get_net(net)  # raises InputError listing the valid names for unknown ones
     from ..paths import resolve_data_path
+    from ..registration.pairs import BOP_PREFIX
 
-    data = resolve_data_path(str(data))  # "data:common_meshes" = the shared data folder
+    if init is not None and resume:
+        raise InputError("--init and --resume are mutually exclusive (--resume continues a run, weights included; "
+                         "--init starts a new one from another run's weights)")
     cfg = load_config(preset, sets)
     if device is not None:
         cfg["device"] = device
-    if not data.exists():
-        raise InputError("training data not found (expected D.h5, a mesh folder or POLICY.json)", data)
+    if not data.startswith(BOP_PREFIX):  # bop:... is checked by the BOP reader, with its own messages
+        data = resolve_data_path(data)  # "data:common_meshes" = the shared data folder
+        if not data.exists():
+            raise InputError("training data not found (expected D.h5, a mesh folder, POLICY.json or "
+                             "bop:ROOT/DATASET/SPLIT)", data)
     run = train(net, data, cfg, out, seed=int(cfg.get("seed", 0) if seed is None else seed), resume=resume,
-                progress=not quiet)
+                progress=not quiet, init=init)
     import json
 
     m = json.loads((run / "metrics.json").read_text())

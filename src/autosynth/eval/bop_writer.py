@@ -1,4 +1,4 @@
-"""Write BOP-format test scenes rendered from real object models at known poses.
+"""Write BOP-format scenes (a test or a training split) rendered from real object models.
 
 Each scene is a fixed arrangement of objects resting on a table (world frame, z up),
 optionally with box occluders; each image of the scene is a camera on a sphere around
@@ -17,7 +17,23 @@ Output (``out_root/dataset_name``), the official BOP layout::
                                         px_count_valid, px_count_visib, visib_fract
                     depth/<im:06d>.png, mask/<im>_<gt>.png, mask_visib/<im>_<gt>.png
 
-The dataset is written to a temporary folder and renamed into place when complete.
+The split folder is ``test`` by default; any other BOP split name (``train``,
+``train_real``, ``train_pbr``, ``train_primesense``, ``val``, ...) writes the same layout
+under that name. Only the ``test`` split gets ``test_targets_bop19.json``: a training
+split needs no targets file. Each split folder also holds its own
+``autosynth_provenance.json`` (seed, split, sizes).
+
+**Train / test disjointness.** Scene and image draws come from
+``seeding.rng(seed, "scene", s)`` / ``rng(seed, "image", s, im)`` for ``test`` (as
+before) and from ``rng(seed, SPLIT, "scene", s)`` / ``rng(seed, SPLIT, "image", s, im)``
+for every other split, so a training split never repeats the arrangements, viewpoints or
+noise of the test split, even with the same seed (and experiments use different seeds
+as well).
+
+A new dataset is written to a temporary folder and renamed into place when complete.
+A split added to an existing dataset folder (whose ``models/`` must hold the same
+object files) is written to a temporary folder inside it and renamed into place; with
+``overwrite`` it replaces that split only, never the other splits.
 """
 
 from __future__ import annotations
@@ -36,7 +52,7 @@ import numpy as np
 from .. import seeding
 from ..errors import InputError
 from ..geometry.render import Camera, render_depth
-from ..io import dumps_json, provenance
+from ..io import dumps_json, provenance, write_text
 from .bop import MM, load_ply_mesh, read_models_info
 from .noise import NoiseModel
 
@@ -150,8 +166,9 @@ def write_scenes(
     overwrite: bool = False,
     progress=None,
     noise_std_mm: float | None = None,
+    split: str = "test",
 ) -> Path:
-    """Render a BOP test split of ``num_scenes`` x ``images_per_scene`` images.
+    """Render a BOP split (default ``test``) of ``num_scenes`` x ``images_per_scene`` images.
 
     Args:
         out_root: BOP root folder; the dataset goes to ``out_root/dataset_name``.
@@ -162,9 +179,12 @@ def write_scenes(
         camera: intrinsics and image size (default: the LM camera, 640 x 480).
         options: scene content (`SceneOptions`).
         obj_ids: objects to use (default: every object with a mesh).
-        overwrite: replace an existing ``out_root/dataset_name``.
+        overwrite: replace an existing split folder ``out_root/dataset_name/split``
+            (other splits of the dataset are kept).
         progress: optional callable ``progress(done, total)`` called after each image.
         noise_std_mm: shorthand overriding ``noise.depth_std_mm`` (depth noise std at 1 m).
+        split: split folder name (``test``, ``train``, ``train_real``, ``train_pbr``, ...);
+            only ``test`` gets ``test_targets_bop19.json``.
 
     Returns:
         The dataset folder ``out_root/dataset_name``.
@@ -190,37 +210,75 @@ def write_scenes(
         available = list(obj_ids)
     if not available:
         raise InputError("no object meshes (obj_XXXXXX.ply listed in models_info.json) found", models_dir)
+    check_split_name(split)
     dest = Path(out_root) / dataset_name
-    if dest.exists() and not overwrite:
-        raise InputError("output dataset folder exists (pass overwrite / --overwrite)", dest)
+    if dest.exists():
+        _check_same_models(dest, models_dir, available)
+        if (dest / split).exists() and not overwrite:
+            raise InputError(f"split folder {split!r} exists (pass overwrite / --overwrite)", dest / split)
     Path(out_root).mkdir(parents=True, exist_ok=True)
     meshes = {}
     for o in available:
         v, f = load_ply_mesh(models_dir / f"obj_{o:06d}.ply")
         meshes[o] = trimesh.Trimesh(v * MM, f, process=False)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{dataset_name}.", dir=out_root))
+    prov = provenance(
+        kind="bop_scenes", seed=seed, split=split, models_dir=str(models_dir), obj_ids=available,
+        num_scenes=num_scenes, images_per_scene=images_per_scene, noise=noise.to_dict(),
+        options=dataclasses.asdict(opt), cam_K=camera.K.tolist(), width=camera.width, height=camera.height,
+    )
+    new_dataset = not dest.exists()
+    parent = Path(out_root) if new_dataset else dest
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dataset_name}.{split}.", dir=parent))
     try:
-        _write(tmp, models_dir, info, available, meshes, num_scenes, images_per_scene, seed, noise, camera, opt, progress)
-        (tmp / "autosynth_provenance.json").write_text(dumps_json(provenance(
-            kind="bop_scenes", seed=seed, models_dir=str(models_dir), obj_ids=available,
-            num_scenes=num_scenes, images_per_scene=images_per_scene, noise=noise.to_dict(),
-            options=dataclasses.asdict(opt), cam_K=camera.K.tolist(), width=camera.width, height=camera.height,
-        )) + "\n")
-        if dest.exists():
-            shutil.rmtree(dest)
-        os.replace(tmp, dest)
+        split_dir = tmp / split if new_dataset else tmp
+        if new_dataset:
+            _write_models(tmp, models_dir, info, available, camera, opt)
+        targets = _write_split(split_dir, split, available, info, meshes, num_scenes, images_per_scene, seed,
+                               noise, camera, opt, progress)
+        (split_dir / "autosynth_provenance.json").write_text(dumps_json(prov) + "\n")
+        if new_dataset:
+            (tmp / "autosynth_provenance.json").write_text(dumps_json(prov) + "\n")
+            if split == "test":
+                (tmp / "test_targets_bop19.json").write_text(json.dumps(targets, indent=1) + "\n")
+            os.replace(tmp, dest)
+        else:
+            old = dest / split
+            if old.exists():
+                shutil.rmtree(old)
+            os.replace(tmp, old)
+            if split == "test":
+                write_text(dest / "test_targets_bop19.json", json.dumps(targets, indent=1) + "\n")
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return dest
 
 
-def _write(tmp, models_dir, info, available, meshes, num_scenes, images_per_scene, seed, noise, camera, opt, progress):
-    import trimesh
+#: a split folder name: lower-case letters, digits, underscores (test, train_pbr, ...)
+_SPLIT_RE = re.compile(r"[a-z][a-z0-9_]*")
 
-    from .raycast import ModelRenderer
 
-    # models (+ models_eval when the source has one)
+def check_split_name(split: str) -> str:
+    """``split`` if it can name a BOP split folder (``test``, ``train``, ``train_real``,
+    ``train_pbr``, ``train_primesense``, ``val``, ...), else `InputError`."""
+    if not isinstance(split, str) or not _SPLIT_RE.fullmatch(split) or split in ("models", "models_eval"):
+        raise InputError(f"bad split name {split!r}: expected a BOP split folder name such as test, train, "
+                         "train_real, train_pbr or train_primesense (lower-case letters, digits, _)")
+    return split
+
+
+def _check_same_models(dest: Path, models_dir: Path, available: list[int]) -> None:
+    """A split may only be added to a dataset whose ``models/`` holds the same object files."""
+    have = dest / "models"
+    for o in available:
+        name = f"obj_{o:06d}.ply"
+        if not (have / name).is_file() or (have / name).read_bytes() != (models_dir / name).read_bytes():
+            raise InputError(f"dataset folder exists with other object models ({have / name} differs from "
+                             f"{models_dir / name} or is missing); use another output root or dataset name", dest)
+
+
+def _write_models(tmp, models_dir, info, available, camera, opt):
+    """``models/`` (+ ``models_eval/`` when the source has one) and ``camera.json``."""
     for sub, src in (("models", models_dir), ("models_eval", models_dir.parent / "models_eval")):
         if sub == "models_eval" and not (src / "models_info.json").exists():
             continue
@@ -235,11 +293,22 @@ def _write(tmp, models_dir, info, available, meshes, num_scenes, images_per_scen
     (tmp / "camera.json").write_text(json.dumps({
         "cx": K[0, 2], "cy": K[1, 2], "fx": K[0, 0], "fy": K[1, 1],
         "width": camera.width, "height": camera.height, "depth_scale": opt.depth_scale}, indent=2) + "\n")
+
+
+def _write_split(split_dir, split, available, info, meshes, num_scenes, images_per_scene, seed, noise, camera, opt,
+                 progress):
+    """The scene folders of one split; returns the BOP'19 targets (instances visible enough)."""
+    import trimesh
+
+    from .raycast import ModelRenderer
+
+    K = camera.K
+    keys = () if split == "test" else (split,)  # test keeps its historical streams; other splits their own
     renderers = {o: ModelRenderer(meshes[o].vertices, meshes[o].faces) for o in available}
     targets = []
     total, done = num_scenes * images_per_scene, 0
     for s in range(1, num_scenes + 1):
-        r = seeding.rng(seed, "scene", s)
+        r = seeding.rng(seed, *keys, "scene", s)
         n_obj = len(available) if opt.objects_per_scene is None else min(opt.objects_per_scene, len(available))
         objs = sorted(r.choice(available, n_obj, replace=False).tolist())
         diam = [info[o]["diameter"] * MM for o in objs]
@@ -258,12 +327,12 @@ def _write(tmp, models_dir, info, available, meshes, num_scenes, images_per_scen
             T[:3, 3] = [*(centre[:2] + r.uniform(-1, 1, 2) * float(np.mean(diam))), side.max() / 2]
             extra_meshes.append(box)
             extra_poses.append(T)
-        sd = tmp / "test" / f"{s:06d}"
+        sd = split_dir / f"{s:06d}"
         for sub in ("depth", "mask", "mask_visib"):
             (sd / sub).mkdir(parents=True)
         scene_camera, scene_gt, scene_gt_info = {}, {}, {}
         for im in range(images_per_scene):
-            ri = seeding.rng(seed, "image", s, im)
+            ri = seeding.rng(seed, *keys, "image", s, im)
             dist = ri.uniform(*opt.distance_m)
             elev = math.radians(ri.uniform(*opt.elevation_deg))
             azim = ri.uniform(0, 2 * math.pi)
@@ -302,7 +371,7 @@ def _write(tmp, models_dir, info, available, meshes, num_scenes, images_per_scen
                 progress(done, total)
         for name, obj in (("scene_camera", scene_camera), ("scene_gt", scene_gt), ("scene_gt_info", scene_gt_info)):
             (sd / f"{name}.json").write_text(json.dumps(obj, indent=1) + "\n")
-    (tmp / "test_targets_bop19.json").write_text(json.dumps(targets, indent=1) + "\n")
+    return targets
 
 
 def dataset_name_for(models_dir: str | os.PathLike) -> str:
@@ -326,8 +395,9 @@ def scene_kwargs(cfg: dict, dataset_name: str) -> dict:
 
 
 def render_from_config(cfg: dict, out_root, models=None, dataset=None, scenes=None, images_per_scene=None,
-                       seed=None, overwrite=False, progress=True) -> list[Path]:
-    """`write_scenes` driven by the preset's ``eval.render`` section (CLI ``render-bop``).
+                       seed=None, overwrite=False, progress=True, split="test") -> list[Path]:
+    """`write_scenes` driven by the preset's ``eval.render`` section (CLI ``render-bop``);
+    ``split`` names the split folder written (``test``, ``train``, ``train_pbr``, ...).
 
     ``eval.render`` keys: ``objects`` (models folders, ``data:`` paths allowed), ``scenes``,
     ``images_per_scene``, ``camera`` (lm | tudl), ``image_scale``, ``objects_per_scene``,
@@ -336,6 +406,7 @@ def render_from_config(cfg: dict, out_root, models=None, dataset=None, scenes=No
     """
     from ..paths import resolve_data_path
 
+    check_split_name(split)
     rc = dict(cfg.get("eval", {}).get("render", {}) or {})
     folders = [Path(models)] if models is not None else [resolve_data_path(p) for p in rc.get("objects", [])]
     if not folders:
@@ -354,10 +425,10 @@ def render_from_config(cfg: dict, out_root, models=None, dataset=None, scenes=No
 
             bar = Progress(transient=True)
             bar.start()
-            task = bar.add_task(f"rendering {name}", total=n_sc * n_im)
+            task = bar.add_task(f"rendering {name}/{split}", total=n_sc * n_im)
         try:
             out.append(write_scenes(out_root, name, f, n_sc, n_im, seed, **scene_kwargs(cfg, name),
-                                    overwrite=overwrite,
+                                    overwrite=overwrite, split=split,
                                     progress=(lambda d, t: bar.update(task, completed=d)) if bar else None))
         finally:
             if bar:

@@ -28,6 +28,20 @@ Everything random comes from one `numpy.random.Generator`; `PairDataset` derives
 from ``(seed, split, index)``, so pair ``i`` is the same in any DataLoader worker.
 Voxel sizes are fractions of the object radius, so the point density on the object
 does not depend on its metric size.
+
+**Pairs from a BOP split** (``bop:ROOT/DATASET/SPLIT``, e.g. a training split written by
+``autosynth render-bop --split train`` or a real ``train_real`` / ``train_primesense``
+folder): `BopPairDataset`. Each annotated instance at least ``min_visib_fract`` visible
+(``scene_gt_info.json``; instances without that file are kept) with at least
+``min_visible`` observed points is one item: target = the measured depth inside its
+visible mask back-projected with ``cam_K`` (`autosynth.eval.bop.BopDataset.instance`, the
+reader the evaluation uses), source = ``source_dense`` points sampled on the object model
+(mm -> metres, the model's own frame), pose = the GT ``T_cam_from_model`` in metres. Both
+clouds are resampled to ``source_points`` / ``target_points`` exactly as the Registrar
+does at test time (`models.resample_pair`: voxel = ``voxel`` x object radius), with a
+seed derived from ``(seed, split, index)``. Real objects keep their real size and pose:
+``object_size``, ``image_fill``, ``max_rotation_deg``, ``noise_std`` and
+``outlier_ratio`` do not apply.
 """
 
 from __future__ import annotations
@@ -64,7 +78,10 @@ class PairConfig:
         source_dense: surface samples drawn before downsampling the source (>= source_points).
         noise_std: standard deviation of Gaussian sensor noise on target points, metres.
         outlier_ratio: fraction of target points replaced by uniform outliers.
-        min_visible: fewest back-projected pixels accepted; otherwise the pose is redrawn.
+        min_visible: fewest back-projected pixels accepted; otherwise the pose is redrawn
+            (BOP pairs: instances with fewer observed points are skipped).
+        min_visib_fract: BOP pairs only: instances less visible than this
+            (``visib_fract`` of ``scene_gt_info.json``) are skipped.
     """
 
     source_points: int = 1024
@@ -79,6 +96,7 @@ class PairConfig:
     noise_std: float = 0.0
     outlier_ratio: float = 0.0
     min_visible: int = 64
+    min_visib_fract: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("source_points", "target_points", "image_size", "source_dense", "min_visible"):
@@ -94,6 +112,8 @@ class PairConfig:
             raise InputError(f"registration.pairs.fov_deg must be in (0, 170), got {self.fov_deg}")
         if not (0 <= self.outlier_ratio < 1) or self.noise_std < 0 or self.voxel < 0:
             raise InputError("registration.pairs: need 0 <= outlier_ratio < 1, noise_std >= 0, voxel >= 0")
+        if not (0 <= self.min_visib_fract <= 1):
+            raise InputError(f"registration.pairs.min_visib_fract must be in [0, 1], got {self.min_visib_fract}")
         if not (0 <= self.max_rotation_deg <= 180):
             raise InputError(f"registration.pairs.max_rotation_deg must be in [0, 180], got {self.max_rotation_deg}")
 
@@ -365,33 +385,20 @@ def make_pair(mesh, rng: np.random.Generator, cfg: PairConfig, max_tries: int = 
 
 
 # ------------------------------------------------------------------------ datasets
-class PairDataset:
-    """Pairs made on the fly, deterministic per ``(seed, split, index)``.
-
-    Pair ``i`` uses mesh ``i % len(meshes)`` and the generator ``seeding.rng(seed,
-    split, i)``, so it is identical whichever DataLoader worker makes it. ``length``
-    is the number of distinct indices exposed (the training loop asks for fresh
-    indices at every step).
+class _PairStream:
+    """A map-style dataset of pairs made on the fly: subclasses define ``pair(i)``.
 
     Items are dicts of tensors: ``source`` (N,3) float32, ``target`` (M,3) float32,
     ``pose`` (4,4) float64, ``scale`` () float64.
     """
 
-    def __init__(self, meshes: Sequence, cfg: PairConfig, seed: int, split: str = "train", length: int = 10**9):
-        if len(meshes) == 0:
-            raise InputError("no meshes to make registration pairs from")
-        self.meshes = list(meshes)
-        self.cfg = cfg
-        self.seed = int(seed)
-        self.split = split
-        self.length = int(length)
+    length: int
 
     def __len__(self) -> int:
         return self.length
 
-    def pair(self, i: int) -> Pair:
-        m = int(i) % len(self.meshes)
-        return make_pair(self.meshes[m], seeding.rng(self.seed, self.split, int(i)), self.cfg, mesh_index=m)
+    def pair(self, i: int) -> Pair:  # pragma: no cover - abstract
+        raise NotImplementedError
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         import torch
@@ -403,6 +410,179 @@ class PairDataset:
             "pose": torch.from_numpy(p.pose),
             "scale": torch.tensor(p.info["scale"], dtype=torch.float64),
         }
+
+
+class PairDataset(_PairStream):
+    """Pairs made on the fly, deterministic per ``(seed, split, index)``.
+
+    Pair ``i`` uses mesh ``i % len(meshes)`` and the generator ``seeding.rng(seed,
+    split, i)``, so it is identical whichever DataLoader worker makes it. ``length``
+    is the number of distinct indices exposed (the training loop asks for fresh
+    indices at every step).
+    """
+
+    def __init__(self, meshes: Sequence, cfg: PairConfig, seed: int, split: str = "train", length: int = 10**9):
+        if len(meshes) == 0:
+            raise InputError("no meshes to make registration pairs from")
+        self.meshes = list(meshes)
+        self.cfg = cfg
+        self.seed = int(seed)
+        self.split = split
+        self.length = int(length)
+
+    def pair(self, i: int) -> Pair:
+        m = int(i) % len(self.meshes)
+        return make_pair(self.meshes[m], seeding.rng(self.seed, self.split, int(i)), self.cfg, mesh_index=m)
+
+
+# ---------------------------------------------------------------- BOP training splits
+BOP_PREFIX = "bop:"
+
+
+@dataclasses.dataclass(frozen=True)
+class BopSplit:
+    """A BOP split folder ``root/dataset/split``."""
+
+    root: Path
+    dataset: str
+    split: str
+
+    @property
+    def path(self) -> Path:
+        return self.root / self.dataset / self.split
+
+    def __str__(self) -> str:
+        return f"{BOP_PREFIX}{self.path}"
+
+
+def _scene_folders(p: Path) -> list[Path]:
+    return sorted(c for c in p.iterdir() if c.is_dir() and c.name.isdigit())
+
+
+def is_bop_split(p: str | os.PathLike) -> bool:
+    """Does folder ``p`` look like a BOP split (``../models/models_info.json`` and scene
+    folders ``NNNNNN/`` holding ``scene_gt.json``)?"""
+    p = Path(p)
+    return (p.is_dir() and (p.parent / "models" / "models_info.json").is_file()
+            and any((c / "scene_gt.json").is_file() for c in _scene_folders(p)))
+
+
+def parse_bop_split(data: str | os.PathLike) -> BopSplit | None:
+    """The BOP split named by ``data``, or None when ``data`` is other training data.
+
+    ``bop:ROOT/DATASET/SPLIT`` (``bop:data:REL`` for the shared data folder) must name a
+    BOP split: anything else is an `InputError` saying what is missing. A plain path is
+    taken as a BOP split when it unambiguously is one (`is_bop_split`: a split folder
+    holds no mesh files, only depth and masks).
+    """
+    from ..paths import resolve_data_path
+
+    s = str(data)
+    if not s.startswith(BOP_PREFIX):
+        p = Path(s)
+        return BopSplit(p.parent.parent, p.parent.name, p.name) if is_bop_split(p) else None
+    p = resolve_data_path(s[len(BOP_PREFIX):])
+    what = "bop: training data must name a BOP split folder ROOT/DATASET/SPLIT"
+    if not p.is_dir():
+        raise InputError(f"{what}; this folder does not exist", p)
+    if (p / "models" / "models_info.json").is_file():
+        splits = sorted(c.name for c in p.iterdir() if c.is_dir() and not c.name.startswith(".")
+                        and c.name not in ("models", "models_eval"))
+        raise InputError(f"{what}; this is a BOP dataset folder, name one of its splits "
+                         f"({', '.join(splits) or 'none found'}), e.g. bop:{p}/train", p)
+    if not (p.parent / "models" / "models_info.json").is_file():
+        raise InputError(f"{what}; {p.parent / 'models' / 'models_info.json'} (the dataset's object models) "
+                         "is missing", p)
+    scenes = _scene_folders(p)
+    if not scenes:
+        raise InputError(f"{what}; it holds no scene folders (NNNNNN/ with scene_gt.json, scene_camera.json, "
+                         "depth/, mask_visib/)", p)
+    for sc in scenes:
+        for name in ("scene_gt.json", "scene_camera.json"):
+            if not (sc / name).is_file():
+                raise InputError(f"{what}; scene folder lacks {name}", sc)
+    from ..eval.bop import check_bop_root
+
+    check_bop_root(p.parent.parent, p.parent.name, p.name)
+    return BopSplit(p.parent.parent, p.parent.name, p.name)
+
+
+@dataclasses.dataclass
+class BopItem:
+    """One annotated instance of a BOP split, kept in memory for pair making (metres)."""
+
+    scene_id: int
+    im_id: int
+    gt_id: int
+    obj_id: int
+    observed: np.ndarray
+    pose: np.ndarray
+    visib_fract: float
+
+
+def load_bop_items(split: BopSplit, cfg: PairConfig, seed: int, progress: bool = False):
+    """(items, model points {obj_id: (source_dense, 3) metres}) of every usable instance.
+
+    An instance is used when its ``visib_fract`` is at least ``cfg.min_visib_fract`` (or
+    unknown: no ``scene_gt_info.json``) and at least ``cfg.min_visible`` observed points
+    remain after `BopDataset.instance`'s depth-outlier cut; at most ``source_dense``
+    observed points are kept (seeded subset).
+    """
+    from ..eval.bop import BopDataset
+
+    ds = BopDataset(split.root, split.dataset, split.split, model_points=cfg.source_dense,
+                    max_observed=cfg.source_dense, seed=seed, targets="all")
+    todo = []
+    for s in ds.scene_ids:
+        for im, gts in sorted(ds.scene_gt(s).items()):
+            todo += [(s, im, g) for g in gts if not (g.visib_fract < cfg.min_visib_fract)]  # nan = unknown: kept
+    items: list[BopItem] = []
+    from rich.console import Console
+    from rich.progress import Progress
+
+    with Progress(transient=True, disable=not progress, console=Console(stderr=True)) as bar:
+        task = bar.add_task(f"reading {split.dataset}/{split.split}", total=len(todo))
+        for s, im, g in todo:
+            inst = ds.instance(s, im, g)
+            if len(inst.observed) >= cfg.min_visible:
+                items.append(BopItem(s, im, g.gt_id, g.obj_id, inst.observed, g.pose, g.visib_fract))
+            bar.advance(task)
+    if not items:
+        raise InputError(f"no instance of this split is at least {cfg.min_visib_fract} visible with "
+                         f"{cfg.min_visible} observed points (registration.pairs.min_visib_fract, min_visible)",
+                         split.path)
+    return items, {o: ds.model_points(o) for o in sorted({it.obj_id for it in items})}
+
+
+class BopPairDataset(_PairStream):
+    """Pairs from the instances of a BOP split, deterministic per ``(seed, split, index)``.
+
+    Pair ``i`` is instance ``i % len(items)``: its model points and observed cloud
+    resampled with `models.resample_pair` (the Registrar's test-time resampling) under a
+    seed derived from ``(seed, split, i)``; the pose is the instance's ground truth.
+    """
+
+    def __init__(self, items: Sequence[BopItem], model_points: dict[int, np.ndarray], cfg: PairConfig, seed: int,
+                 split: str = "train", length: int = 10**9):
+        if len(items) == 0:
+            raise InputError("no BOP instances to make registration pairs from")
+        self.items = list(items)
+        self.model_points = dict(model_points)
+        self.cfg = cfg
+        self.seed = int(seed)
+        self.split = split
+        self.length = int(length)
+
+    def pair(self, i: int) -> Pair:
+        from .models import resample_pair
+
+        it = self.items[int(i) % len(self.items)]
+        src, tgt, radius = resample_pair(self.model_points[it.obj_id], it.observed, self.cfg.source_points,
+                                         self.cfg.target_points, self.cfg.voxel,
+                                         seed=seeding.derive_int(self.seed, self.split, int(i)))
+        return Pair(source=src, target=tgt, pose=np.array(it.pose, dtype=np.float64),
+                    info={"scale": float(radius), "visible": int(len(it.observed)), "mesh_index": int(it.obj_id),
+                          "scene_id": it.scene_id, "im_id": it.im_id, "gt_id": it.gt_id})
 
 
 def write_pairs(path: str | os.PathLike, pairs: Iterable[Pair], attrs: dict[str, Any] | None = None) -> Path:

@@ -12,7 +12,17 @@
 Data: the meshes of ``data`` (see `pairs.load_training_meshes`) are split once with a
 seeded permutation: when there are at least 5, ``val_fraction`` of them (at least one)
 is held out for validation, so validation pairs show unseen shapes; otherwise
-validation uses the same shapes with unseen poses. Training batch ``s`` holds pairs
+validation uses the same shapes with unseen poses. With a BOP split
+(``bop:ROOT/DATASET/SPLIT``, see `pairs.BopPairDataset`) the *images* are split the same
+way (validation instances come from held-out images; with fewer than 5 images the same
+instances with other point subsets) and every usable instance is a training item
+(``num_shapes`` does not apply).
+
+Fine-tuning: ``init`` (a checkpoint or a run folder: its ``best.pt``) gives the initial
+weights instead of the seeded random ones; the optimizer is fresh and the step count
+starts at 0. The checkpoint must hold the same network with the same
+``registration.NET`` config; its path and SHA-256 go into the provenance
+(``config.yaml``, ``metrics.json`` ``init``, the checkpoints' ``extra``). Training batch ``s`` holds pairs
 ``s*B ... s*B+B-1`` of the training stream (fresh poses every step), made by
 DataLoader workers; the stream is a pure function of ``(seed, index)``, so a resumed
 run sees exactly the batches an uninterrupted one would.
@@ -34,7 +44,8 @@ from ..device import peak_rss_mb
 from ..errors import InputError
 from ..eval.metrics import rotation_error_deg  # one definition, shared with the evaluation
 from . import models
-from .pairs import Pair, PairConfig, PairDataset, load_training_meshes, read_pairs, write_pairs
+from .pairs import (BopPairDataset, Pair, PairConfig, PairDataset, load_bop_items, load_training_meshes,
+                    parse_bop_split, read_pairs, write_pairs)
 
 TRAIN_DEFAULTS: dict[str, Any] = {
     "num_shapes": 256,
@@ -158,13 +169,37 @@ def _read_csv(path: Path) -> list[dict]:
         return rows
 
 
+def _read_init(init: str | os.PathLike, net: str, ncfg: dict) -> tuple[dict, dict]:
+    """(checkpoint, provenance record) of a fine-tuning start; `InputError` unless it holds
+    ``net`` with exactly the network config ``ncfg``."""
+    import json
+
+    from ..io import dumps_json, sha256_file
+
+    ck = models.read_checkpoint(init)  # a run folder means its best.pt; missing / unreadable files fail here
+    path = Path(ck["path"])
+    if ck["net"] != net:
+        raise InputError(f"--init: checkpoint holds a {ck['net']!r} network, not {net!r}", path)
+    want = json.loads(dumps_json(ncfg))
+    if ck["net_config"] != want:
+        diff = sorted(k for k in set(want) | set(ck["net_config"]) if ck["net_config"].get(k) != want.get(k))
+        raise InputError(f"--init: checkpoint's {net} architecture differs from this preset's registration.{net} ("
+                         + ", ".join(f"{k}: {ck['net_config'].get(k)!r} there vs {want.get(k)!r} here" for k in diff)
+                         + ")", path)
+    info = {"checkpoint": str(path.resolve()), "sha256": sha256_file(path), "net": ck["net"],
+            "step": int(ck.get("step", 0)), "data": (ck.get("extra") or {}).get("data"),
+            "best": (ck.get("best") or {}).get("val")}
+    return ck, info
+
+
 def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLike, seed: int = 0, resume: bool = False,
-          progress: bool = True, meshes: list | None = None) -> Path:
+          progress: bool = True, meshes: list | None = None, init: str | os.PathLike | None = None) -> Path:
     """Train network ``net`` (``bpnet`` | ``idam``) on pairs from ``data``; returns the run folder.
 
     Args:
         net: registered network name.
-        data: D.h5, a mesh folder or a POLICY.json (see `pairs.load_training_meshes`).
+        data: D.h5, a mesh folder or a POLICY.json (see `pairs.load_training_meshes`), or a
+            BOP split ``bop:ROOT/DATASET/SPLIT`` (see `pairs.BopPairDataset`).
         config: a full preset (its ``registration`` section, ``device``, ``threads``).
         out: run folder; must be empty or absent unless ``resume``.
         seed: the run's one seed (data split, pair stream, initial weights, IDAM sampling).
@@ -172,6 +207,8 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
             an absent or empty ``out`` simply starts the run.
         progress: show a progress bar (stderr).
         meshes: already loaded unit-sphere meshes (skips loading ``data``; for library use).
+        init: fine-tune: start from this checkpoint's (or run folder's best.pt) weights with
+            a fresh optimizer; same network and network config required; not with ``resume``.
     """
     import torch
     import yaml
@@ -189,6 +226,9 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
 
     out = Path(out)
     last_path = out / models.LAST
+    if init is not None and resume:
+        raise InputError("--init and --resume are mutually exclusive (--resume continues a run, weights included; "
+                         "--init starts a new one from another run's weights)")
     if out.exists() and not out.is_dir():
         raise InputError("output run folder is a file", out)
     if resume and not last_path.is_file():
@@ -197,15 +237,43 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         resume = False  # nothing to resume yet: start the run
     if not resume and out.is_dir() and any(out.iterdir()):
         raise InputError("output run folder is not empty (use --resume to continue it, or another --out)", out)
+    init_ck, init_info = (None, None) if init is None else _read_init(init, net, ncfg)
+
+    # everything that can fail on bad input happens before the run folder is made
+    bop = parse_bop_split(data) if meshes is None else None
+    if bop is not None:
+        items, model_pts = load_bop_items(bop, pcfg, seed, progress=progress)
+        images = sorted({(it.scene_id, it.im_id) for it in items})
+        train_im, val_im = (set(x) for x in split_meshes(images, seed, float(tcfg["val_fraction"])))
+        train_items = [it for it in items if (it.scene_id, it.im_id) in train_im]
+        val_items = [it for it in items if (it.scene_id, it.im_id) in val_im]
+        train_ds = BopPairDataset(train_items, model_pts, pcfg, seed, split="train")
+        val_ds = BopPairDataset(val_items, model_pts, pcfg, seed, split="val")
+        held_out = val_im != train_im  # False with fewer than 5 images: same instances, other subsets
+        sizes = {"train_shapes": len({it.obj_id for it in train_items}),
+                 "val_shapes": len({it.obj_id for it in val_items}) if held_out else 0,
+                 "train_instances": len(train_items), "val_instances": len(val_items) if held_out else 0,
+                 "train_images": len(train_im), "val_images": len(val_im) if held_out else 0}
+    else:
+        if meshes is None:
+            meshes = load_training_meshes(data, int(tcfg["num_shapes"]), seed)
+        train_meshes, val_meshes = split_meshes(list(meshes), seed, float(tcfg["val_fraction"]))
+        train_ds = PairDataset(train_meshes, pcfg, seed, split="train")
+        val_ds = PairDataset(val_meshes, pcfg, seed, split="val")
+        sizes = {"train_shapes": len(train_meshes), "val_shapes": len(val_meshes) if val_meshes is not train_meshes else 0}
+
+    torch.manual_seed(seeding.derive_int(seed, "init"))  # initial weights only; no other use of the global RNG
+    model = spec.build(ncfg)
+    if init_ck is not None:
+        try:
+            model.load_state_dict(init_ck["model"], strict=True)
+        except RuntimeError as e:
+            raise InputError(f"--init: checkpoint weights do not fit a {net} network with this preset's "
+                             f"registration.{net}: {str(e).splitlines()[0][:200]}", init_ck["path"]) from None
+    model = model.to(device)
     out.mkdir(parents=True, exist_ok=True)
     check_writable(out / "metrics.json")
 
-    if meshes is None:
-        meshes = load_training_meshes(data, int(tcfg["num_shapes"]), seed)
-    train_meshes, val_meshes = split_meshes(list(meshes), seed, float(tcfg["val_fraction"]))
-
-    torch.manual_seed(seeding.derive_int(seed, "init"))  # initial weights only; no other use of the global RNG
-    model = spec.build(ncfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"]))
     step, best, history = 0, None, []
     rows: list[dict] = []
@@ -220,24 +288,27 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         step = int(ck["step"])
         best = ck["best"].get("val") or None
         history = list(ck["extra"].get("history", []))
+        init_info = ck["extra"].get("init") or None  # a resumed fine-tuning run keeps its init record
         rows = [r for r in _read_csv(out / "log.csv") if int(r["step"]) <= step]
 
     full_cfg = dict(config)
-    prov = provenance(kind="registration_training", net=net, data=str(data), seed=int(seed))
+    prov = provenance(kind="registration_training", net=net, data=str(data), seed=int(seed),
+                      **({"init": init_info} if init_info else {}))
     write_text(out / "config.yaml", "# " + dumps_json(prov, indent=None) + "\n" + yaml.safe_dump(full_cfg, sort_keys=False))
 
     val_file = out / "val_pairs.h5"
     if val_file.is_file():
         val_pairs = read_pairs(val_file)
     else:
-        vds = PairDataset(val_meshes, pcfg, seed, split="val")
-        val_pairs = [vds.pair(i) for i in range(int(tcfg["val_pairs"]))]
+        val_pairs = [val_ds.pair(i) for i in range(int(tcfg["val_pairs"]))]
         write_pairs(val_file, val_pairs, {"seed": int(seed), "data": str(data)})
 
     def save(path: Path, with_opt: bool) -> None:
         models.save_checkpoint(path, net=net, net_cfg=ncfg, pair_cfg=vars(pcfg) | {"object_size": list(pcfg.object_size), "image_fill": list(pcfg.image_fill)},
                                model=model, optimizer=opt if with_opt else None, step=step,
-                               best={"val": best} if best else {}, extra={"history": history, "seed": int(seed), "data": str(data)})
+                               best={"val": best} if best else {},
+                               extra={"history": history, "seed": int(seed), "data": str(data)}
+                               | ({"init": init_info} if init_info else {}))
 
     def validate() -> dict:
         nonlocal best
@@ -255,9 +326,8 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     if not history:
         m0 = validate()  # the untrained network
         rows.append({"step": 0, "loss": None, "seconds": 0.0, **m0})
-    ds = PairDataset(train_meshes, pcfg, seed, split="train")
     loader = torch.utils.data.DataLoader(
-        ds, batch_size=B, sampler=range(step * B, iterations * B), num_workers=int(tcfg["workers"]),
+        train_ds, batch_size=B, sampler=range(step * B, iterations * B), num_workers=int(tcfg["workers"]),
         persistent_workers=False, prefetch_factor=2 if int(tcfg["workers"]) else None,
     )
     model.train()
@@ -318,8 +388,8 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         "skipped_nonfinite": skipped,
         "seconds": time.perf_counter() - t_start,
         "iters_per_s": steps_run / loop_s if loop_s > 0 and steps_run else None,
-        "train_shapes": len(train_meshes),
-        "val_shapes": len(val_meshes) if val_meshes is not train_meshes else 0,
+        **sizes,
+        "init": init_info,
         "untrained": history[0] if history else None,
         "final": history[-1] if history else None,
         "best": best,
