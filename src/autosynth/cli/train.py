@@ -48,9 +48,6 @@ def train_cmd(
     from ..paths import resolve_data_path
     from ..registration.pairs import BOP_PREFIX
 
-    if init is not None and resume:
-        raise InputError("--init and --resume are mutually exclusive (--resume continues a run, weights included; "
-                         "--init starts a new one from another run's weights)")
     cfg = load_config(preset, sets)
     if device is not None:
         cfg["device"] = device

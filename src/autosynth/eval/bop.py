@@ -225,8 +225,9 @@ class BopDataset:
         model_points: points sampled on each model for the ``source`` cloud.
         max_observed: observed points kept per instance (seeded random subset; 0 = all).
         seed: seed for both samplings.
-        targets: ``"auto"`` (``test_targets_bop19.json`` when present, else every
-            annotated instance with a visible pixel), ``"bop19"`` or ``"all"``.
+        targets: ``"auto"`` (``test_targets_bop19.json`` when present and the split is a
+            test split, ``test*``; else every annotated instance with a visible pixel),
+            ``"bop19"`` or ``"all"``.
     """
 
     def __init__(
@@ -389,7 +390,8 @@ class BopDataset:
         mode = self._targets_mode
         if mode not in ("auto", "bop19", "all"):
             raise InputError(f"targets must be auto, bop19 or all, got {mode!r}")
-        if mode == "bop19" or (mode == "auto" and p.exists()):
+        # the BOP'19 targets list the test split's instances: a training split has none
+        if mode == "bop19" or (mode == "auto" and p.exists() and self.split.startswith("test")):
             data = read_json(p, "test_targets_bop19.json")
             if not isinstance(data, list):
                 raise InputError("test_targets_bop19.json must be a list of targets", p)
