@@ -44,10 +44,14 @@ PAPER = {"real": [0.91, 0.92, 0.93, 0.86, 0.95, 0.99, 0.93],
          "finetuned": [0.94, 0.95, 0.96, 0.90, 0.97, 1.00, 0.96]}
 
 
+RAN: list[str] = []  # stages this invocation ran (the others came from the cache)
+
+
 def _timed(out: Path, name: str, fn) -> None:
     """Run ``fn()`` and record its wall seconds in ``out/stage_seconds.json`` (kept across reruns)."""
     from autosynth.io import write_json
 
+    RAN.append(name)
     f = out / "stage_seconds.json"
     t0 = time.perf_counter()
     fn()
@@ -64,12 +68,15 @@ def _render(out: Path, models: str, split: str, scenes: int, images: int, seed: 
             "--scenes", str(scenes), "--images-per-scene", str(images), "--seed", str(seed), "--preset", preset))
 
 
-def _train(net: str, data: str, run: Path, preset: str, iterations: int, init: Path | None = None) -> dict:
+def _train(net: str, data: str, run: Path, preset: str, iterations: int, init: Path | None = None,
+           sets: tuple[str, ...] = ()) -> dict:
     m = run / "metrics.json"
     if m.is_file() and json.loads(m.read_text()).get("steps") == iterations:
         print(f"cached: {run}", flush=True)
         return json.loads(m.read_text())
     args = ["train", net, "--data", data, "--out", str(run), "--preset", preset]
+    for kv in sets:
+        args += ["--set", kv]
     if (run / "last.pt").is_file():
         args.append("--resume")  # an interrupted stage continues (a fine-tuning run keeps its init record)
     elif init is not None:
@@ -93,10 +100,42 @@ def _policy_file(args, out: Path) -> tuple[Path, str]:
                f"{best['fitness']:.3f}), copied to `{p}`")
 
 
-def _reading(ev: dict) -> str:
+def _instance_stats(rep: Path, specs: dict[str, str]) -> dict:
+    """Per-instance rotation errors of each stage (instances.csv): median, and paired comparisons
+    of the fine-tuned network with the two others (share of instances where it is better, and a
+    seeded bootstrap 95% interval of the difference in median rotation error)."""
+    import csv
+
+    import numpy as np
+
+    from autosynth import seeding
+    from autosynth.eval.report import method_label
+
+    err: dict[str, dict[tuple, float]] = {k: {} for k in specs}
+    labels = {method_label(v): k for k, v in specs.items()}
+    with open(rep / "instances.csv", newline="") as fh:
+        for r in csv.DictReader(fh):
+            k = labels.get(r["Method"] if "Method" in r else r["method"])
+            if k is not None:
+                err[k][(r["scene_id"], r["im_id"], r["gt_id"])] = float(r["rot_err_deg"] or 180.0)
+    keys = sorted(set.intersection(*(set(v) for v in err.values())))
+    E = {k: np.array([err[k][i] for i in keys]) for k in specs}
+    out = {"n": len(keys), "rot_median_deg": {k: float(np.median(E[k])) for k in specs}, "paired": {}}
+    rng = seeding.rng(0, "table7", "bootstrap")
+    idx = rng.integers(0, len(keys), size=(2000, len(keys)))
+    for other in ("real", "searched"):
+        d = np.median(E["finetuned"][idx], axis=1) - np.median(E[other][idx], axis=1)
+        out["paired"][other] = {"finetuned_better_fraction": float(np.mean(E["finetuned"] < E[other])),
+                                "median_diff_deg": float(np.median(E["finetuned"]) - np.median(E[other])),
+                                "median_diff_ci95_deg": [float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))]}
+    return out
+
+
+def _reading(ev: dict, st: dict) -> str:
     def order(metric: str) -> str:
-        ranked = sorted(ev, key=lambda k: -ev[k][metric])
-        return " > ".join(f"{k} {ev[k][metric]:.3f}" for k in ranked)
+        vals = sorted({round(ev[k][metric], 6) for k in ev}, reverse=True)
+        groups = [" = ".join(k for k in ev if round(ev[k][metric], 6) == v) + f" {v:.3f}" for v in vals]
+        return " > ".join(groups)
 
     ft, re_, se = ev["finetuned"], ev["real"], ev["searched"]
     wins = {c: ft[c] > re_[c] and ft[c] > se[c] for c in ("AR", "R@10deg", "ADD@0.1d")}
@@ -107,8 +146,18 @@ def _reading(ev: dict) -> str:
     else:
         lost = [c for c, w in wins.items() if not w]
         lines.append(f"This does not match the paper's ordering (fine-tuned > real-only, searched) on "
-                     f"{', '.join(lost)}" + (f"; it does on {', '.join(c for c, w in wins.items() if w)}" if any(wins.values()) else "")
-                     + ".")
+                     f"{', '.join(lost)}" + (f"; it does on {', '.join(c for c, w in wins.items() if w)}"
+                                            if any(wins.values()) else "") + ".")
+    med = st["rot_median_deg"]
+    lines.append("Median rotation error over the " + str(st["n"]) + " test instances: "
+                 + ", ".join(f"{k} {v:.0f} deg" for k, v in med.items())
+                 + " (a uniformly random rotation has a median error of 132 deg).")
+    for other, d in st["paired"].items():
+        lo, hi = d["median_diff_ci95_deg"]
+        lines.append(f"Fine-tuned vs {other}: lower rotation error on {d['finetuned_better_fraction']:.0%} of the "
+                     f"instances; median difference {d['median_diff_deg']:+.0f} deg (95% paired bootstrap "
+                     f"interval {lo:+.0f} to {hi:+.0f})."
+                     + (" The interval contains 0: no measurable difference." if lo <= 0 <= hi else ""))
     return " ".join(lines)
 
 
@@ -124,6 +173,9 @@ def main() -> None:
     ap.add_argument("--images-per-scene", type=int, default=8)
     ap.add_argument("--train-seed", type=int, default=7001)
     ap.add_argument("--test-seed", type=int, default=7002)
+    ap.add_argument("--iterations", type=int, default=None,
+                    help="training steps per stage (default: the preset's registration.train.iterations); a "
+                    "non-default budget writes table7_itN.json and the table7-itN section instead")
     args = ap.parse_args()
     if args.train_seed == args.test_seed:
         raise SystemExit("--train-seed and --test-seed must differ (train and test scenes must not overlap)")
@@ -132,6 +184,10 @@ def main() -> None:
 
     cfg = load_preset(args.preset)
     iterations = int(cfg["registration"]["train"]["iterations"])
+    key, sets = "table7", ()
+    if args.iterations is not None and args.iterations != iterations:
+        iterations = int(args.iterations)
+        key, sets = f"table7-it{iterations}", (f"registration.train.iterations={iterations}",)
     m = machine()
     t0 = time.perf_counter()
     out = Path(args.out)
@@ -145,10 +201,11 @@ def main() -> None:
     bop_train = f"bop:{out / 'bop' / 'tudl' / 'train'}"
     runs = {k: out / "models" / f"{args.net}-{k}" for k, _ in STAGES}
     train = {
-        "real": _train(args.net, bop_train, runs["real"], args.preset, iterations),
-        "searched": _train(args.net, str(policy), runs["searched"], args.preset, iterations),
+        "real": _train(args.net, bop_train, runs["real"], args.preset, iterations, sets=sets),
+        "searched": _train(args.net, str(policy), runs["searched"], args.preset, iterations, sets=sets),
     }
-    train["finetuned"] = _train(args.net, bop_train, runs["finetuned"], args.preset, iterations, init=runs["searched"])
+    train["finetuned"] = _train(args.net, bop_train, runs["finetuned"], args.preset, iterations,
+                                init=runs["searched"], sets=sets)
 
     specs = {k: f"{args.net}:{runs[k]}" for k, _ in STAGES}
     rep = out / "eval"
@@ -163,6 +220,11 @@ def main() -> None:
         summary = summary_of(rep)
     secs = time.perf_counter() - t0
     stage_s = json.loads((out / "stage_seconds.json").read_text())
+    old = RESULTS_DIR / f"{key.replace('-', '_')}.json"
+    if not RAN and old.is_file():  # everything cached: report the machine the stages were measured on
+        prev = json.loads(old.read_text())
+        if prev.get("out", str(out)) == str(out) and prev.get("stage_seconds") == stage_s:
+            m = prev["machine"]
     total = sum(stage_s.values())
     ev = {k: summary[specs[k]] for k, _ in STAGES}
     splits = {}
@@ -172,24 +234,27 @@ def main() -> None:
     fin = train["finetuned"]
     splits["train"]["instances_used"] = fin.get("train_instances", 0) + fin.get("val_instances", 0)
     splits["test"]["instances_scored"] = ev["real"]["n"]
-    reading = _reading(ev)
+    stats = _instance_stats(rep, specs)
+    reading = _reading(ev, stats)
     command = "taskset -c 1 python experiments/table7_finetune.py " + " ".join(
         shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else "taskset -c 1 python experiments/table7_finetune.py"
     res = {"machine": m, "preset": args.preset, "net": args.net, "seconds": total, "seconds_this_invocation": secs,
-           "stage_seconds": stage_s, "command": command,
+           "stage_seconds": stage_s, "command": command, "out": str(out),
            "iterations_per_stage": iterations, "policy_file": str(policy), "policy_source": policy_note,
            "policy": json.loads(Path(policy).read_text()), "splits": splits,
            "train": {k: {x: train[k].get(x) for x in ("steps", "seconds", "best", "untrained",
                                                      "train_instances", "val_instances", "train_shapes", "init")}
                      for k, _ in STAGES},
            "eval": {k: {c: ev[k][c] for c in ["n"] + COLS} for k, _ in STAGES},
-           "icp": {c: summary["icp"][c] for c in ["n"] + COLS}, "paper": PAPER, "reading": reading}
+           "icp": {c: summary["icp"][c] for c in ["n"] + COLS}, "instance_stats": stats, "paper": PAPER,
+           "reading": reading}
     label = {"bpnet": "BPNet", "idam": "IDAM"}[args.net]
     rows = [[f"{label} / {name}", ev[k]["n"]] + [ev[k][c] for c in COLS] for k, name in STAGES]
     rows.append(["icp (reference, no training)", summary["icp"]["n"]] + [summary["icp"][c] for c in COLS])
     prow = [[f"paper: {k}"] + v for k, v in PAPER.items()]
     lines = [
-        "## Table 7 analogue: pre-training on the searched data, fine-tuning on real training scenes",
+        "## Table 7 analogue: pre-training on the searched data, fine-tuning on real training scenes"
+        + (f" ({iterations} steps per stage)" if sets else ""),
         "",
         f"Command: `{command}` ({total / 60:.1f} min wall on one core, the sum of its stages: "
         + ", ".join(f"{k} {v / 60:.1f}" for k, v in stage_s.items()) + " min). "
@@ -201,7 +266,9 @@ def main() -> None:
         f"for validation); test split `test` {splits['test']['num_scenes']} x {splits['test']['images_per_scene']}, "
         f"seed {splits['test']['seed']} ({splits['test']['instances_scored']} instances scored). Disjoint: "
         "different seeds, and the train split draws from its own (seed, split) stream.",
-        f"Budget: {iterations} steps per stage ({args.preset} preset, as Tables 4-6); (c) = (b)'s best.pt + "
+        f"Budget: {iterations} steps per stage ({args.preset} preset"
+        + (", as Tables 4-6" if not sets else f" with --set registration.train.iterations={iterations}")
+        + f"); (c) = (b)'s best.pt + "
         f"{iterations} fine-tuning steps with a fresh optimizer.",
         "",
         f"### `tudl` test split ({label})",
@@ -214,11 +281,11 @@ def main() -> None:
         "",
         f"Reading: {reading}",
     ]
-    notes = RESULTS_DIR / "table7_notes.md"
+    notes = RESULTS_DIR / f"{key.replace('-', '_')}_notes.md"
     if notes.is_file():  # the hand-written interpretation of the measured numbers
         lines += ["", notes.read_text().strip()]
-    save_json("table7", res)
-    write_section("table7", "\n".join(lines))
+    save_json(key.replace("-", "_"), res)
+    write_section(key, "\n".join(lines))
     print("\n".join(lines))
 
 
