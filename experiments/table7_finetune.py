@@ -123,7 +123,7 @@ def _instance_stats(rep: Path, specs: dict[str, str]) -> dict:
     out = {"n": len(keys), "rot_median_deg": {k: float(np.median(E[k])) for k in specs}, "paired": {}}
     rng = seeding.rng(0, "table7", "bootstrap")
     idx = rng.integers(0, len(keys), size=(2000, len(keys)))
-    for other in ("real", "searched"):
+    for other in [k for k in specs if k != "finetuned"]:
         d = np.median(E["finetuned"][idx], axis=1) - np.median(E[other][idx], axis=1)
         out["paired"][other] = {"finetuned_better_fraction": float(np.mean(E["finetuned"] < E[other])),
                                 "median_diff_deg": float(np.median(E["finetuned"]) - np.median(E[other])),
@@ -137,12 +137,12 @@ def _reading(ev: dict, st: dict) -> str:
         groups = [" = ".join(k for k in ev if round(ev[k][metric], 6) == v) + f" {v:.3f}" for v in vals]
         return " > ".join(groups)
 
-    ft, re_, se = ev["finetuned"], ev["real"], ev["searched"]
-    wins = {c: ft[c] > re_[c] and ft[c] > se[c] for c in ("AR", "R@10deg", "ADD@0.1d")}
+    ft = ev["finetuned"]
+    wins = {c: all(ft[c] > ev[o][c] for o in ev if o != "finetuned") for c in ("AR", "R@10deg", "ADD@0.1d")}
     lines = [f"Ordering by AR: {order('AR')}; by R@10deg: {order('R@10deg')}; by ADD@0.1d: {order('ADD@0.1d')}."]
     if all(wins.values()):
-        lines.append("This matches the paper's ordering (fine-tuned above both real-only and searched-only) "
-                     "on AR, R@10deg and ADD.")
+        lines.append("This matches the paper's ordering (fine-tuned above " + " and ".join(
+            o for o in ev if o != "finetuned") + ") on AR, R@10deg and ADD.")
     else:
         lost = [c for c, w in wins.items() if not w]
         lines.append(f"This does not match the paper's ordering (fine-tuned > real-only, searched) on "
@@ -173,6 +173,9 @@ def main() -> None:
     ap.add_argument("--images-per-scene", type=int, default=8)
     ap.add_argument("--train-seed", type=int, default=7001)
     ap.add_argument("--test-seed", type=int, default=7002)
+    ap.add_argument("--control", action="store_true",
+                    help="also train real-only for twice the budget (the fine-tuned run's total steps): the "
+                    "real-only run continued with --resume, which is bit-identical to an uninterrupted run")
     ap.add_argument("--iterations", type=int, default=None,
                     help="training steps per stage (default: the preset's registration.train.iterations); a "
                     "non-default budget writes table7_itN.json and the table7-itN section instead")
@@ -199,15 +202,24 @@ def main() -> None:
     _render(out, models, "test", args.test_scenes, args.images_per_scene, args.test_seed, args.preset)
     _render(out, models, "train", args.train_scenes, args.images_per_scene, args.train_seed, args.preset)
     bop_train = f"bop:{out / 'bop' / 'tudl' / 'train'}"
-    runs = {k: out / "models" / f"{args.net}-{k}" for k, _ in STAGES}
+    stages = list(STAGES)
+    if args.control:
+        stages.append(("real2x", f"trained on the real training split only, {2 * iterations} steps (control: "
+                                 "the fine-tuned run's total)"))
+    runs = {k: out / "models" / f"{args.net}-{k}" for k, _ in stages}
     train = {
         "real": _train(args.net, bop_train, runs["real"], args.preset, iterations, sets=sets),
         "searched": _train(args.net, str(policy), runs["searched"], args.preset, iterations, sets=sets),
     }
     train["finetuned"] = _train(args.net, bop_train, runs["finetuned"], args.preset, iterations,
                                 init=runs["searched"], sets=sets)
+    if args.control:
+        if not runs["real2x"].exists():
+            shutil.copytree(runs["real"], runs["real2x"])  # then --resume: steps N+1 .. 2N
+        train["real2x"] = _train(args.net, bop_train, runs["real2x"], args.preset, 2 * iterations,
+                                 sets=(f"registration.train.iterations={2 * iterations}",))
 
-    specs = {k: f"{args.net}:{runs[k]}" for k, _ in STAGES}
+    specs = {k: f"{args.net}:{runs[k]}" for k, _ in stages}
     rep = out / "eval"
     summary = summary_of(rep) if (rep / "summary.json").is_file() else {}
     if not all(s in summary for s in specs.values()) or "icp" not in summary:
@@ -226,7 +238,7 @@ def main() -> None:
         if prev.get("out", str(out)) == str(out) and prev.get("stage_seconds") == stage_s:
             m = prev["machine"]
     total = sum(stage_s.values())
-    ev = {k: summary[specs[k]] for k, _ in STAGES}
+    ev = {k: summary[specs[k]] for k, _ in stages}
     splits = {}
     for split in ("train", "test"):
         prov = json.loads((out / "bop" / "tudl" / split / "autosynth_provenance.json").read_text())
@@ -244,12 +256,12 @@ def main() -> None:
            "policy": json.loads(Path(policy).read_text()), "splits": splits,
            "train": {k: {x: train[k].get(x) for x in ("steps", "seconds", "best", "untrained",
                                                      "train_instances", "val_instances", "train_shapes", "init")}
-                     for k, _ in STAGES},
-           "eval": {k: {c: ev[k][c] for c in ["n"] + COLS} for k, _ in STAGES},
+                     for k, _ in stages},
+           "eval": {k: {c: ev[k][c] for c in ["n"] + COLS} for k, _ in stages},
            "icp": {c: summary["icp"][c] for c in ["n"] + COLS}, "instance_stats": stats, "paper": PAPER,
            "reading": reading}
     label = {"bpnet": "BPNet", "idam": "IDAM"}[args.net]
-    rows = [[f"{label} / {name}", ev[k]["n"]] + [ev[k][c] for c in COLS] for k, name in STAGES]
+    rows = [[f"{label} / {name}", ev[k]["n"]] + [ev[k][c] for c in COLS] for k, name in stages]
     rows.append(["icp (reference, no training)", summary["icp"]["n"]] + [summary["icp"][c] for c in COLS])
     prow = [[f"paper: {k}"] + v for k, v in PAPER.items()]
     lines = [

@@ -237,7 +237,9 @@ def load_training_meshes(data: str | os.PathLike, num_shapes: int, seed: int) ->
     if p.is_dir():
         files = mesh_files(p)
         if not files:
-            raise InputError(f"no mesh files ({', '.join(MESH_EXTENSIONS)}) below this folder", p)
+            raise InputError(f"no mesh files ({', '.join(MESH_EXTENSIONS)}) below this folder, and it is not a BOP "
+                             "split (NNNNNN/scene_gt.json scene folders beside ../models/models_info.json; "
+                             "bop:ROOT/DATASET/SPLIT says why not)", p)
         if len(files) > num_shapes:
             pick = np.linspace(0, len(files) - 1, int(num_shapes)).round().astype(int)
             files = [files[i] for i in pick]
