@@ -79,6 +79,19 @@ def test_ransac_is_seeded(duck):
     assert np.array_equal(a, b)
 
 
+def test_fgr_does_not_depend_on_earlier_draws(duck):
+    """FGR's tuple test draws from Open3D's global generator: the method seeds it, so an
+    earlier consumer of that generator (here an unseeded FGR run) changes nothing."""
+    from autosynth._o3d import o3d
+
+    src, tgt, _ = _pair(duck, 8, partial=True)
+    a = get_method("fgr", seed=3, refine=False).register(src, tgt).pose
+    o3d.utility.random.seed(12345)
+    get_method("fgr", seed=4, refine=False).register(tgt, src)
+    b = get_method("fgr", seed=3, refine=False).register(src, tgt).pose
+    assert np.array_equal(a, b)
+
+
 def test_parameters_scale_with_the_object(duck):
     """The same relative parameters work when the pair is scaled 4x (a bigger object)."""
     src, tgt, T = _pair(duck, 0, partial=True)

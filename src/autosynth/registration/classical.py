@@ -24,7 +24,7 @@ parameter          meaning                                                defaul
 ``ransac_n``       points per RANSAC hypothesis                            3
 ``mutual``         mutual filter on feature matches (RANSAC)               False
 ``fgr_iterations`` FGR iterations                                          64
-``seed``           seed of Open3D's RANSAC sampler                          0
+``seed``           seed of Open3D's sampler (RANSAC, FGR tuple test)        0
 =================  =====================================================  =========
 
 Convention (`autosynth.registration.base`): ``register(source, target)`` returns
@@ -217,6 +217,9 @@ class FGR(_FeatureMatching):
         from .._o3d import o3d
 
         p, reg = self.params, o3d.pipelines.registration
+        # FGR's tuple test samples from Open3D's global generator: seed it, or the result
+        # depends on whatever drew from it before (seen: AR 0.185 vs 0.246 on the same scenes)
+        o3d.utility.random.seed(int(p.seed))
         return reg.registration_fgr_based_on_feature_matching(
             sd, td, sf, tf, reg.FastGlobalRegistrationOption(
                 maximum_correspondence_distance=p.distance * voxel, iteration_number=int(p.fgr_iterations)))
