@@ -396,6 +396,18 @@ class _PairStream:
 
     length: int
 
+    def _init_stream(self, sources: Sequence, what: str, cfg: PairConfig, seed: int, split: str,
+                     length: int) -> list:
+        """Common state: the pair config, the (seed, split) stream and the exposed length;
+        returns ``sources`` as a list, refusing an empty one."""
+        if len(sources) == 0:
+            raise InputError(f"no {what} to make registration pairs from")
+        self.cfg = cfg
+        self.seed = int(seed)
+        self.split = split
+        self.length = int(length)
+        return list(sources)
+
     def __len__(self) -> int:
         return self.length
 
@@ -424,13 +436,7 @@ class PairDataset(_PairStream):
     """
 
     def __init__(self, meshes: Sequence, cfg: PairConfig, seed: int, split: str = "train", length: int = 10**9):
-        if len(meshes) == 0:
-            raise InputError("no meshes to make registration pairs from")
-        self.meshes = list(meshes)
-        self.cfg = cfg
-        self.seed = int(seed)
-        self.split = split
-        self.length = int(length)
+        self.meshes = self._init_stream(meshes, "meshes", cfg, seed, split, length)
 
     def pair(self, i: int) -> Pair:
         m = int(i) % len(self.meshes)
@@ -566,14 +572,8 @@ class BopPairDataset(_PairStream):
 
     def __init__(self, items: Sequence[BopItem], model_points: dict[int, np.ndarray], cfg: PairConfig, seed: int,
                  split: str = "train", length: int = 10**9):
-        if len(items) == 0:
-            raise InputError("no BOP instances to make registration pairs from")
-        self.items = list(items)
+        self.items = self._init_stream(items, "BOP instances", cfg, seed, split, length)
         self.model_points = dict(model_points)
-        self.cfg = cfg
-        self.seed = int(seed)
-        self.split = split
-        self.length = int(length)
 
     def pair(self, i: int) -> Pair:
         from .models import resample_pair
