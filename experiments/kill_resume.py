@@ -8,8 +8,9 @@ group and sends SIGKILL to the whole group after a seeded random delay; a last r
 resumes to completion. With ``--reference`` (an uninterrupted run of the same preset and
 seed, e.g. ``make demo``'s runs/demo), it then checks that nothing was lost or changed:
 the best policy, every journaled trial's seed, parent, policy and fitness (by trial id:
-with several workers the line order and the timings may differ), and every AR of every
-evaluated method. Exit status 1 if a check fails.
+line order and timings may differ), and every AR of every evaluated method. With several search workers the tournaments depend on completion order,
+so only the trial seeds and the journal's own consistency must match then, and the
+networks' AR only when the best policy came out the same. Exit status 1 if a check fails.
 """
 
 from __future__ import annotations
@@ -28,7 +29,13 @@ from pathlib import Path
 
 def _journal(run: Path) -> dict:
     lines = (run / "search" / "journal.jsonl").read_text().splitlines()
-    return {r["trial"]: (r["seed"], r["parent"], r["policy"], r["fitness"]) for r in map(json.loads, lines)}
+    return {r["trial"]: r for r in map(json.loads, lines)}
+
+
+def _workers(run: Path) -> int:
+    import yaml
+
+    return int(yaml.safe_load((run / "search" / "config.yaml").read_text())["search"]["workers"])
 
 
 def _ars(run: Path) -> dict:
@@ -38,6 +45,40 @@ def _ars(run: Path) -> dict:
             if isinstance(row, dict) and "AR" in row:
                 out[(f.parent.name, key.replace(str(run), "RUN"))] = row["AR"]
     return out
+
+
+def compare(ref: Path, out: Path) -> int:
+    """Print the checks of a resumed run ``out`` against the uninterrupted ``ref``; 0 if all pass."""
+    ja, jb = _journal(ref), _journal(out)
+    best_a = json.loads((ref / "best_policy.json").read_text())
+    best_b = json.loads((out / "best_policy.json").read_text())
+    ok_b = [r for r in jb.values() if r["status"] == "ok"]
+    checks = {
+        # always: every trial once, each with the seed derived from (run seed, trial)
+        "journal: the same trials, each with the same seed": {t: r["seed"] for t, r in ja.items()}
+        == {t: r["seed"] for t, r in jb.items()},
+        "best_policy.json is the journal's best trial": best_b["policy"]
+        == min(ok_b, key=lambda r: r["fitness"])["policy"],
+    }
+    same_choices = all(ja[t][f] == jb[t][f] for t in ja if t in jb for f in ("parent", "policy", "fitness"))
+    workers = _workers(out)
+    if workers == 1:  # serial: the resumed run must make exactly the same choices
+        checks["journal: same parents, policies and fitnesses"] = same_choices
+        checks["best policy"] = best_a["policy"] == best_b["policy"]
+    else:
+        print(f"  info {workers} workers: tournaments depend on completion order (README, 'Parallel runs are "
+              f"asynchronous'); same choices as the reference: {same_choices}; same best policy: "
+              f"{best_a['policy'] == best_b['policy']}")
+    a, b = _ars(ref), _ars(out)
+    checks["same evaluated methods"] = sorted(a) == sorted(b)
+    for k in sorted(set(a) & set(b)):
+        learned = ":" in k[1]  # networks trained on the searched policy's data
+        if learned and best_a["policy"] != best_b["policy"]:
+            continue
+        checks[f"AR {k[0]} {k[1]}"] = a[k] == b[k]
+    for name, ok in checks.items():
+        print(f"  {'ok  ' if ok else 'DIFF'} {name}")
+    return 0 if all(checks.values()) else 1
 
 
 def main() -> int:
@@ -73,19 +114,7 @@ def main() -> int:
         return 1
     if not args.reference:
         return 0
-    ref = Path(args.reference)
-    checks = {
-        "best policy": json.loads((ref / "best_policy.json").read_text())["policy"]
-        == json.loads((out / "best_policy.json").read_text())["policy"],
-        "journal (seed, parent, policy, fitness per trial)": _journal(ref) == _journal(out),
-    }
-    a, b = _ars(ref), _ars(out)
-    checks["same evaluated methods"] = sorted(a) == sorted(b)
-    for k in sorted(set(a) & set(b)):
-        checks[f"AR {k[0]} {k[1]}"] = a[k] == b[k]
-    for name, ok in checks.items():
-        print(f"  {'ok  ' if ok else 'DIFF'} {name}")
-    return 0 if all(checks.values()) else 1
+    return compare(Path(args.reference), out)
 
 
 if __name__ == "__main__":
