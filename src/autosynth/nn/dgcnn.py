@@ -90,7 +90,7 @@ def _knn_matmul(x: torch.Tensor, k: int, chunk_elems: int) -> torch.Tensor:
     b, n, _ = x.shape
     xx = (x * x).sum(-1)  # (B, N)
     xt = x.transpose(1, 2)
-    if x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64):
+    if _compiled_ok(x):
         return _knn_matmul_cpu(x, xx, xt, k, chunk_elems)
     rows = max(1, min(n, int(chunk_elems) // max(1, b * n)))
     out = torch.empty(b, n, k, dtype=torch.long, device=x.device)
@@ -145,13 +145,22 @@ def knn_naive(x: torch.Tensor, k: int) -> torch.Tensor:
     return torch.argsort(d, dim=2, stable=True)[:, :, :k]
 
 
+def flat_neighbors(idx: torch.Tensor, n: int) -> torch.Tensor:
+    """idx (B, N', k) indices into each item's n points -> (B, N', k) rows of the
+    flattened (B * n, ...) tensor."""
+    return idx + (torch.arange(idx.shape[0], device=idx.device) * n).view(-1, 1, 1)
+
+
+def _compiled_ok(t: torch.Tensor) -> bool:
+    """Whether the compiled CPU loops of `autosynth.nn._kernels` take this tensor."""
+    return t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
+
+
 def gather_neighbors(p: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """p (B, N, F), idx (B, N, k) -> (B, N, k, F) with out[b, i, j] = p[b, idx[b, i, j]]."""
     b, n, f = p.shape
     k = idx.shape[2]
-    offset = (torch.arange(b, device=p.device) * n).view(b, 1, 1)
-    flat = (idx + offset).reshape(-1)
-    return p.reshape(b * n, f).index_select(0, flat).view(b, idx.shape[1], k, f)
+    return p.reshape(b * n, f).index_select(0, flat_neighbors(idx, n).reshape(-1)).view(b, idx.shape[1], k, f)
 
 
 class EdgeConv(nn.Module):
@@ -256,10 +265,8 @@ class _NeighborMaxSumTorch(torch.autograd.Function):
         if g_sum is None:
             g_sum = torch.zeros_like(g_max)
         grad_edge = torch.where(hit, (g_max + g_sum).unsqueeze(2), g_sum.unsqueeze(2))
-        offset = (torch.arange(b, device=idx.device) * n).view(b, 1, 1)
-        flat = (idx + offset).reshape(-1)
         grad_p = torch.zeros(b * n, f, dtype=grad_edge.dtype, device=grad_edge.device)
-        grad_p.index_add_(0, flat, grad_edge.reshape(-1, f))
+        grad_p.index_add_(0, flat_neighbors(idx, n).reshape(-1), grad_edge.reshape(-1, f))
         return grad_p.view(b, n, f), None
 
 
@@ -276,14 +283,13 @@ class _NeighborMaxSumCPU(torch.autograd.Function):
 
         b, n, f = p.shape
         k = idx.shape[2]
-        offset = (torch.arange(b) * n).view(b, 1, 1)
-        nbr = (idx + offset).reshape(b * n, k).numpy()
+        nbr = flat_neighbors(idx, n).reshape(b * n, k).numpy()
         pn = p.detach().reshape(b * n, f).numpy()
         pmax = np.empty((b * n, f), dtype=pn.dtype)
         psum = np.empty((b * n, f), dtype=pn.dtype)
         src = np.empty((b * n, f), dtype=np.int64)
         _kernels.neighbor_max_sum_forward(pn, nbr, pmax, psum, src)
-        ctx.nbr, ctx.src, ctx.shape = nbr, src, (b, n, f)
+        ctx.nbr, ctx.src, ctx.shape, ctx.np_dtype = nbr, src, (b, n, f), pn.dtype
         return torch.from_numpy(pmax).view(b, n, f), torch.from_numpy(psum).view(b, n, f)
 
     @staticmethod
@@ -294,7 +300,7 @@ class _NeighborMaxSumCPU(torch.autograd.Function):
         ref = g_max if g_max is not None else g_sum
         g_max = torch.zeros_like(ref) if g_max is None else g_max
         g_sum = torch.zeros_like(ref) if g_sum is None else g_sum
-        grad_p = np.zeros((b * n, f), dtype=ref.detach().numpy().dtype)
+        grad_p = np.zeros((b * n, f), dtype=ctx.np_dtype)
         _kernels.neighbor_max_sum_backward(g_max.detach().reshape(b * n, f).contiguous().numpy(),
                                            g_sum.detach().reshape(b * n, f).contiguous().numpy(),
                                            ctx.nbr, ctx.src, grad_p)
@@ -311,7 +317,7 @@ def neighbor_max_sum(p: torch.Tensor, idx: torch.Tensor, impl: str = "auto") -> 
     """
     if impl not in ("auto", "cpu", "torch"):
         raise ValueError(f"unknown neighbor_max_sum impl {impl!r}; valid: auto, cpu, torch")
-    cpu_ok = p.device.type == "cpu" and p.dtype in (torch.float32, torch.float64)
+    cpu_ok = _compiled_ok(p)
     if impl == "cpu" and not cpu_ok:
         raise ValueError(f"impl='cpu' needs a float32/float64 CPU tensor, got {p.dtype} on {p.device}")
     if impl == "cpu" or (impl == "auto" and cpu_ok):
@@ -331,8 +337,7 @@ def _edge_stats(p: torch.Tensor, q: torch.Tensor, psum: torch.Tensor, idx: torch
     k = idx.shape[2]
     count = b * n * k
     deg = torch.zeros(b * n, dtype=p.dtype, device=p.device)
-    offset = (torch.arange(b, device=p.device) * n).view(b, 1, 1)
-    deg.index_add_(0, (idx + offset).reshape(-1), torch.ones(count, dtype=p.dtype, device=p.device))
+    deg.index_add_(0, flat_neighbors(idx, n).reshape(-1), torch.ones(count, dtype=p.dtype, device=p.device))
     deg = deg.view(b, n, 1)
     # centre with detached per-channel shifts for numerical stability
     cp = p.detach().mean(dim=(0, 1))
