@@ -130,8 +130,10 @@ def test_train_bad_inputs_exit_2(mesh_dir, tmp_path, capsys):
 @pytest.mark.slow
 def test_train_resumes_after_kill(mesh_dir, tmp_path):
     out = tmp_path / "killed"
+    # enough steps that the run is still going when it is killed (steps take ~25 ms here)
+    iters = 400
     args = ["train", "idam", "--data", str(mesh_dir), "--out", str(out), "--preset", "smoke", "--quiet",
-            "--set", "registration.train.iterations=40", "--set", "registration.train.checkpoint_every=1",
+            "--set", f"registration.train.iterations={iters}", "--set", "registration.train.checkpoint_every=1",
             "--set", "registration.train.val_every=100", "--set", "registration.train.val_pairs=2", "--set", "threads=1"]
     env = dict(os.environ)
     env.pop("AUTOSYNTH_DEBUG", None)
@@ -139,17 +141,17 @@ def test_train_resumes_after_kill(mesh_dir, tmp_path):
     deadline = time.time() + 300
     while not (out / "last.pt").exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
-    time.sleep(1.0)
+    time.sleep(0.5)
     assert proc.poll() is None, "training ended before it could be killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     import torch
 
     step = torch.load(out / "last.pt", weights_only=True)["step"]
-    assert 0 < step < 40
+    assert 0 < step < iters
     r = run_cli("train", *args[1:], "--resume")
     assert r.returncode == 0, r.stderr
     m = json.loads((out / "metrics.json").read_text())
-    assert m["steps"] == 40 and m["steps_this_run"] == 40 - step
+    assert m["steps"] == iters and m["steps_this_run"] == iters - step
     r = run_cli("train", *args[1:])  # the folder is not empty: refuses without --resume
     assert r.returncode == 2 and "--resume" in r.stderr
