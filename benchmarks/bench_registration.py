@@ -5,7 +5,11 @@
 
 Measures, in one process and one run (so the ratios compare like with like):
 
-* BPNet and IDAM training iterations/s at the preset's sizes (batch, points, widths),
+* BPNet and IDAM training iterations/s at the preset's sizes, BPNet's next to its
+  reference twin (``set_naive(True)``: the layers as the public code writes them,
+  separate Match Normalization and BatchNorm passes, log-domain Sinkhorn) on the same
+  batches, steps interleaved, with the ratio and the largest output / gradient
+  difference of the two forms on the same weights (float32 and float64); (batch, points, widths),
   inference ms per pair (batch 1, eval mode, through the `Registrar`, resampling
   included), pair generation rate, peak RSS after each phase;
 * one surrogate training step (the DGCNN autoencoder of `autosynth.nn.surrogate`, the
@@ -75,19 +79,35 @@ def bench_net(name: str, cfg: dict, steps: int, seed: int = 0) -> dict:
         {k: torch.stack([it[k] for it in items[s * B:(s + 1) * B]]) for k in ("source", "target", "pose")}
         for s in range(steps + 1)
     ]
-    times = []
-    model.train()
-    for s, b in enumerate(batches):
+    import copy
+
+    naive_able = hasattr(model, "set_naive")
+    ref = copy.deepcopy(model) if naive_able else None
+    ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-3) if naive_able else None
+    if naive_able:
+        ref.set_naive(True)
+    agree = _agreement(model, spec, batches[0], seed) if naive_able else None
+
+    def one_step(net, optimizer, s, b):
         t0 = time.perf_counter()
         src, tgt, pose = b["source"].float(), b["target"].float(), b["pose"].float()
         n = models.normalise(src, tgt)
         R = pose[:, :3, :3]
-        loss, _ = spec.loss(model, n.src, n.tgt, R, models.normalise_pose(R, pose[:, :3, 3], n), seeding.torch_generator(seed, s))
-        opt.zero_grad()
+        loss, _ = spec.loss(net, n.src, n.tgt, R, models.normalise_pose(R, pose[:, :3, 3], n), seeding.torch_generator(seed, s))
+        optimizer.zero_grad()
         loss.backward()
-        opt.step()
+        optimizer.step()
+        return time.perf_counter() - t0
+
+    times, ref_times = [], []
+    model.train()
+    for s, b in enumerate(batches):  # reference and fast steps interleaved, so load changes hit both
+        dt = one_step(model, opt, s, b)
+        dr = one_step(ref, ref_opt, s, b) if naive_able else None
         if s:  # the first step is warm-up
-            times.append(time.perf_counter() - t0)
+            times.append(dt)
+            if dr is not None:
+                ref_times.append(dr)
     rss_train = _rss_mb()
     ckpt = {"net_config": ncfg, "pair_config": {"source_points": pcfg.source_points, "target_points": pcfg.target_points,
                                                  "voxel": pcfg.voxel}}
@@ -108,10 +128,47 @@ def bench_net(name: str, cfg: dict, steps: int, seed: int = 0) -> dict:
         "parameters": int(sum(p.numel() for p in model.parameters())),
         "train_step_s": float(np.median(times)),
         "train_iters_per_s": float(1.0 / np.median(times)),
+        "train_step_s_range": [float(np.min(times)), float(np.max(times))],
+        "reference_step_s": float(np.median(ref_times)) if ref_times else None,
+        "reference_step_s_range": [float(np.min(ref_times)), float(np.max(ref_times))] if ref_times else None,
+        "speedup_vs_reference": float(np.median(ref_times) / np.median(times)) if ref_times else None,
+        "agreement": agree,
         "inference_ms_per_pair": float(1000 * np.median(inf)),
         "pair_ms": float(1000 * pair_s),
         "peak_rss_mb_after": max(rss_train, _rss_mb()),
     }
+
+
+def _agreement(model, spec, batch, seed: int) -> dict:
+    """Fast form vs its reference twin on the same weights and batch: largest difference of
+    the loss, the network output and every parameter gradient, in float32 and float64."""
+    import copy
+
+    import torch
+
+    from autosynth import seeding
+    from autosynth.registration import models
+
+    out = {}
+    for dtype in (torch.float32, torch.float64):
+        res = []
+        for naive in (False, True):
+            net = copy.deepcopy(model).to(dtype)
+            net.set_naive(naive)
+            net.train()
+            src, tgt, pose = (batch[k].to(dtype) for k in ("source", "target", "pose"))
+            n = models.normalise(src, tgt)
+            R = pose[:, :3, :3]
+            log_p = net(n.src, n.tgt)
+            loss, _ = spec.loss(net, n.src, n.tgt, R, models.normalise_pose(R, pose[:, :3, 3], n),
+                                seeding.torch_generator(seed, 0))
+            loss.backward()
+            res.append((float(loss), log_p.detach(), {k: p.grad for k, p in net.named_parameters()}))
+        (l1, o1, g1), (l2, o2, g2) = res
+        name = "float32" if dtype == torch.float32 else "float64"
+        out[name] = {"loss_diff": abs(l1 - l2), "output_max_diff": float((o1 - o2).abs().max()),
+                     "grad_max_rel_diff": max(float((g1[k] - g2[k]).abs().max() / (g2[k].abs().max() + 1e-12)) for k in g1)}
+    return out
 
 
 def bench_surrogate(cfg: dict, steps: int, seed: int = 0) -> dict | None:
@@ -206,11 +263,17 @@ def main(argv=None) -> int:
     sur = bench_surrogate(cfg, args.steps)
     res["surrogate"] = sur
     print(f"preset {args.preset}, {threads} thread(s), CPU")
-    print(f"{'net':6} {'batch':>5} {'points':>9} {'params':>9} {'step s':>8} {'it/s':>7} {'infer ms':>9} {'pair ms':>8} {'RSS MB':>7}")
+    print(f"{'net':6} {'batch':>5} {'points':>9} {'params':>9} {'step s':>8} {'ref s':>8} {'x ref':>6} {'it/s':>7} "
+          f"{'infer ms':>9} {'pair ms':>8} {'RSS MB':>7}")
     for r in res["nets"].values():
+        ref = f"{r['reference_step_s']:8.3f} {r['speedup_vs_reference']:6.2f}" if r["reference_step_s"] else f"{'-':>8} {'-':>6}"
         print(f"{r['net']:6} {r['batch_size']:5d} {str(r['points'][0]) + '/' + str(r['points'][1]):>9} {r['parameters']:9d} "
-              f"{r['train_step_s']:8.3f} {r['train_iters_per_s']:7.2f} {r['inference_ms_per_pair']:9.1f} {r['pair_ms']:8.1f} "
+              f"{r['train_step_s']:8.3f} {ref} {r['train_iters_per_s']:7.2f} {r['inference_ms_per_pair']:9.1f} {r['pair_ms']:8.1f} "
               f"{r['peak_rss_mb_after']:7.0f}")
+        if r["agreement"]:
+            a = r["agreement"]
+            print(f"       fast vs reference form: output diff {a['float32']['output_max_diff']:.1e} (float32) / "
+                  f"{a['float64']['output_max_diff']:.1e} (float64), gradient rel. diff {a['float64']['grad_max_rel_diff']:.1e} (float64)")
     if sur and "train_step_s" in sur:
         b = res["nets"]["bpnet"]["train_step_s"]
         it_reg = int(cfg["registration"]["train"]["iterations"])

@@ -39,7 +39,7 @@ def test_spec_validation(bad):
 
 
 def test_every_preset_builds_a_valid_surrogate():
-    for name in ("smoke", "quick", "paper"):
+    for name in ("smoke", "quick", "cpu", "paper"):
         spec = SurrogateSpec.from_config(load_preset(name)["surrogate"])
         assert spec.latent < spec.points * 3 // 10  # a real bottleneck
         assert count_parameters(SurrogateAE(spec)) > 0

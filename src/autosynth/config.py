@@ -20,7 +20,7 @@ import yaml
 from .errors import InputError
 from .paths import config_dir
 
-PRESETS = ("smoke", "quick", "paper")
+PRESETS = ("smoke", "quick", "cpu", "paper")
 
 #: decimal literals YAML 1.1 leaves as strings (1e-3, 5E+2); not nan/inf, which stay words
 _FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")

@@ -9,7 +9,7 @@ import typer
 from ..config import load_preset
 
 PresetOpt = typer.Option(
-    "quick", "--preset", help="Preset name (smoke, quick, paper) or a path to a preset YAML file."
+    "quick", "--preset", help="Preset name (smoke, quick, cpu, paper) or a path to a preset YAML file."
 )
 SetOpt = typer.Option(
     None,

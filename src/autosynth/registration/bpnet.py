@@ -68,7 +68,14 @@ DEFAULTS: dict[str, Any] = {
     "min_confidence": 0.02,
     "icp_refine": False,
     "icp_distance": 0.1,
+    "features": "xyz",
+    "fpfh_radius": [0.25, 0.5],
+    "pose": "svd",
+    "ransac_distance": 0.1,
+    "ransac_iterations": 20000,
 }
+FEATURES = ("xyz", "fpfh")
+POSES = ("svd", "ransac")
 
 
 def _torch():
@@ -197,6 +204,173 @@ def nll_loss(log_p, labels):
     return (-(log_p * labels).sum(dim=(1, 2)) / labels.sum(dim=(1, 2)).clamp_min(1.0)).mean()
 
 
+def _marginals(N: int, M: int, like):
+    mu = torch_cat_full(like, [(N, 1.0 / (N + M)), (1, M / (N + M))])
+    nu = torch_cat_full(like, [(M, 1.0 / (N + M)), (1, N / (N + M))])
+    return mu, nu
+
+
+def torch_cat_full(like, parts):
+    torch = _torch()
+    return torch.cat([like.new_full((n,), float(v)) for n, v in parts])
+
+
+class _ScaledSinkhorn:
+    """Autograd function of `sinkhorn_scaled` (built lazily so that importing this module
+    does not import torch)."""
+
+    fn = None
+
+    @classmethod
+    def get(cls):
+        if cls.fn is None:
+            torch = _torch()
+
+            class Fn(torch.autograd.Function):
+                @staticmethod
+                def forward(ctx, Z, iters):
+                    N1, M1 = Z.shape[1:]
+                    N, M = N1 - 1, M1 - 1
+                    r = Z.amax(dim=2, keepdim=True)
+                    K = torch.exp(Z - r)
+                    Kt = K.transpose(1, 2)
+                    mu, nu = (m[:, None] for m in _marginals(N, M, Z))
+                    v = Z.new_ones(Z.shape[0], M1, 1)
+                    us, vs = [], [v]
+                    for _ in range(iters):
+                        u = mu / torch.bmm(K, v)
+                        v = nu / torch.bmm(Kt, u)
+                        us.append(u)
+                        vs.append(v)
+                    out = Z - r + torch.log(u) + torch.log(v).transpose(1, 2) + math.log(N + M)
+                    ctx.save_for_backward(K, mu, nu, *us, *vs)
+                    ctx.iters = iters
+                    return out
+
+                @staticmethod
+                def backward(ctx, G):
+                    K, mu, nu, *rest = ctx.saved_tensors
+                    T = ctx.iters
+                    us, vs = rest[:T], rest[T:]
+                    Kt = K.transpose(1, 2)
+                    ga, gb = [None] * T, [None] * T  # gradients of a_k = K v_{k-1}, b_k = K^T u_k
+                    g_u = G.sum(dim=2, keepdim=True) / us[-1]  # through log u_T
+                    g_v = G.sum(dim=1)[..., None] / vs[-1]  # through log v_T
+                    for k in range(T - 1, -1, -1):
+                        g_b = -g_v * vs[k + 1] * vs[k + 1] / nu  # v_k = nu / b_k
+                        g_u = g_u + torch.bmm(K, g_b)
+                        g_a = -g_u * us[k] * us[k] / mu  # u_k = mu / a_k
+                        g_v = torch.bmm(Kt, g_a)
+                        ga[k], gb[k] = g_a, g_b
+                        g_u = 0.0
+                    dK = (torch.bmm(torch.cat(ga, dim=2), torch.cat(vs[:-1], dim=2).transpose(1, 2))
+                          + torch.bmm(torch.cat(us, dim=2), torch.cat(gb, dim=2).transpose(1, 2)))
+                    return G + dK * K, None
+
+            cls.fn = Fn
+        return cls.fn
+
+
+def sinkhorn_scaled(scores, dustbin, iters: int):
+    """`sinkhorn_log` computed with matrix-vector products on a row-stabilised kernel.
+
+    The same entropic OT (same marginals, same number of iterations, the same output in
+    exact arithmetic): with ``r_i = max_j Z_ij`` and ``K = exp(Z - r)``, the scalings
+    ``u = mu / (K v)``, ``v = nu / (K^T u)`` replace the two log-sum-exps per iteration,
+    and the backward pass is written out (a custom autograd function): it runs the
+    iterations in reverse with two mat-vecs each and forms the gradient of ``K`` with
+    two products of inner size ``iters``, instead of one full-size outer product per
+    mat-vec. Every row of ``K`` holds a 1, so ``K v`` cannot underflow while ``v`` is
+    positive; should a scaling still leave the finite range, the log-domain
+    `sinkhorn_log` is used for that call.
+
+    Args and returns as `sinkhorn_log`.
+    """
+    torch = _torch()
+    B, N, M = scores.shape
+    bins_c = dustbin.expand(B, N, 1).to(scores)
+    bins_r = dustbin.expand(B, 1, M + 1).to(scores)
+    Z = torch.cat([torch.cat([scores, bins_c], dim=2), bins_r], dim=1)
+    out = _ScaledSinkhorn.get().apply(Z, int(iters))
+    if not bool(torch.isfinite(out.detach()).all()):
+        return sinkhorn_log(scores, dustbin, iters)
+    return out
+
+
+def _abs_max(z):
+    """(B,) max |z| over each item's entries, differentiable like ``abs().amax()``
+    (one-hot gradient at the arg-max) without ``amax``'s full-size tie mask."""
+    flat = z.reshape(z.shape[0], -1)
+    with _torch().no_grad():
+        idx = flat.abs().argmax(dim=1, keepdim=True)
+    return flat.gather(1, idx).squeeze(1).abs()
+
+
+def linear_moments(x, weight):
+    """Per-item mean and (biased) variance of ``z = x @ weight.T`` over all rows of x.
+
+    ``x`` (B, L, Ci), ``weight`` (C, Ci) -> two (B, C) tensors, from the first and
+    second moments of the *input* (a (Ci, Ci) Gram matrix per item): one small matmul
+    instead of passes over the (B, L, C) output.
+    """
+    torch = _torch()
+    L = x.shape[1]
+    mx = x.mean(dim=1)  # (B, Ci)
+    gram = torch.bmm(x.transpose(1, 2), x) / L  # (B, Ci, Ci)
+    wt = weight.t()
+    mean = mx @ wt
+    second = (torch.matmul(gram, wt) * wt).sum(dim=1)  # diag(W G W^T), (B, C)
+    return mean, (second - mean * mean).clamp_min(0.0)
+
+
+def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None):
+    """ReLU(BN(MatchNorm(z))) of source / target pre-activations (B, ..., C), fused.
+
+    Exactly `match_norm` followed by one BatchNorm per role (``bn_s``, ``bn_t``,
+    `torch.nn.BatchNorm1d` over every non-channel entry) and ReLU, written as the
+    per-(item, channel) affine map it is: Match Normalization divides item b by the
+    source's max |z| ``s_b`` and centres each channel per item, so the BatchNorm batch
+    mean is 0 and its variance is ``mean_b var_bc(z) / s_b^2``; the output is
+    ``ReLU(a_bc z + d_bc)``. ``moments`` = ((mean_s, var_s), (mean_t, var_t)) per item
+    and channel when the caller has them (`linear_moments`); otherwise they are
+    computed from z. Running statistics are updated as BatchNorm1d does (momentum,
+    unbiased variance); in eval mode they are used instead of the batch's.
+    """
+    torch = _torch()
+    B, C = zs.shape[0], zs.shape[-1]
+    dims = tuple(range(1, zs.dim() - 1))
+    inv_s = (1.0 / _abs_max(zs).clamp_min(1e-6))[:, None]  # (B, 1)
+    out = []
+    for r, (z, bn) in enumerate(((zs, bn_s), (zt, bn_t))):
+        if moments is not None:
+            mean_bc, var_bc = moments[r]
+        else:
+            var_bc, mean_bc = torch.var_mean(z, dim=dims, unbiased=False)  # (B, C) in z units
+        if training:
+            var_c = (var_bc * inv_s * inv_s).mean(dim=0)  # BatchNorm's biased batch variance, (C,)
+            shift = 0.0
+            with torch.no_grad():
+                n = z.numel() // C
+                m = 0.1 if bn.momentum is None else float(bn.momentum)
+                bn.running_mean.mul_(1 - m)  # the batch mean of match-normalised features is 0
+                bn.running_var.mul_(1 - m).add_(var_c.detach() * (m * n / max(n - 1, 1)))
+                bn.num_batches_tracked.add_(1)
+        else:
+            var_c = bn.running_var
+            shift = bn.running_mean
+        scale = bn.weight / torch.sqrt(var_c + bn.eps)  # (C,)
+        a = scale * inv_s  # (B, C)
+        d = bn.bias - scale * (mean_bc * inv_s + shift)
+        shape = (B,) + (1,) * len(dims) + (C,)
+        out.append(torch.relu(torch.addcmul(d.view(shape), z, a.view(shape))))
+    return out[0], out[1]
+
+
+def fpfh_input(x, radii) -> Any:
+    """(B, N, 33) FPFH of normalised clouds (B, N, 3): rotation-invariant point features."""
+    return models.fpfh_features(x, radii).to(x.dtype)
+
+
 def _build(cfg: dict):
     torch = _torch()
     nn = torch.nn
@@ -208,8 +382,23 @@ def _build(cfg: dict):
             self.bn_src = nn.BatchNorm1d(cout)  # one BatchNorm per role: see the module docstring
             self.bn_tgt = nn.BatchNorm1d(cout)
 
-        def forward(self, xs, xt):
-            ys, yt = match_norm(self.lin(xs), self.lin(xt))
+        def forward(self, xs, xt, naive: bool = False):
+            if naive:
+                return self.normalise(self.lin(xs), self.lin(xt), True)
+            # statistics from the inputs' moments (a Ci x Ci Gram matrix) when that is
+            # cheaper than a pass over the (B, ..., C) output
+            B, C, Ci = xs.shape[0], self.lin.out_features, self.lin.in_features
+            zs, zt = self.lin(xs), self.lin(xt)
+            mom = None
+            if Ci <= C:
+                W = self.lin.weight
+                mom = (linear_moments(xs.reshape(B, -1, Ci), W), linear_moments(xt.reshape(B, -1, Ci), W))
+            return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training, moments=mom)
+
+        def normalise(self, zs, zt, naive: bool):
+            if not naive:
+                return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training)
+            ys, yt = match_norm(zs, zt)
             return self._bn_relu(self.bn_src, ys), self._bn_relu(self.bn_tgt, yt)
 
         @staticmethod
@@ -218,34 +407,78 @@ def _build(cfg: dict):
             return torch.relu(bn(y.reshape(-1, shape[-1])).reshape(shape))
 
     class DGCNN(nn.Module):
-        """Static-graph DGCNN embedding with Match Normalization; (B,N,3) -> (B,N,E)."""
+        """Static-graph DGCNN embedding with Match Normalization; (B,N,3) -> (B,N,E).
 
-        def __init__(self, k: int, widths: list[int], emb: int):
+        Edge features of point i and neighbour j are ``(p_j, p_i)`` with ``p`` the
+        coordinates (``features: xyz``, the paper's) or the points' FPFH plus the edge
+        length ``|x_j - x_i|`` (``features: fpfh``: every input is invariant to rotation,
+        so the whole network is). The kNN graph is always built on the coordinates.
+        """
+
+        def __init__(self, k: int, widths: list[int], emb: int, features: str = "xyz", fpfh_radius=(0.25, 0.5)):
             super().__init__()
             self.k = int(k)
-            chans = [6] + [int(w) for w in widths]
+            self.features = features
+            self.fpfh_radius = tuple(float(r) for r in fpfh_radius)
+            cin = 6 if features == "xyz" else 2 * 33 + 1
+            chans = [cin] + [int(w) for w in widths]
             self.edges = nn.ModuleList(EdgeLayer(a, b) for a, b in zip(chans[:-1], chans[1:]))
             self.out = EdgeLayer(sum(chans[1:]), int(emb))
+            self.naive = False
 
-        def graph(self, x):
+        def point_features(self, x):
+            return x if self.features == "xyz" else fpfh_input(x, self.fpfh_radius)
+
+        def graph(self, x, f):
+            """(B, N, k, 2F[+1]) edge features, concatenated (the reference form)."""
             idx = knn_indices(x, self.k)  # (B, N, k)
             B, N, k = idx.shape
-            nb = x[torch.arange(B, device=x.device)[:, None, None], idx]  # (B, N, k, 3)
-            return torch.cat([nb, x[:, :, None].expand(B, N, k, 3)], dim=-1)
+            bi = torch.arange(B, device=x.device)[:, None, None]
+            F_ = f.shape[-1]
+            parts = [f[bi, idx], f[:, :, None].expand(B, N, k, F_)]
+            if self.features != "xyz":
+                parts.append((x[bi, idx] - x[:, :, None]).norm(dim=-1, keepdim=True))
+            return torch.cat(parts, dim=-1), idx
+
+        def first_layer(self, x, f):
+            """The first edge layer with the linear map distributed over the gather:
+            ``W [f_j; f_i; l_ij] = (W_a f)_j + (W_b f)_i + w_l l_ij`` (no (B,N,k,2F) tensor)."""
+            idx = knn_indices(x, self.k)
+            B, N, k = idx.shape
+            bi = torch.arange(B, device=x.device)[:, None, None]
+            F_ = f.shape[-1]
+            W = self.edges[0].lin.weight  # (C, 2F[+1])
+            z = (f @ W[:, :F_].T)[bi, idx] + (f @ W[:, F_:2 * F_].T)[:, :, None]
+            if self.features != "xyz":
+                z = z + (x[bi, idx] - x[:, :, None]).norm(dim=-1, keepdim=True) * W[:, 2 * F_]
+            return z
 
         def forward(self, src, tgt):
-            es, et = self.graph(src), self.graph(tgt)
+            fs0, ft0 = self.point_features(src), self.point_features(tgt)
             ps, pt = [], []
-            for layer in self.edges:
+            if self.naive:
+                es, et = self.graph(src, fs0)[0], self.graph(tgt, ft0)[0]
+                for layer in self.edges:
+                    es, et = layer(es, et, naive=True)
+                    ps.append(es.amax(dim=2))
+                    pt.append(et.amax(dim=2))
+                return self.out(torch.cat(ps, dim=-1), torch.cat(pt, dim=-1), naive=True)
+            es, et = self.edges[0].normalise(self.first_layer(src, fs0), self.first_layer(tgt, ft0), False)
+            ps.append(es.max(dim=2).values)
+            pt.append(et.max(dim=2).values)
+            for layer in self.edges[1:]:
                 es, et = layer(es, et)
-                ps.append(es.amax(dim=2))
-                pt.append(et.amax(dim=2))
+                ps.append(es.max(dim=2).values)  # max's index backward instead of amax's tie mask
+                pt.append(et.max(dim=2).values)
             return self.out(torch.cat(ps, dim=-1), torch.cat(pt, dim=-1))
 
     class BPNet(nn.Module):
         """BPNet: ``forward(src (B,N,3), tgt (B,M,3)) -> log-assignment (B,N+1,M+1)``.
 
-        Inputs are in the Match-Normalised frame (`models.normalise`).
+        Inputs are in the Match-Normalised frame (`models.normalise`). ``naive = True``
+        (`set_naive`) runs the reference form of every layer on the same weights:
+        concatenated edge features, separate Match Normalization and BatchNorm, the
+        default attention kernel and the log-domain Sinkhorn.
         """
 
         def __init__(self, cfg: dict):
@@ -253,8 +486,12 @@ def _build(cfg: dict):
             emb = int(cfg["embedding"])
             if emb % int(cfg["heads"]):
                 raise InputError(f"registration.bpnet.embedding ({emb}) must be divisible by heads ({cfg['heads']})")
+            if cfg["features"] not in FEATURES:
+                raise InputError(f"registration.bpnet.features must be one of {', '.join(FEATURES)}, got {cfg['features']!r}")
+            if cfg["pose"] not in POSES:
+                raise InputError(f"registration.bpnet.pose must be one of {', '.join(POSES)}, got {cfg['pose']!r}")
             self.cfg = dict(cfg)
-            self.emb = DGCNN(cfg["k"], cfg["widths"], emb)
+            self.emb = DGCNN(cfg["k"], cfg["widths"], emb, cfg["features"], cfg["fpfh_radius"])
             heads, ff = int(cfg["heads"]), int(cfg["ff"])
             enc = nn.TransformerEncoder(
                 nn.TransformerEncoderLayer(emb, heads, ff, dropout=0.0, batch_first=True, norm_first=True),
@@ -263,6 +500,11 @@ def _build(cfg: dict):
                                           dim_feedforward=ff, dropout=0.0, batch_first=True, norm_first=True,
                                           custom_encoder=enc)
             self.register_buffer("dustbin", torch.tensor(float(cfg["dustbin"])))
+            self.naive = False
+
+        def set_naive(self, naive: bool) -> None:
+            self.naive = bool(naive)
+            self.emb.naive = bool(naive)
 
         def forward(self, src, tgt):
             fs, ft = self.emb(src, tgt)
@@ -271,7 +513,8 @@ def _build(cfg: dict):
             fs = torch.relu(fs + fs_p)
             ft = torch.relu(ft + ft_p)
             scores = fs @ ft.transpose(1, 2) / math.sqrt(fs.shape[-1])
-            return sinkhorn_log(scores / float(self.cfg["lam"]), self.dustbin, int(self.cfg["sinkhorn_iters"]))
+            sink = sinkhorn_log if self.naive else sinkhorn_scaled
+            return sink(scores / float(self.cfg["lam"]), self.dustbin, int(self.cfg["sinkhorn_iters"]))
 
     return BPNet(cfg)
 
@@ -330,8 +573,69 @@ def pose_from_assignment(log_p, src, tgt, min_confidence: float, min_matches: in
     return R, t, keep.to(src.dtype).mean(dim=1) * enough.to(src.dtype)
 
 
+def ransac_from_correspondences(src: np.ndarray, tgt: np.ndarray, weight: np.ndarray, distance: float,
+                                iterations: int, seed: int = 0, min_keep: int = 3) -> tuple[np.ndarray, int]:
+    """Robust rigid fit to putative correspondences ``src[i] <-> tgt[i]`` (P, 3) each.
+
+    Open3D's correspondence RANSAC (3-point samples, inliers closer than ``distance``
+    after the fit, at most ``iterations`` hypotheses, confidence 0.999) over the
+    correspondences with positive ``weight``, seeded for repeatability; the pose is then
+    re-fitted to all inliers. Returns the 4x4 pose (``tgt ~= R src + t``) and the inlier
+    count (0 when fewer than ``min_keep`` correspondences are usable: identity pose).
+    """
+    from .._o3d import o3d
+
+    keep = np.flatnonzero(np.asarray(weight) > 0)
+    if len(keep) < max(3, int(min_keep)):
+        return np.eye(4), 0
+    reg = o3d.pipelines.registration
+    s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(src, dtype=np.float64)))
+    t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(tgt, dtype=np.float64)))
+    corr = o3d.utility.Vector2iVector(np.stack([keep, keep], axis=1).astype(np.int32))
+    o3d.utility.random.seed(int(seed))
+    res = reg.registration_ransac_based_on_correspondence(
+        s, t, corr, float(distance), reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnDistance(float(distance))],
+        reg.RANSACConvergenceCriteria(int(iterations), 0.999))
+    return np.asarray(res.transformation, dtype=np.float64), len(res.correspondence_set)
+
+
+def pose_ransac(log_p, src, tgt, min_confidence: float, distance: float, iterations: int, fraction: float = 0.5):
+    """Rigid pose from a log-assignment (B,N+1,M+1) through a robust estimator.
+
+    Each target point takes its most likely *real* source point; the correspondences
+    whose probability exceeds ``min_confidence`` (at least the ``fraction`` most likely
+    ones, so an unsure network still proposes some) go to
+    `ransac_from_correspondences` with inlier distance ``distance`` (normalised frame).
+    Learned correspondences + a robust estimator is how the strongest learned
+    registration methods turn matches into poses: one wrong match no longer moves the
+    pose. Returns R (B,3,3), t (B,3), confidence (B,) = inlier fraction of the target.
+    """
+    torch = _torch()
+    B, N1, M1 = log_p.shape
+    N, M = N1 - 1, M1 - 1
+    p = log_p[:, :N, :M].exp()
+    val, row = p.max(dim=1)  # (B, M)
+    k = min(M, max(3, int(round(fraction * M))))
+    top = val.topk(k, dim=1).indices
+    w = (val > float(min_confidence)) | torch.zeros_like(val, dtype=torch.bool).scatter(1, top, True)
+    src_m = torch.gather(src, 1, row[..., None].expand(B, M, 3))
+    S, T, W = (a.detach().double().cpu().numpy() for a in (src_m, tgt, w))
+    Rs, ts, conf = [], [], []
+    for b in range(B):
+        pose, n_in = ransac_from_correspondences(S[b], T[b], W[b], distance, iterations, seed=b)
+        Rs.append(pose[:3, :3])
+        ts.append(pose[:3, 3])
+        conf.append(n_in / M)
+    as_t = lambda a: torch.as_tensor(np.asarray(a), dtype=src.dtype, device=src.device)  # noqa: E731
+    return as_t(Rs), as_t(ts), as_t(conf)
+
+
 def predict(model, src, tgt):
     log_p = model(src, tgt)
+    if model.cfg.get("pose", "svd") == "ransac":
+        return pose_ransac(log_p, src, tgt, float(model.cfg["min_confidence"]), float(model.cfg["ransac_distance"]),
+                           int(model.cfg["ransac_iterations"]))
     return pose_from_assignment(log_p, src, tgt, float(model.cfg["min_confidence"]))
 
 

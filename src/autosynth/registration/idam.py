@@ -52,24 +52,7 @@ DEFAULTS: dict[str, Any] = {
 }
 
 
-def fpfh_features(x, radii=(0.1, 0.2)) -> Any:
-    """(B, N, 33) float32 FPFH descriptors (Open3D) of clouds x (B, N, 3), no gradient.
-
-    ``radii`` = (normal radius, feature radius) in the units of x.
-    """
-    import torch
-
-    from .._o3d import o3d
-
-    r_n, r_f = float(radii[0]), float(radii[1])
-    pts = x.detach().cpu().double().numpy()
-    out = np.zeros(pts.shape[:2] + (33,), dtype=np.float32)
-    for b in range(len(pts)):
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[b]))
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=r_n, max_nn=30))
-        f = o3d.pipelines.registration.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=r_f, max_nn=100))
-        out[b] = np.asarray(f.data).T
-    return torch.from_numpy(out).to(x.device)
+fpfh_features = models.fpfh_features  # shared with BPNet's ``features: fpfh``
 
 
 def _build(cfg: dict):

@@ -139,6 +139,43 @@ def predict_poses(spec: NetSpec, model, src, tgt) -> tuple[np.ndarray, np.ndarra
     return to_matrix(R, t), conf.detach().double().cpu().numpy()
 
 
+def fpfh_features(x, radii=(0.1, 0.2)) -> Any:
+    """(B, N, 33) float32 FPFH descriptors (Open3D) of clouds x (B, N, 3), no gradient.
+
+    Invariant to rotations of x about its origin, so networks fed with them see the
+    same input under any pose: neighbourhoods are radius balls, normals come from
+    local PCA (of the 8 nearest points where the normal ball holds fewer than 4, since
+    Open3D gives such points a fixed normal) and are then oriented *away from the origin* (the clouds' centroid in the
+    Match-Normalised frame), because the eigen-solver's sign is not rotation invariant.
+    For a whole object that is the outward side; for a depth view the centroid lies
+    behind the visible surface, so its normals also point outward (to the camera).
+
+    ``radii`` = (normal radius, feature radius) in the units of x.
+    """
+    import torch
+    from scipy.spatial import cKDTree
+
+    from .._o3d import o3d
+
+    r_n, r_f = float(radii[0]), float(radii[1])
+    pts = x.detach().cpu().double().numpy()
+    out = np.zeros(pts.shape[:2] + (33,), dtype=np.float32)
+    for b in range(len(pts)):
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[b]))
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=r_n, max_nn=30))
+        n = np.asarray(pcd.normals).copy()
+        sparse = cKDTree(pts[b]).query_ball_point(pts[b], r_n, return_length=True) < 4
+        if sparse.any():  # Open3D gives such points a fixed (0, 0, 1): take their 8 nearest instead
+            knn = o3d.geometry.PointCloud(pcd.points)
+            knn.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=8))
+            n[sparse] = np.asarray(knn.normals)[sparse]
+        n[np.einsum("ij,ij->i", n, pts[b]) < 0] *= -1.0
+        pcd.normals = o3d.utility.Vector3dVector(n)
+        f = o3d.pipelines.registration.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=r_f, max_nn=100))
+        out[b] = np.asarray(f.data).T
+    return torch.from_numpy(out).to(x.device)
+
+
 # --------------------------------------------------------------------- checkpoints
 def save_checkpoint(path: str | os.PathLike, *, net: str, net_cfg: dict, pair_cfg: dict, model, optimizer=None,
                     step: int = 0, best: dict | None = None, extra: dict | None = None) -> Path:
@@ -263,7 +300,8 @@ class LearnedRegistrar:
     Input clouds (metres, any frame) are resampled deterministically to the sizes the
     network was trained with (`resample_pair`), normalised, registered, and the pose
     is returned in the input's metric frame. ``refine`` adds point-to-point ICP
-    (Open3D) on the downsampled clouds with a correspondence distance of
+    (Open3D) on the input clouds (thinned with half the network's voxel when they are
+    much denser than the network's sizes) with a correspondence distance of
     ``icp_distance`` times the source radius.
     """
 
@@ -301,8 +339,15 @@ class LearnedRegistrar:
             pose = np.eye(4)
         info: dict[str, Any] = {"confidence": float(conf[0]), "points": [self.n_src, self.n_tgt]}
         if self.refine and not failed:
+            from .pairs import voxel_downsample
+
             with timer("refine"):
-                pose = icp_refine(s, t, pose, self.icp_distance * radius)
+                # on the input clouds (voxel-thinned to the network's density when denser), not
+                # on the network's subsample: the refinement is what sets the final accuracy
+                v = self.voxel * radius
+                s_f = voxel_downsample(src, 0.5 * v) if v > 0 and len(src) > 4 * self.n_src else src
+                t_f = voxel_downsample(tgt, 0.5 * v) if v > 0 and len(tgt) > 4 * self.n_tgt else tgt
+                pose = icp_refine(s_f, t_f, pose, self.icp_distance * radius)
         return RegistrationResult(pose=pose, score=float(conf[0]), seconds=timer.total(), timings=timer.timings,
                                   failed=failed or float(conf[0]) <= 0.0, info=info)
 

@@ -274,7 +274,8 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     out.mkdir(parents=True, exist_ok=True)
     check_writable(out / "metrics.json")
 
-    opt = torch.optim.Adam(model.parameters(), lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"]))
+    opt = torch.optim.Adam(model.parameters(), lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"]),
+                           foreach=True)  # the multi-tensor update: one kernel per op for all parameters
     step, best, history = 0, None, []
     rows: list[dict] = []
     if resume:

@@ -1,0 +1,198 @@
+# cpu: registration networks that register arbitrary (full SO(3)) poses, trained in
+# <= 45 min per network on two CPU cores. Search and surrogate as in quick; the
+# networks see rotation-invariant FPFH inputs, train on uniform SO(3) poses with sensor
+# noise, and turn their matches into a pose with RANSAC + ICP (docs/registration.md).
+# Every value can be overridden on the command line: --set section.key=value
+preset: cpu
+seed: 0
+device: auto          # auto | cpu | cuda | cuda:N
+threads: 0            # torch intra-op threads; 0 = all cores available to the process
+
+synth:                # D_syn(P): shapes from primitives (issue 2)
+  num_shapes: 256     # shapes in a generated dataset (autosynth generate default)
+  points: 1024        # points per shape
+  union: fast         # fast (merge meshes, the paper's) | boolean (manifold3d)
+  normals: false
+  workers: 1          # generation processes
+  space: null         # path to a search-space YAML (label -> magnitude); null = built-in table
+  gallery_shapes: 16  # shapes drawn by `autosynth show` and `generate --gallery`
+
+target:               # D_tgt from one real object (issue 3)
+  path: data:stanford_bunny/bun_zipper.ply
+  rotations: 100
+  points: 256
+  seed: 0            # seed of the rotations and point sampling (the same for every trial)
+
+surrogate:            # DGCNN autoencoder (issue 3)
+  points: 256         # points per cloud in and out (paper: 1024)
+  k: 10
+  widths: [32, 32, 64]
+  embedding: 128
+  latent: 32
+  decoder: [256, 256]
+  dynamic: true       # recompute the kNN graph in feature space per EdgeConv (DGCNN)
+
+fitness:              # one trial (issue 3)
+  num_shapes: 512     # shapes in D_syn per trial
+  iterations: 500     # Adam steps per trial (paper: 20000)
+  batch_size: 8
+  lr: 0.001
+  log_every: 25       # training-curve resolution (iterations per point)
+  eval_batch: 25      # clouds per forward pass when scoring
+  train_eval_shapes: 32  # D_syn shapes also scored after training (train_fitness); 0 = skip
+
+search:               # Algorithm 1 (issue 4)
+  strategy: evolution # evolution | random | full-range
+  population: 6     # k: individuals in the population (>= 2)
+  trials: 12        # M: individuals evaluated in all, initial population included (sized for make demo)
+  removal: loser      # loser (Algorithm 1) | worst | oldest (regularized evolution)
+  reevaluate: false   # true: re-evaluate both contestants of each tournament (noisy fitness)
+  executor: local     # serial | local | ray
+  workers: 2          # trials run at once (local processes or Ray tasks)
+  ray_address: null   # auto | HOST:PORT of a Ray cluster; null starts a local Ray instance
+  retries: 1          # extra attempts for a trial that raises, returns NaN or whose worker dies
+  fitness: "autosynth.fitness:run_trial"  # module:function (policy, target, config, seed) -> dict with 'fitness'
+  gallery: 8        # shapes of the best policy in gallery.png (0 = none)
+  toy:                # settings of the toy fitness autosynth.search.toy:fitness (tests, benchmarks)
+    work: 0           # chained SHA-256 rounds per trial (about 1e6 per second on one core)
+    optimum: null     # 11 labels where the toy loss is 0; null = built-in
+    noise: 0.0        # std of seeded Gaussian noise added to the toy loss
+    fault: none       # none | raise | nan | kill: fault injected for tests
+    fault_rate: 0.0   # fraction of (policy, seed) pairs that fault
+
+registration:         # pairs, BPNet, IDAM (issue 5); sizes in the README's registration section
+  pairs:              # one pair = full model cloud + rendered partial view + pose
+    source_points: 256
+    target_points: 192
+    image_size: 320       # depth image width = height, pixels
+    fov_deg: 50.0         # horizontal field of view
+    object_size: [0.05, 0.3]  # object diameter range, metres (BOP objects)
+    image_fill: [0.3, 0.6]    # projected diameter / image width
+    max_rotation_deg: 180.0   # 180 = uniform on SO(3): BOP poses are arbitrary
+    voxel: 0.08           # voxel downsampling, fraction of the object radius
+    source_dense: 1024     # surface samples before downsampling the source
+    noise_std: 0.001      # Gaussian sensor noise on target points, metres (depth sensors: ~1 mm)
+    outlier_ratio: 0.0    # fraction of target points replaced by outliers
+    min_visible: 32       # fewest visible pixels; otherwise the view is redrawn
+    min_visib_fract: 0.1  # BOP training splits (bop:...): instances at least this visible
+  bpnet:
+    k: 10
+    widths: [32, 32, 64, 128]
+    embedding: 128
+    heads: 4
+    ff: 256
+    lam: 0.5              # Sinkhorn temperature
+    dustbin: 0.01         # dustbin score
+    sinkhorn_iters: 20
+    match_radius: 0.08     # label radius, normalised frame (fraction of the source extent)
+    min_confidence: 0.02  # matches kept for the pose
+    icp_refine: true      # refine the pose with Open3D ICP in register()
+    icp_distance: 0.1     # ICP correspondence distance, fraction of the source radius
+    features: fpfh        # xyz (the paper's: coordinates) | fpfh (rotation-invariant FPFH + edge length)
+    fpfh_radius: [0.25, 0.5]  # FPFH normal / feature radius, normalised frame (features: fpfh)
+    pose: ransac          # svd (weighted Procrustes on the matches, the paper's) | ransac (robust fit)
+    ransac_distance: 0.1  # pose: ransac: inlier distance, normalised frame
+    ransac_iterations: 20000  # pose: ransac: most hypotheses
+  idam:
+    features: fpfh        # gnn | fpfh
+    k: 8
+    embedding: 32
+    gnn_layers: 4
+    iterations: 3
+    keep_ratio: 0.1667    # hard point elimination keeps this fraction
+    match_radius: 0.08
+    fpfh_radius: [0.1, 0.2]
+    icp_refine: true
+    icp_distance: 0.1
+  train:
+    num_shapes: 256      # meshes taken from --data
+    iterations: 300       # training steps (the budget; raise it for ablation-grade runs)
+    batch_size: 8
+    lr: 0.001
+    weight_decay: 0.0001
+    val_pairs: 32
+    val_every: 100
+    val_fraction: 0.1     # meshes held out for validation (when >= 5)
+    checkpoint_every: 50
+    log_every: 10
+    workers: 1            # DataLoader processes making pairs
+
+eval:                 # BOP evaluation (issue 6); lengths relative to the object diameter d
+  max_instances: 40      # target instances scored by `evaluate` (0 = all)
+  model_points: 1024     # source cloud: points sampled on the model surface
+  observed_points: 1024  # target cloud: at most this many observed points (seeded subset)
+  targets: auto         # auto (test_targets_bop19.json if present, else all) | bop19 | all
+  vsd_delta_mm: 15.0    # VSD visibility tolerance (BOP'19)
+  icp:                  # Open3D point-to-point ICP from the centroid-aligned identity
+    icp_distance: 0.1   # max correspondence distance, x d
+    icp_iterations: 50
+  fgr:                  # FPFH + Fast Global Registration, then ICP refinement
+    voxel: 0.03         # downsampling voxel, x d
+    feature_radius: 5.0 # FPFH radius, x voxel
+    distance: 1.5       # correspondence distance, x voxel
+    refine: true
+  ransac:               # FPFH + RANSAC, then ICP refinement
+    voxel: 0.03
+    feature_radius: 5.0
+    distance: 1.5
+    ransac_iterations: 100000
+    ransac_confidence: 0.999
+    refine: true
+    seed: 0
+  teaser:               # TEASER++ (issue 8): FPFH + max clique + GNC-TLS; lengths x d
+    voxel_ratio: 0.03     # down-sampling voxel and feature scale
+    noise_ratio: 0.03     # noise bound beta
+    max_correspondences: 500
+    mutual: true          # mutual nearest FPFH matches (false: every target point's match)
+    min_inliers: 5
+    icp: true             # point-to-plane refinement (false = plain TEASER++)
+    icp_ratio: 0.02       # ICP distance threshold
+    min_score: 0.6        # min fraction of the target explained, else failed
+    gnc_factor: 1.4
+    diameter: null        # metres; null = estimated from the source
+  super4pcs:            # Super4PCS (issue 8); lengths x d
+    overlap: 0.9          # estimated fraction of the target on the model
+    delta_ratio: 0.02     # LCP / congruence tolerance
+    sample_size: 400
+    max_bases: 60
+    min_lcp: 0.6          # min LCP, else failed
+    icp: true
+    verify_size: 200      # target points scoring each candidate
+    min_bases: 10
+    terminate_lcp: 0.95
+    diameter: null
+  ppf:                  # Drost PPF voting + ICP (issue 8); lengths x d
+    dist_ratio: 0.05      # distance step and sampling voxel
+    angle_bins: 30        # angle step 360/30 = 12 deg
+    ref_fraction: 0.2     # scene reference points
+    min_score: 0.6        # min fraction of the target explained, else failed
+    icp: true
+    refine_top: 3         # clusters refined by ICP
+    max_model_points: 2000  # cap on the sampled model (M^2 pairs in the table)
+    target_normals: auto  # auto | camera | outward
+    cluster_angle_deg: 24.0
+    cluster_ratio: 0.1
+    icp_ratio: 0.03
+    diameter: null
+  render:               # `autosynth render-bop`: scenes rendered from real object models
+    objects: [data:bop_lmo/models, data:bop_tudl/models]
+    scenes: 2
+    images_per_scene: 4
+    camera: auto        # auto (tudl for tudl, else lm) | lm | tudl
+    image_scale: 1.0     # 0.5 = 320 x 240
+    objects_per_scene: null   # null = every object of the folder
+    occluders: 1          # random boxes among the objects
+    table: true
+    depth_scale: 0.1    # mm per depth PNG unit
+    min_visib_fract: 0.1  # BOP'19 targets: instances at least this visible
+    noise_std_mm: 1.0   # depth noise std at 1 m, grows with z^2
+    edge_dropout: 0.5   # probability of losing a pixel at a depth discontinuity
+    dropout: 0.0        # probability of losing any pixel
+
+pipeline:             # end to end (issue 7): autosynth pipeline
+  ablations: false    # also train on no-feedback, full-range and designed sets (--ablations)
+  designed: data:common_meshes   # mesh folder standing in for ModelNet40 (--designed)
+  classical: [icp, fgr, ransac, teaser, super4pcs, ppf]  # baselines evaluated next to the networks
+  render:             # default evaluation data: BOP scenes rendered from real object models
+    lmo: data:bop_lmo/models
+    tudl: data:bop_tudl/models
