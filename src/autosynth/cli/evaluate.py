@@ -32,6 +32,9 @@ def evaluate_cmd(
     Metrics: rotation mAP at 5/10/20 deg, translation mAP at 1/2/5 cm, ADD(-S) at 0.1 d,
     BOP'19 VSD/MSSD/MSPD recalls and AR. Lengths in the report are metres unless the
     column says otherwise (_cm, _mm); the BOP results CSVs use mm, as BOP does.
+    Visible masks come from the split's mask_visib/ folders; --set eval.masks=render
+    renders them from the ground-truth poses and the models instead (BOP's z-buffer test,
+    15 mm). results/METHOD_DATASET-SPLIT.csv is the file the BOP server accepts.
     """
     from ..eval.report import evaluate
 

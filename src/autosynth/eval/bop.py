@@ -6,10 +6,10 @@ Layout read (``ROOT/NAME``)::
     models_eval/...                                       (optional: points for MSSD/MSPD)
     camera.json                                           (optional)
     test_targets_bop19.json                               (optional: the BOP'19 targets)
-    <split>/<scene:06d>/scene_camera.json                 cam_K, depth_scale per image
+    <split>/<scene:06d>/scene_camera.json                 cam_K, depth_scale (cam_R_w2c, cam_t_w2c)
     <split>/<scene:06d>/scene_gt.json                     cam_R_m2c, cam_t_m2c (mm), obj_id
     <split>/<scene:06d>/scene_gt_info.json                visib_fract, ... (optional)
-    <split>/<scene:06d>/depth/<im:06d>.png                uint16, depth mm = value * depth_scale
+    <split>/<scene:06d>/depth/<im:06d>.png                16-bit, depth mm = value * depth_scale
     <split>/<scene:06d>/mask_visib/<im:06d>_<gt:06d>.png  visible mask of one GT instance
 
 Everything is converted to metres at this reader. For each target instance, the
@@ -17,6 +17,29 @@ observed cloud is the measured depth inside the visible mask, back-projected wit
 ``cam_K``; points further than the object's diameter (in depth) from the median depth
 of the mask are dropped as outliers (mask bleeding onto the background). Every
 malformed or missing file raises `InputError` naming it.
+
+Conventions of the files as BOP ships them, and what this reader does with them:
+
+* Rotations (``cam_R_m2c``, ``cam_R_w2c``, and ``R`` of a results CSV) are stored rounded
+  and are often not exactly orthonormal (real LM-O scene 2: max |R R^T - I| = 2.0e-3,
+  det R = 1.0029). A matrix with max |R R^T - I| <= `ROTATION_TOL` and det R > 0 is
+  projected onto SO(3) (the nearest rotation, by SVD) before use; anything further from a
+  rotation, or a reflection (det <= 0), is refused naming the file, image and annotation.
+* Targets follow the BOP toolkit's rule for BOP'19 (``visib_gt_min = -1``): in an image,
+  the ``inst_count`` most visible annotated instances of a target object are its targets
+  (an annotation can be fully occluded, ``visib_fract`` 0, and still be one of them when
+  the targets file says so); the other annotations of that object are not scored.
+* Every ``obj_id`` of ``scene_gt.json`` must have its model (``models_info.json`` entry and
+  ``obj_XXXXXX.ply``): BOP ships every object's model, so a missing one means an
+  incomplete download or an edited file, and is an error rather than a silent skip
+  (skipping would change ``n`` and make the recalls incomparable with the BOP server's).
+* Depth PNGs must be 16-bit (BOP's format); an 8-bit or colour depth image is refused.
+* Visible masks come from ``mask_visib/`` (``masks="file"``, BOP ships them with the test
+  splits); a copy without them is refused naming the folder, unless ``masks="render"``:
+  then each visible mask is rendered from the ground-truth pose and the model and
+  compared with the measured depth by BOP's own z-buffer test (``calc_gt_masks.py``):
+  a model pixel is visible where its distance to the camera is at most
+  `MASK_DELTA_MM` (15 mm) behind the measured distance, or where the depth is missing.
 """
 
 from __future__ import annotations
@@ -37,6 +60,18 @@ from .. import seeding
 from .metrics import symmetry_transforms
 
 MM = 1e-3  # BOP lengths are millimetres
+
+#: largest max |R R^T - I| of a stored rotation accepted (then projected onto SO(3)).
+ROTATION_TOL = 1e-2
+
+#: visibility tolerance of rendered visible masks (``masks="render"``), mm: BOP's
+#: ``calc_gt_masks.py`` delta.
+MASK_DELTA_MM = 15.0
+
+MASK_MODES = ("file", "render")
+
+#: PIL modes of a 16-bit (or float TIFF) depth image.
+_DEPTH_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I", "F")
 
 
 @dataclasses.dataclass
@@ -135,6 +170,31 @@ def _finite_list(v, n: int, what: str, path: Path) -> np.ndarray:
     return a
 
 
+def rotation_from_file(values, what: str, path: Path) -> np.ndarray:
+    """A stored row-major 3x3 rotation as the nearest exact rotation (3, 3) float64.
+
+    Accepts what BOP files hold (rounded, max |R R^T - I| <= `ROTATION_TOL`, det > 0) and
+    projects it onto SO(3) by SVD; refuses (`InputError` naming ``what`` and ``path``) a
+    reflection, a singular matrix, or one further from a rotation.
+    """
+    R = _finite_list(values, 9, what, path).reshape(3, 3)
+    det = float(np.linalg.det(R))
+    if det <= 0:
+        raise InputError(f"{what} is not a rotation: det R = {det:.4g} (a reflection or singular matrix)", path)
+    dev = float(np.abs(R @ R.T - np.eye(3)).max())
+    if dev > ROTATION_TOL:
+        raise InputError(f"{what} is not a rotation: max |R R^T - I| = {dev:.3g} (at most {ROTATION_TOL:g} "
+                         f"accepted, as rounding in BOP files), det R = {det:.4g}", path)
+    U, _, Vt = np.linalg.svd(R)
+    return U @ Vt  # det(U Vt) = +1 since det R > 0
+
+
+def _obj_id(v, what: str, path: Path) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not float(v).is_integer():
+        raise InputError(f"{what} must be an integer, got {v!r}", path)
+    return int(v)
+
+
 def read_models_info(path: Path) -> dict[int, dict]:
     """``models_info.json`` -> {obj_id: info}, validated (positive finite diameter)."""
     data = read_json(path, "models_info.json")
@@ -185,20 +245,39 @@ def load_ply_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def read_png(path: Path, what: str) -> np.ndarray:
+def _open_image(path: Path, what: str) -> tuple[np.ndarray, str]:
     from PIL import Image, UnidentifiedImageError
 
     if not path.exists():
         raise InputError(f"{what} not found", path)
     try:
         with Image.open(path) as im:
-            a = np.asarray(im)
+            return np.asarray(im), im.mode
     except (UnidentifiedImageError, OSError) as e:
         raise InputError(f"cannot read {what}: {e}", path) from None
+
+
+def read_png(path: Path, what: str) -> np.ndarray:
+    """A single-channel image (a colour image: the max over its channels), any bit depth."""
+    a, _ = _open_image(path, what)
     if a.ndim == 3:  # a colour mask: any channel
         a = a.max(axis=2)
     if a.ndim != 2:
         raise InputError(f"{what} must be a single-channel image, got shape {a.shape}", path)
+    return a
+
+
+def read_depth_image(path: Path) -> np.ndarray:
+    """The raw values of a BOP depth image: a 16-bit PNG (or a float/16-bit TIFF).
+
+    An 8-bit, 1-bit, palette or colour image is refused: BOP depth is 16-bit (value x
+    ``depth_scale`` = mm), and reading 8 bits as depth would score silently wrong depth.
+    """
+    a, mode = _open_image(path, "depth image")
+    if mode not in _DEPTH_MODES or a.ndim != 2:
+        bits = {"1": "1-bit", "L": "8-bit", "P": "8-bit palette", "LA": "8-bit with alpha"}.get(mode, f"mode {mode}")
+        raise InputError(f"depth image is {bits} ({mode}, shape {a.shape}): BOP depth images are single-channel "
+                         "16-bit PNGs (depth mm = value x depth_scale)", path)
     return a
 
 
@@ -228,6 +307,9 @@ class BopDataset:
         targets: ``"auto"`` (``test_targets_bop19.json`` when present and the split is a
             test split, ``test*``; else every annotated instance with a visible pixel),
             ``"bop19"`` or ``"all"``.
+        masks: ``"file"`` (``mask_visib/`` PNGs, as BOP ships them) or ``"render"`` (visible
+            masks rendered from the ground truth and the models, BOP's z-buffer test with
+            `MASK_DELTA_MM`).
     """
 
     def __init__(
@@ -239,6 +321,7 @@ class BopDataset:
         max_observed: int = 2048,
         seed: int = 0,
         targets: str = "auto",
+        masks: str = "file",
     ):
         self.root = Path(root)
         self.name = dataset
@@ -262,7 +345,11 @@ class BopDataset:
         if not self.scene_ids:
             raise InputError("split folder holds no scene folders (NNNNNN/)", self.split_dir)
         self._targets_mode = targets
+        if masks not in MASK_MODES:
+            raise InputError(f"masks must be one of {', '.join(MASK_MODES)} (eval.masks), got {masks!r}")
+        self.masks = masks
         self._models: dict[int, ObjectModel] = {}
+        self._has_mesh: dict[int, bool] = {}
         self._model_pts: dict[int, np.ndarray] = {}
 
     # ---- per-scene files -------------------------------------------------------------
@@ -270,8 +357,7 @@ class BopDataset:
         return self.split_dir / f"{scene_id:06d}"
 
     @functools.lru_cache(maxsize=64)
-    def scene_camera(self, scene_id: int) -> dict[int, tuple[np.ndarray, float]]:
-        """{im_id: (K 3x3, depth_scale)} from ``scene_camera.json``."""
+    def _camera_entries(self, scene_id: int) -> dict[int, tuple[np.ndarray, float, np.ndarray | None]]:
         p = self.scene_dir(scene_id) / "scene_camera.json"
         data = read_json(p, "scene_camera.json")
         if not isinstance(data, dict):
@@ -284,10 +370,30 @@ class BopDataset:
             if K[0, 0] <= 0 or K[1, 1] <= 0:
                 raise InputError(f"image {k}: cam_K focal lengths must be positive", p)
             ds = v.get("depth_scale", 1.0)
-            if not isinstance(ds, (int, float)) or not math.isfinite(ds) or ds <= 0:
+            if isinstance(ds, bool) or not isinstance(ds, (int, float)) or not math.isfinite(ds) or ds <= 0:
                 raise InputError(f"image {k}: depth_scale must be a positive number, got {ds!r}", p)
-            out[int(k)] = (K, float(ds))
+            T = None
+            if "cam_R_w2c" in v or "cam_t_w2c" in v:
+                if not {"cam_R_w2c", "cam_t_w2c"} <= set(v):
+                    raise InputError(f"image {k}: cam_R_w2c and cam_t_w2c come together", p)
+                T = np.eye(4)
+                T[:3, :3] = rotation_from_file(v["cam_R_w2c"], f"image {k}: cam_R_w2c", p)
+                T[:3, 3] = _finite_list(v["cam_t_w2c"], 3, f"image {k}: cam_t_w2c", p) * MM
+            try:
+                im = int(k)
+            except ValueError:
+                raise InputError(f"image id {k!r} is not an integer", p) from None
+            out[im] = (K, float(ds), T)
         return out
+
+    def scene_camera(self, scene_id: int) -> dict[int, tuple[np.ndarray, float]]:
+        """{im_id: (K 3x3, depth_scale)} from ``scene_camera.json``."""
+        return {im: (K, ds) for im, (K, ds, _) in self._camera_entries(scene_id).items()}
+
+    def camera_pose(self, scene_id: int, im_id: int) -> np.ndarray | None:
+        """4x4 ``T_cam_from_world`` (metres) from ``cam_R_w2c``/``cam_t_w2c``, None when absent."""
+        e = self._camera_entries(scene_id).get(im_id)
+        return None if e is None or e[2] is None else e[2].copy()
 
     @functools.lru_cache(maxsize=64)
     def scene_gt(self, scene_id: int) -> dict[int, list[GroundTruth]]:
@@ -307,19 +413,37 @@ class BopDataset:
             if pi.exists() and (not isinstance(inf, list) or len(inf) != len(lst)):
                 raise InputError(f"image {k}: {len(lst)} annotations in scene_gt.json but not as many entries here", pi)
             for g, a in enumerate(lst):
+                where = f"image {k}, annotation {g}"
                 if not isinstance(a, dict) or not {"cam_R_m2c", "cam_t_m2c", "obj_id"} <= set(a):
-                    raise InputError(f"image {k}, annotation {g}: needs cam_R_m2c, cam_t_m2c, obj_id", p)
-                R = _finite_list(a["cam_R_m2c"], 9, f"image {k}, annotation {g}: cam_R_m2c", p).reshape(3, 3)
-                if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
-                    raise InputError(f"image {k}, annotation {g}: cam_R_m2c is not a rotation", p)
-                t = _finite_list(a["cam_t_m2c"], 3, f"image {k}, annotation {g}: cam_t_m2c", p)
+                    raise InputError(f"{where}: needs cam_R_m2c, cam_t_m2c, obj_id", p)
+                oid = _obj_id(a["obj_id"], f"{where}: obj_id", p)
+                self._check_has_model(oid, where, p)
                 T = np.eye(4)
-                T[:3, :3] = R
-                T[:3, 3] = t * MM
-                vf = float(inf[g].get("visib_fract", float("nan"))) if inf else float("nan")
-                gts.append(GroundTruth(g, int(a["obj_id"]), T, vf))
-            out[int(k)] = gts
+                T[:3, :3] = rotation_from_file(a["cam_R_m2c"], f"{where}: cam_R_m2c", p)
+                T[:3, 3] = _finite_list(a["cam_t_m2c"], 3, f"{where}: cam_t_m2c", p) * MM
+                vf = float("nan")
+                if inf:
+                    e = inf[g]
+                    vf = e.get("visib_fract", float("nan")) if isinstance(e, dict) else None
+                    if isinstance(vf, bool) or not isinstance(vf, (int, float)) or not (math.isnan(vf) or 0 <= vf <= 1):
+                        raise InputError(f"{where}: visib_fract must be a number in [0, 1], got {vf!r}", pi)
+                gts.append(GroundTruth(g, oid, T, float(vf)))
+            try:
+                out[int(k)] = gts
+            except ValueError:
+                raise InputError(f"image id {k!r} is not an integer", p) from None
         return out
+
+    def _check_has_model(self, obj_id: int, where: str, path: Path) -> None:
+        """An annotated object must have its model (BOP ships every one; see the module doc)."""
+        if obj_id not in self.models_info:
+            raise InputError(f"{where}: obj_id {obj_id} has no model: it is not listed in "
+                             f"{self.models_dir / 'models_info.json'}", path)
+        ply = _ply_path(self.models_dir, obj_id)
+        if obj_id not in self._has_mesh:
+            self._has_mesh[obj_id] = ply.is_file()
+        if not self._has_mesh[obj_id]:
+            raise InputError(f"{where}: obj_id {obj_id} has no model: {ply} not found", path)
 
     def camera(self, scene_id: int, im_id: int) -> tuple[Camera, float]:
         """(Camera, depth_scale) of an image; the image size comes from its depth PNG."""
@@ -346,18 +470,55 @@ class BopDataset:
         """(H, W) float32 measured z-depth in metres (0 = missing). Cached (last 4 images):
         treat the array as read-only."""
         p = self._depth_path(scene_id, im_id)
-        raw = read_png(p, "depth image")
-        if not np.issubdtype(raw.dtype, np.integer) and not np.issubdtype(raw.dtype, np.floating):
-            raise InputError(f"depth image has unsupported dtype {raw.dtype}", p)
-        _, ds = self.scene_camera(scene_id).get(im_id, (None, 1.0))
+        raw = read_depth_image(p)
+        cams = self.scene_camera(scene_id)
+        if im_id not in cams:
+            raise InputError(f"image {im_id} has no camera entry (depth_scale)",
+                             self.scene_dir(scene_id) / "scene_camera.json")
+        _, ds = cams[im_id]
         d = raw.astype(np.float64) * ds * MM
         if not np.all(np.isfinite(d)) or (d < 0).any():
             raise InputError("depth image has negative or non-finite values", p)
         return d.astype(np.float32)
 
     def mask_visib(self, scene_id: int, im_id: int, gt_id: int) -> np.ndarray:
-        p = self.scene_dir(scene_id) / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png"
+        """(H, W) bool visible mask of annotation ``gt_id``: the ``mask_visib/`` PNG, or
+        rendered (``masks="render"``, see `render_mask_visib`)."""
+        if self.masks == "render":
+            gts = self.scene_gt(scene_id).get(im_id, [])
+            if not 0 <= gt_id < len(gts):
+                raise InputError(f"image {im_id} has no annotation {gt_id}", self.scene_dir(scene_id) / "scene_gt.json")
+            return self.render_mask_visib(scene_id, im_id, gts[gt_id])
+        d = self.scene_dir(scene_id) / "mask_visib"
+        hint = ("BOP ships mask_visib/ with its test splits; add the masks, or pass --set eval.masks=render to "
+                "render visible masks from the ground-truth poses and the models")
+        if not d.is_dir():
+            raise InputError(f"visible masks folder not found ({hint})", d)
+        p = d / f"{im_id:06d}_{gt_id:06d}.png"
+        if not p.exists():
+            raise InputError(f"visible mask not found ({hint})", p)
         return read_png(p, "visible mask") > 0
+
+    def render_mask_visib(self, scene_id: int, im_id: int, gt: GroundTruth) -> np.ndarray:
+        """Visible mask of one annotation rendered as BOP's ``calc_gt_masks.py`` does it.
+
+        The model alone is ray-cast at the ground-truth pose (the renderer VSD uses); a
+        pixel it covers is visible where its distance to the camera centre is at most
+        `MASK_DELTA_MM` behind the measured distance, or where the depth is missing (0).
+        """
+        from .metrics import depth_to_dist
+
+        cam, _ = self.camera(scene_id, im_id)
+        depth = self.depth(scene_id, im_id)
+        crop = self.model(gt.obj_id).renderer.render(gt.pose[None], cam)[0]
+        h, w = crop.depth.shape
+        mask = np.zeros(depth.shape, dtype=bool)
+        if h and w:
+            u0, v0 = crop.u0, crop.v0
+            d_model = depth_to_dist(crop.depth, cam.K, (u0, v0))
+            d_test = depth_to_dist(depth[v0:v0 + h, u0:u0 + w], cam.K, (u0, v0))
+            mask[v0:v0 + h, u0:u0 + w] = (((d_model - d_test) <= MASK_DELTA_MM * MM) | (d_test == 0)) & (d_model > 0)
+        return mask
 
     # ---- models ---------------------------------------------------------------------
     def model(self, obj_id: int) -> ObjectModel:
@@ -395,13 +556,20 @@ class BopDataset:
             data = read_json(p, "test_targets_bop19.json")
             if not isinstance(data, list):
                 raise InputError("test_targets_bop19.json must be a list of targets", p)
-            out = []
+            out = {}
+            scenes = set(self.scene_ids)
             for i, t in enumerate(data):
                 if not isinstance(t, dict) or not {"scene_id", "im_id", "obj_id", "inst_count"} <= set(t):
                     raise InputError(f"target {i}: needs scene_id, im_id, obj_id, inst_count", p)
-                if int(t["scene_id"]) in self.scene_ids:
-                    out.append((int(t["scene_id"]), int(t["im_id"]), int(t["obj_id"]), int(t["inst_count"])))
-            return sorted(out)
+                key = tuple(_obj_id(t[f], f"target {i}: {f}", p) for f in ("scene_id", "im_id", "obj_id"))
+                n = _obj_id(t["inst_count"], f"target {i}: inst_count", p)
+                if n < 1:
+                    raise InputError(f"target {i}: inst_count must be at least 1, got {n}", p)
+                if key in out:
+                    raise InputError(f"target {i}: scene {key[0]}, image {key[1]}, object {key[2]} is listed twice", p)
+                if key[0] in scenes:
+                    out[key] = n
+            return sorted((s, im, o, n) for (s, im, o), n in out.items())
         counts: dict[tuple[int, int, int], int] = {}
         for s in self.scene_ids:
             for im, gts in sorted(self.scene_gt(s).items()):
@@ -414,13 +582,32 @@ class BopDataset:
         """(scene_id, im_id) of every image holding a target, sorted."""
         return sorted({(s, im) for s, im, _, _ in self.targets})
 
+    @functools.cached_property
+    def _targets_by_image(self) -> dict[tuple[int, int], dict[int, int]]:
+        out: dict[tuple[int, int], dict[int, int]] = {}
+        for s, im, o, n in self.targets:
+            out.setdefault((s, im), {})[o] = n
+        return out
+
     def target_gts(self, scene_id: int, im_id: int) -> list[GroundTruth]:
-        """The ground truths of the image whose object is a target there."""
-        objs = {o for s, im, o, _ in self.targets if s == scene_id and im == im_id}
+        """The target instances of an image, by gt_id: for each target object, its
+        ``inst_count`` most visible annotations (ties: lower gt_id first; the BOP toolkit's
+        rule, see the module doc). `InputError` when an image has fewer annotations of a
+        target object than its ``inst_count``."""
+        want = self._targets_by_image.get((scene_id, im_id), {})
         gts = self.scene_gt(scene_id)
+        p_gt = self.scene_dir(scene_id) / "scene_gt.json"
         if im_id not in gts:
-            raise InputError(f"target image {im_id} has no annotations", self.scene_dir(scene_id) / "scene_gt.json")
-        return [g for g in gts[im_id] if g.obj_id in objs]
+            raise InputError(f"target image {im_id} has no annotations", p_gt)
+        out = []
+        for o, n in sorted(want.items()):
+            cand = [g for g in gts[im_id] if g.obj_id == o]
+            if len(cand) < n:
+                raise InputError(f"scene {scene_id}, image {im_id}, object {o}: inst_count {n} but {p_gt} annotates "
+                                 f"{len(cand)} such instance(s)", self.path / "test_targets_bop19.json")
+            cand.sort(key=lambda g: -g.visib_fract if math.isfinite(g.visib_fract) else 0.0)
+            out += cand[:n]
+        return sorted(out, key=lambda g: g.gt_id)
 
     def instance(self, scene_id: int, im_id: int, gt: GroundTruth) -> Instance:
         """Observed cloud, model points, GT pose of one annotated instance."""

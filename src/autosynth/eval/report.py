@@ -19,7 +19,7 @@ Report folder::
     report.json         dataset, split, instance count, labels, timings, provenance
     table.md, table.csv  the paper's Table-1 layout
     instances.csv        one row per (method, instance): errors and the estimated pose
-    results/<label>_<dataset>-<split>.csv   BOP'19 results CSV per method
+    results/<label>_<dataset>-<split>.csv   BOP'19 results CSV per method (`results_file_name`)
     recall_rotation.png, recall_translation.png, recall_add.png, recall_bop.png
 """
 
@@ -43,7 +43,7 @@ from . import metrics as M
 from .bop import BopDataset, GroundTruth, Instance
 from .matching import Group, average_recall
 from .raycast import paste, union_box
-from .results_csv import Estimate, read_results_csv, write_results_csv
+from .results_csv import Estimate, read_results_csv, results_file_name, write_results_csv
 
 #: summary keys per method (DESIGN.md), in table order.
 SUMMARY_KEYS = ("R@5deg", "R@10deg", "R@20deg", "t@1cm", "t@2cm", "t@5cm", "ADD@0.1d",
@@ -51,13 +51,18 @@ SUMMARY_KEYS = ("R@5deg", "R@10deg", "R@20deg", "t@1cm", "t@2cm", "t@5cm", "ADD@
 
 
 def method_label(spec: str) -> str:
-    """Short, file-name-safe label of a method spec (``bpnet:runs/a/models/x`` -> ``bpnet-x``)."""
+    """Short label of a method spec (``bpnet:runs/a/models/x_y`` -> ``bpnet-x-y``).
+
+    Letters, digits and ``-`` only: it is the METHOD of the BOP'19 results file name
+    ``METHOD_DATASET-SPLIT.csv``, where an ``_`` (or anything the toolkit splits at) would
+    break the toolkit's parsing (`results_csv.results_file_name`).
+    """
     name, _, arg = spec.partition(":")
     if arg:
         stem = Path(arg.rstrip("/")).name
         stem = re.sub(r"\.(pt|pth|ckpt|csv)$", "", stem)
         name = f"{name}-{stem}"
-    return re.sub(r"[^A-Za-z0-9.-]+", "-", name).strip("-") or "method"
+    return re.sub(r"[^A-Za-z0-9-]+", "-", name).strip("-") or "method"
 
 
 def _eval_cfg(config: dict | None) -> dict:
@@ -364,7 +369,7 @@ def evaluate(
     root = bop_root
     ds = BopDataset(root, dataset, split, model_points=int(ecfg.get("model_points", 2048)),
                     max_observed=int(ecfg.get("observed_points", 2048)), seed=seed,
-                    targets=str(ecfg.get("targets", "auto")))
+                    targets=str(ecfg.get("targets", "auto")), masks=str(ecfg.get("masks", "file")))
     if out is not None:
         out = Path(out)
         if out.exists() and not out.is_dir():
@@ -424,7 +429,7 @@ def evaluate(
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         for lab in labels:
-            write_results_csv(out / "results" / f"{lab}_{dataset}-{split}.csv", estimates[lab])
+            write_results_csv(out / "results" / results_file_name(lab, dataset, split), estimates[lab])
         md, tcsv = _table(summary, f"{dataset}/{split}")
         write_text(out / "table.md", md)
         write_text(out / "table.csv", tcsv)

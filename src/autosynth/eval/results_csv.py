@@ -4,6 +4,15 @@
 numbers in **millimetres**, ``time`` the seconds spent on the whole image (the same for
 every estimate of that image; -1 when unknown). This is the file the official BOP
 toolkit and the BOP website accept. Inside the library poses are 4x4, metres.
+
+The toolkit's rules this module follows (``bop_toolkit`` is not installable here; the
+rules are those of its ``inout.load_bop_results`` / ``eval_bop19_pose.py`` /
+``eval_calc_scores.py``): the file is named ``METHOD_DATASET-SPLIT.csv`` (or
+``METHOD_DATASET-SPLIT-TYPE.csv`` for a split folder ``SPLIT_TYPE`` such as
+``test_primesense``), split at the one ``_`` into the method and the dataset part, the
+dataset part at ``-``; so METHOD has no ``_`` and DATASET neither ``_`` nor ``-``
+(`results_file_name`). Line 1 is the header; every other line splits at ``,`` into 7
+fields; ``time`` of all estimates of one image agree to 1 ms.
 """
 
 from __future__ import annotations
@@ -13,12 +22,14 @@ import dataclasses
 import io
 import math
 import os
+import re
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
 from ..io import atomic_path
+from .bop import rotation_from_file
 
 HEADER = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
 
@@ -42,15 +53,44 @@ class Estimate:
     failed: bool = False
 
 
+def results_file_name(method: str, dataset: str, split: str) -> str:
+    """``METHOD_DATASET-SPLIT.csv`` that the BOP toolkit parses back into these three.
+
+    ``_`` separates the method from the rest and ``-`` the dataset from the split, so:
+    METHOD keeps letters, digits and ``-`` (anything else becomes ``-``: a checkpoint
+    folder ``bpnet_searched`` gives ``bpnet-searched``); DATASET keeps letters and digits
+    (BOP's names: lm, lmo, tudl, ycbv, ...); a split folder ``test_primesense`` is the
+    toolkit's split ``test`` of type ``primesense``: ``test-primesense``.
+    """
+    m = re.sub(r"[^A-Za-z0-9-]+", "-", method).strip("-") or "method"
+    d = re.sub(r"[^A-Za-z0-9]+", "", dataset) or "dataset"
+    sp = "-".join(p for p in re.split(r"[^A-Za-z0-9]+", split) if p) or "test"
+    return f"{m}_{d}-{sp}.csv"
+
+
+def _image_times(estimates: list[Estimate]) -> dict[tuple[int, int], float]:
+    """Per image, the one ``time`` of its estimates; -1 (unknown) where they disagree."""
+    seen: dict[tuple[int, int], set[float]] = {}
+    for e in estimates:
+        seen.setdefault((e.scene_id, e.im_id), set()).add(float(e.time))
+    return {k: (v.pop() if len(v) == 1 and all(math.isfinite(x) for x in v) else -1.0) for k, v in seen.items()}
+
+
 def write_results_csv(path: str | os.PathLike, estimates: list[Estimate]) -> Path:
-    """Atomically write estimates as a BOP'19 CSV (t converted to mm)."""
+    """Atomically write estimates as a BOP'19 CSV (t converted to mm).
+
+    ``time`` is written per image: the estimates' common time, or -1 (unknown) where the
+    estimates of one image disagree (the BOP toolkit refuses a file whose times differ
+    within an image; that can only come from a results CSV read with ``file:``).
+    """
+    times = _image_times(estimates)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(HEADER)
     for e in estimates:
         R = " ".join(f"{x:.9g}" for x in e.pose[:3, :3].reshape(-1))
         t = " ".join(f"{x * 1000.0:.6f}" for x in e.pose[:3, 3])
-        w.writerow([e.scene_id, e.im_id, e.obj_id, f"{e.score:.6g}", R, t, f"{e.time:.6f}"])
+        w.writerow([e.scene_id, e.im_id, e.obj_id, f"{e.score:.6g}", R, t, f"{times[(e.scene_id, e.im_id)]:.6f}"])
     with atomic_path(path) as tmp:
         tmp.write_text(buf.getvalue())
     return Path(path)
@@ -86,9 +126,7 @@ def read_results_csv(path: str | os.PathLike) -> list[Estimate]:
             raise InputError(f"line {i}: R needs 9 numbers and t 3, got {R.size} and {t.size}", p)
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and math.isfinite(score)):
             raise InputError(f"line {i}: non-finite R, t or score", p)
-        R = R.reshape(3, 3)
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
-            raise InputError(f"line {i}: R is not a rotation matrix", p)
+        R = rotation_from_file(R, f"line {i}: R", p)  # rounded as BOP files are: projected onto SO(3)
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = t / 1000.0
