@@ -122,6 +122,7 @@ eval:                 # BOP evaluation (issue 6); lengths relative to the object
   model_points: 1024     # source cloud: points sampled on the model surface
   observed_points: 1024  # target cloud: at most this many observed points (seeded subset)
   targets: auto         # auto (test_targets_bop19.json if present, else all) | bop19 | all
+  masks: file          # visible masks: file (mask_visib/ PNGs, as BOP ships) | render (from GT poses + models, BOP z-buffer test, 15 mm)
   vsd_delta_mm: 15.0    # VSD visibility tolerance (BOP'19)
   icp:                  # Open3D point-to-point ICP from the centroid-aligned identity
     icp_distance: 0.1   # max correspondence distance, x d
