@@ -106,14 +106,14 @@ registration:         # pairs, BPNet, IDAM (issue 5); sizes in the README's regi
     icp_distance: 0.1
   train:
     num_shapes: 256      # meshes taken from --data
-    iterations: 300       # training steps (the budget; raise it for ablation-grade runs)
+    iterations: 1000      # training steps: <= 45 min per network on two cores (measured in docs/results.md)
     batch_size: 8
     lr: 0.001
     weight_decay: 0.0001
     val_pairs: 32
-    val_every: 100
+    val_every: 250
     val_fraction: 0.1     # meshes held out for validation (when >= 5)
-    checkpoint_every: 50
+    checkpoint_every: 100
     log_every: 10
     workers: 1            # DataLoader processes making pairs
 

@@ -65,7 +65,7 @@ registration:         # pairs, BPNet, IDAM (issue 5); sizes in the README's regi
     fov_deg: 50.0         # horizontal field of view
     object_size: [0.05, 0.3]  # object diameter range, metres (BOP objects)
     image_fill: [0.3, 0.6]    # projected diameter / image width
-    max_rotation_deg: 45.0    # 180 = uniform on SO(3); quick: 45 (the reference ModelNet protocol)
+    max_rotation_deg: 180.0   # 180 = uniform on SO(3): BOP poses are arbitrary
     voxel: 0.08           # voxel downsampling, fraction of the object radius
     source_dense: 1024     # surface samples before downsampling the source
     noise_std: 0.0        # Gaussian sensor noise on target points, metres
@@ -83,15 +83,15 @@ registration:         # pairs, BPNet, IDAM (issue 5); sizes in the README's regi
     sinkhorn_iters: 20
     match_radius: 0.08     # label radius, normalised frame (fraction of the source extent)
     min_confidence: 0.02  # matches kept for the pose
-    icp_refine: false     # refine the pose with Open3D ICP in register()
+    icp_refine: true      # refine the pose with Open3D ICP in register()
     icp_distance: 0.1     # ICP correspondence distance, fraction of the source radius
-    features: xyz         # xyz (the paper's: coordinates) | fpfh (rotation-invariant FPFH + edge length)
+    features: fpfh        # xyz (the paper's: coordinates) | fpfh (rotation-invariant FPFH + edge length)
     fpfh_radius: [0.25, 0.5]  # FPFH normal / feature radius, normalised frame (features: fpfh)
-    pose: svd             # svd (weighted Procrustes on the matches, the paper's) | ransac (robust fit)
+    pose: ransac          # svd (weighted Procrustes on the matches, the paper's) | ransac (robust fit)
     ransac_distance: 0.1  # pose: ransac: inlier distance, normalised frame
     ransac_iterations: 20000  # pose: ransac: most hypotheses
   idam:
-    features: gnn         # gnn | fpfh
+    features: fpfh        # gnn | fpfh
     k: 8
     embedding: 32
     gnn_layers: 4
@@ -99,7 +99,7 @@ registration:         # pairs, BPNet, IDAM (issue 5); sizes in the README's regi
     keep_ratio: 0.1667    # hard point elimination keeps this fraction
     match_radius: 0.08
     fpfh_radius: [0.1, 0.2]
-    icp_refine: false
+    icp_refine: true
     icp_distance: 0.1
   train:
     num_shapes: 256      # meshes taken from --data
