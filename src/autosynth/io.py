@@ -2,6 +2,8 @@
 
 Every artefact is written to a temporary file in the destination folder, fsynced and
 renamed into place, so a crash never leaves a half-written file that looks complete.
+Its mode follows the process umask like any other tool's output (0644 under the usual
+umask 022), not the 0600 of the temporary file.
 """
 
 from __future__ import annotations
@@ -32,6 +34,14 @@ def check_writable(path: str | os.PathLike) -> Path:
     return p
 
 
+def check_new_output(path: str | os.PathLike, force: bool = False, option: str = "--out") -> Path:
+    """`check_writable`, and refuse to replace an existing file unless ``force``."""
+    p = check_writable(path)
+    if p.exists() and not force:
+        raise InputError(f"output file already exists; pass --force to replace it, or choose another {option}", p)
+    return p
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success fsync and rename it into place.
@@ -47,6 +57,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     try:
         yield tmp_path
         with open(tmp_path, "rb+") as fh:
+            os.fchmod(fh.fileno(), 0o666 & ~current_umask())
             os.fsync(fh.fileno())
         os.replace(tmp_path, dest)
         _fsync_dir(dest.parent)
@@ -54,6 +65,20 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
         with contextlib.suppress(OSError):
             tmp_path.unlink()
         raise
+
+
+def current_umask() -> int:
+    """The process umask, read without changing it (Linux ``/proc``; else set and restore)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # pragma: no cover - systems without /proc
+    os.umask(mask)
+    return mask
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -137,6 +162,8 @@ def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
         return json.loads(text)
     except json.JSONDecodeError as e:
         raise InputError(f"malformed {what} (line {e.lineno}, column {e.colno}: {e.msg})", p) from None
+    except RecursionError:  # e.g. 10,000 nested arrays: the decoder recurses per level
+        raise InputError(f"malformed {what}: nested too deeply to read", p) from None
 
 
 def provenance(**extra: Any) -> dict[str, Any]:

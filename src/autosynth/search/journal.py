@@ -101,7 +101,7 @@ def read_journal(path: str | os.PathLike) -> JournalRead:
             if end == -1:
                 raise ValueError("line not terminated")
             _check_record(rec, f"{p}: line {lineno}")
-        except (ValueError, UnicodeDecodeError, InputError) as e:
+        except (ValueError, UnicodeDecodeError, InputError, RecursionError) as e:
             if last and not isinstance(e, InputError):
                 out.dropped_tail = chunk.decode("utf-8", "replace")
                 out.warnings.append(f"{p}: line {lineno} is cut off (run killed while writing); ignored")
@@ -131,7 +131,7 @@ class Journal:
     def open(self, good_bytes: int | None = None) -> "Journal":
         """Open for appending; with ``good_bytes``, first cut the file to that length
         (removes a cut-off last line left by a killed run)."""
-        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o666)  # umask applies
         if good_bytes is not None and os.fstat(fd).st_size > good_bytes:
             os.ftruncate(fd, good_bytes)
             os.fsync(fd)
