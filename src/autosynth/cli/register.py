@@ -10,49 +10,34 @@ import typer
 
 from . import app
 
-CLOUD_EXTENSIONS = (".ply", ".obj", ".off", ".stl", ".pcd", ".xyz", ".pts")
+#: fewest points a cloud given to `register` may have, whatever the method: the networks
+#: need 8 (their kNN graphs), and a pose from fewer says little with any method
+MIN_POINTS = 8
 
 
 def read_cloud(path: Path, what: str) -> np.ndarray:
-    """(N, 3) float64 points of a point-cloud or mesh file (mesh vertices), metres.
+    """(N, 3) float64 points of a point-cloud or mesh file (a mesh gives its vertices), metres.
 
-    PLY/OBJ/OFF/STL through trimesh (a mesh gives its vertices), PCD/XYZ/PTS through Open3D.
+    Read by the one validated loader (`autosynth.geometry.meshio.load_object`, not
+    normalised), so a missing file, a folder, a symbolic-link loop, an empty or truncated
+    file and NaN coordinates get the same messages as everywhere else; fewer than
+    `MIN_POINTS` points is an `InputError` naming the file.
     """
     from ..errors import InputError
+    from ..geometry.meshio import load_object
 
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{what} file not found", p)
-    ext = p.suffix.lower()
-    if ext not in CLOUD_EXTENSIONS:
-        raise InputError(f"{what}: unsupported extension {p.suffix!r}; expected one of {', '.join(CLOUD_EXTENSIONS)}", p)
-    try:
-        if ext in (".pcd", ".xyz", ".pts"):
-            from .._o3d import o3d
-
-            pts = np.asarray(o3d.io.read_point_cloud(str(p)).points)
-        else:
-            import trimesh
-
-            obj = trimesh.load(p, process=False)
-            if isinstance(obj, trimesh.Scene):
-                obj = obj.to_geometry() if hasattr(obj, "to_geometry") else obj.dump(concatenate=True)
-            pts = np.asarray(obj.vertices)
-    except InputError:
-        raise
-    except Exception as e:
-        raise InputError(f"cannot read {what}: {type(e).__name__}: {e}", p) from None
-    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
-        raise InputError(f"{what} holds no 3-D points (shape {pts.shape})", p)
-    if not np.all(np.isfinite(pts)):
-        raise InputError(f"{what} has {int((~np.isfinite(pts)).any(axis=1).sum())} points with NaN or infinite coordinates", p)
-    return pts.astype(np.float64)
+    obj = load_object(path, normalize=False)
+    pts = np.asarray(obj.points, dtype=np.float64)
+    if len(pts) < MIN_POINTS:
+        raise InputError(f"{what} has {len(pts)} points, at least {MIN_POINTS} needed", obj.path)
+    return pts
 
 
 @app.command("register")
 def register_cmd(
-    source: Path = typer.Option(..., "--source", help="Source cloud (the model), metres: PLY/OBJ/OFF/STL/PCD/XYZ."),
-    target: Path = typer.Option(..., "--target", help="Target cloud (the observation), metres."),
+    source: Path = typer.Option(..., "--source", help="Source cloud (the model), metres: PLY/OBJ/OFF/STL mesh "
+                                "(its vertices) or PLY/PCD/XYZ/PTS/NPY cloud; at least 8 points."),
+    target: Path = typer.Option(..., "--target", help="Target cloud (the observation), metres; at least 8 points."),
     model: Optional[Path] = typer.Option(None, "--model", help="A training run folder (its best.pt) or a checkpoint file."),
     method: Optional[str] = typer.Option(None, "--method", help="A registration method by name: icp, fgr, ransac, "
                                          "teaser, bpnet:RUN, idam:RUN, ..."),

@@ -1,7 +1,7 @@
 """One validated loader for real objects: meshes and point clouds.
 
-Meshes: PLY, OBJ, OFF, STL (trimesh). Point clouds: PLY without faces, PCD (Open3D),
-XYZ (text, first three columns), NPY ((n, 3) or (n, >=3) array, no pickle).
+Meshes: PLY, OBJ, OFF, STL (trimesh). Point clouds: PLY without faces, PCD and PTS
+(Open3D), XYZ (text, first three columns), NPY ((n, 3) or (n, >=3) array, no pickle).
 Every problem (missing file, unknown extension, unparsable content, no vertices,
 NaN/inf coordinates, degenerate extent) raises `InputError` naming the file.
 With ``normalize=True`` the object is centred and scaled into the unit sphere exactly
@@ -21,7 +21,7 @@ from ..errors import InputError
 from .sampling import normalize_unit_sphere as _normalize
 
 MESH_EXTS = (".ply", ".obj", ".off", ".stl")
-CLOUD_EXTS = (".ply", ".pcd", ".xyz", ".npy")
+CLOUD_EXTS = (".ply", ".pcd", ".xyz", ".pts", ".npy")
 
 
 @dataclass
@@ -52,10 +52,99 @@ def normalize_unit_sphere(x: np.ndarray) -> tuple[np.ndarray, float]:
     return _normalize(x)
 
 
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def _ply_header(p: Path) -> tuple[str, list[tuple[str, int, list[tuple]]], int]:
+    """``(format, [(element, count, properties)], header bytes)`` of a PLY file.
+
+    A property is ``("scalar", type)`` or ``("list", count type, item type)``.
+    """
+    with open(p, "rb") as fh:
+        head = fh.read(1 << 16)
+    if not head.startswith(b"ply"):
+        raise InputError("not a PLY file (it does not start with 'ply')", p)
+    end = head.find(b"end_header")
+    if end < 0:
+        raise InputError("truncated or malformed PLY header (no 'end_header' line)", p)
+    nl = head.find(b"\n", end)
+    header_len = len(head) if nl < 0 else nl + 1
+    fmt, elements = "", []
+    for raw in head[:end].decode("ascii", "replace").splitlines():
+        parts = raw.split()
+        if not parts:
+            continue
+        if parts[0] == "format" and len(parts) > 1:
+            fmt = parts[1]
+        elif parts[0] == "element" and len(parts) == 3:
+            try:
+                elements.append((parts[1], int(parts[2]), []))
+            except ValueError:
+                raise InputError(f"malformed PLY header line {raw.strip()!r}", p) from None
+        elif parts[0] == "property" and elements:
+            if len(parts) >= 5 and parts[1] == "list":
+                elements[-1][2].append(("list", parts[2], parts[3]))
+            elif len(parts) >= 3:
+                elements[-1][2].append(("scalar", parts[1]))
+    return fmt, elements, header_len
+
+
+def _row_complete(tokens: list[str], props: list[tuple]) -> bool:
+    """Whether an ASCII PLY row holds every property its element declares."""
+    i = 0
+    for prop in props:
+        if prop[0] == "list":
+            if i >= len(tokens):
+                return False
+            try:
+                i += 1 + int(float(tokens[i]))
+            except ValueError:
+                return False
+        else:
+            i += 1
+        if i > len(tokens):
+            return False
+    return True
+
+
+def check_ply(p: Path) -> None:
+    """Raise `InputError` saying "truncated" when a PLY file ends before the data its
+    header declares (a cut-off download or copy), instead of a parser's generic error."""
+    fmt, elements, header_len = _ply_header(p)
+    declared = ", ".join(f"element {name} {n}" for name, n, _ in elements)
+    if fmt == "ascii":
+        with open(p, "rb") as fh:
+            fh.seek(header_len)
+            rows = [r for r in fh.read().split(b"\n") if r.strip()]
+        need = sum(n for _, n, _ in elements)
+        if len(rows) < need:
+            raise InputError(f"truncated PLY file: the header declares {declared} ({need} data rows), "
+                             f"the file ends after {len(rows)}", p)
+        if elements and need:
+            last = [e for e in elements if e[1] > 0][-1]
+            if not _row_complete(rows[need - 1].split(), last[2]):
+                raise InputError(f"truncated PLY file: its last {last[0]} row is cut off", p)
+    elif fmt.startswith("binary") and all(prop[0] == "scalar" for _, _, props in elements for prop in props):
+        try:
+            need = sum(n * sum(_PLY_SIZES[prop[1]] for prop in props) for _, n, props in elements)
+        except KeyError:
+            return  # unknown type: trimesh reports it
+        have = p.stat().st_size - header_len
+        if have < need:
+            raise InputError(f"truncated PLY file: the header declares {declared} ({need} bytes of data), "
+                             f"the file holds {have}", p)
+
+
 def _load_mesh_or_ply_cloud(p: Path):
+    if p.suffix.lower() == ".ply":
+        check_ply(p)
     try:
         obj = trimesh.load(p, process=False)
     except Exception as e:  # trimesh raises many types on corrupt input
+        if p.suffix.lower() == ".ply" and "unexpected length" in str(e):
+            raise InputError("truncated or corrupt binary PLY file: its data does not match the sizes "
+                             "its header declares", p) from None
         raise InputError(f"cannot parse {p.suffix[1:].upper()} file: {type(e).__name__}: {e}", p) from None
     if isinstance(obj, trimesh.Scene):
         geoms = list(obj.dump()) if obj.geometry else []
@@ -87,6 +176,12 @@ def _load_pcd(p: Path) -> np.ndarray:
     return np.asarray(pc.points, dtype=float)
 
 
+def _load_pts(p: Path) -> np.ndarray:
+    from .._o3d import o3d
+
+    return np.asarray(o3d.io.read_point_cloud(str(p), format="pts").points, dtype=float)
+
+
 def _load_xyz(p: Path) -> np.ndarray:
     try:
         a = np.loadtxt(p, dtype=float, ndmin=2)
@@ -111,8 +206,33 @@ def _load_npy(p: Path) -> np.ndarray:
     return a[:, :3].astype(float)
 
 
+def check_input_file(p: Path, what: str = "file") -> None:
+    """Raise `InputError` naming ``p`` unless it is a readable regular file: says which of
+    missing, broken symbolic link, symbolic-link loop, folder or unreadable it is."""
+    import errno
+
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        if p.is_symlink():
+            raise InputError(f"{what} not found: broken symbolic link to {os.readlink(p)}", p) from None
+        raise InputError(f"{what} not found", p) from None
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise InputError(f"{what} is a symbolic link loop (the links point at each other)", p) from None
+        raise InputError(f"cannot access {what}: {e.strerror}", p) from None
+    import stat as _stat
+
+    if _stat.S_ISDIR(st.st_mode):
+        raise InputError(f"{what} expected, found a folder", p)
+    if not _stat.S_ISREG(st.st_mode):
+        raise InputError(f"{what} is not a regular file", p)
+    if not os.access(p, os.R_OK):
+        raise InputError(f"{what} is not readable (permission denied)", p)
+
+
 def load_object(path: str | os.PathLike, normalize: bool = True) -> LoadedObject:
-    """Load a mesh (PLY, OBJ, OFF, STL) or a point cloud (PLY, PCD, XYZ, NPY), validated.
+    """Load a mesh (PLY, OBJ, OFF, STL) or a point cloud (PLY, PCD, XYZ, PTS, NPY), validated.
 
     Args:
         path: the file; ``data:REL`` paths resolve into the shared data folder.
@@ -124,10 +244,7 @@ def load_object(path: str | os.PathLike, normalize: bool = True) -> LoadedObject
     from ..paths import resolve_data_path
 
     p = resolve_data_path(path)
-    if not p.exists():
-        raise InputError("object file not found", p)
-    if p.is_dir():
-        raise InputError("object file expected, found a folder", p)
+    check_input_file(p, "object file")
     ext = p.suffix.lower()
     if ext not in MESH_EXTS + CLOUD_EXTS:
         raise InputError(
@@ -142,6 +259,8 @@ def load_object(path: str | os.PathLike, normalize: bool = True) -> LoadedObject
         pts = _load_pcd(p)
     elif ext == ".xyz":
         pts = _load_xyz(p)
+    elif ext == ".pts":
+        pts = _load_pts(p)
     else:
         pts = _load_npy(p)
     if len(pts) == 0:
