@@ -187,8 +187,14 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
     p = resolve_checkpoint(path)
     try:
         ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, KeyError, AttributeError, TypeError) as e:
-        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+    except Exception as e:  # noqa: BLE001 - untrusted bytes make the unpickler raise anything (IndexError...)
+        text = str(e)
+        if isinstance(e, pickle.UnpicklingError) and "Unsupported global" in text:
+            # torch's own text suggests weights_only=False, i.e. running the file's code: not our advice
+            raise InputError("refused: the file contains objects other than tensors (unsafe to load)", p) from None
+        if "WeightsUnpickler error:" in text:  # keep only the cause, not torch's advice around it
+            text = text.split("WeightsUnpickler error:", 1)[1].strip()
+        msg = text.splitlines()[0].strip() if text.strip() else type(e).__name__
         raise InputError(f"not a readable checkpoint (corrupt, truncated or not a torch file): {msg[:200]}", p) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"not an autosynth registration checkpoint (missing format tag {CHECKPOINT_FORMAT!r})", p)
