@@ -229,8 +229,10 @@ def _stage_search(cfg, opts, out, stages, sets, log) -> None:
                 f"  eta {_hms(eta)}" if isinstance(eta, (int, float)) else "")
             bar.update(task, completed=int(p.get("done", 0)), total=int(p.get("total", 0)) or None, info=info)
 
-        run_search(cfg, target=opts.target, out=search_dir, strategy="evolution",
-                   resume=(search_dir / "journal.jsonl").exists(), progress=on_progress)
+        res = run_search(cfg, target=opts.target, out=search_dir, strategy="evolution",
+                         resume=(search_dir / "journal.jsonl").exists(), progress=on_progress)
+    for w in res.warnings:
+        log(f"  warning: {w}")
     best = aio.read_json(search_dir / "best_policy.json", "best policy")
     aio.write_json(out / "best_policy.json", best)
     stages.mark("search", best=best, seconds=time.perf_counter() - t0)

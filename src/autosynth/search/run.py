@@ -21,7 +21,6 @@ import copy
 import datetime
 import os
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -32,7 +31,7 @@ from .. import seeding
 from ..config import diff_configs
 from ..errors import InputError
 from ..io import provenance, write_json, write_text
-from ..paths import resolve_data_path
+from ..paths import require_data_path, resolve_data_path
 from .evolution import Job, as_label_space
 from .executors import Executor, make_executor, resolve_fitness
 from .journal import JOURNAL_NAME, Journal, read_journal
@@ -41,7 +40,8 @@ from .strategies import check_search_config, make_strategy
 
 DEFAULT_FITNESS = "autosynth.fitness:run_trial"
 #: config keys that only say *how* a run executes; they may change on --resume
-EXECUTION_KEYS = ("device", "threads", "search.executor", "search.workers", "search.ray_address")
+EXECUTION_KEYS = ("device", "threads", "search.executor", "search.workers", "search.ray_address",
+                  "search.ray_resources")
 
 
 @dataclass
@@ -119,13 +119,17 @@ def prepare_config(config: dict[str, Any], target: str | os.PathLike | None = No
 
     if s.get("executor") not in EXECUTORS:
         raise InputError(f"unknown executor {s.get('executor')!r}; valid executors: {', '.join(sorted(EXECUTORS))}")
+    if s.get("executor") == "ray":
+        from .executors import ray_task_options
+
+        ray_task_options(s.get("ray_resources"))
     if int(s.get("workers", 1)) < 1:
         raise InputError(f"--workers must be at least 1, got {s.get('workers')}")
     if int(s.get("retries", 0)) < 0:
         raise InputError(f"search.retries must be >= 0, got {s.get('retries')}")
     tpath = (cfg.get("target") or {}).get("path")
-    if tpath is not None and not resolve_data_path(tpath).exists():
-        raise InputError("target object not found", resolve_data_path(tpath))
+    if tpath is not None:
+        require_data_path(tpath, "target object", "--target MESH")
     resolve_fitness(s["fitness"])
     return cfg
 
@@ -221,16 +225,15 @@ def run_search(config: dict[str, Any], target: str | os.PathLike | None = None, 
     strat = make_strategy(space, s, run_seed)
     jpath = out / JOURNAL_NAME
     jr = read_journal(jpath)
-    notes = list(jr.warnings)
-    for w in jr.warnings:
-        warnings.warn(w, stacklevel=2)
+    notes = list(jr.warnings)  # returned (SearchResult.warnings) and shown once by the caller
     try:
         strat.replay(jr.records)
     except (ValueError, KeyError) as e:
         raise InputError(f"journal does not match this search ({e})", jpath) from None
     records = list(jr.records)
     # the executor last (a Ray instance may start): bad input is reported before any file is written
-    ex = ex_obj or make_executor(s["executor"], int(s.get("workers", 1)), s.get("ray_address"))
+    opts = {"resources": s.get("ray_resources")} if s["executor"] == "ray" and not ex_obj else {}
+    ex = ex_obj or make_executor(s["executor"], int(s.get("workers", 1)), s.get("ray_address"), **opts)
     try:
         out.mkdir(parents=True, exist_ok=True)
         if not (out / "config.yaml").exists() or not resume:
@@ -247,8 +250,8 @@ def run_search(config: dict[str, Any], target: str | os.PathLike | None = None, 
     if not tcfg.get("threads"):  # 0 = "all cores": split them between the workers
         if ex.name == "local":
             tcfg["threads"] = ex.threads
-        elif ex.name == "ray":
-            tcfg["threads"] = 1  # one Ray CPU per task
+        elif ex.name == "ray":  # the CPUs each Ray task reserves
+            tcfg["threads"] = max(1, int(getattr(ex, "options", {}).get("num_cpus", 1)))
     tpath = (cfg.get("target") or {}).get("path")
     tstr = None if tpath is None else str(resolve_data_path(tpath))
     to_policy = lambda labels: dict(zip(space.ops, (int(v) for v in labels)))  # noqa: E731
