@@ -2,14 +2,19 @@
 
 Each command lives in its own module of this package and registers itself on `app`.
 Exit status: 0 on success, 2 for bad input (`InputError`, usage errors), 1 for anything
-else, 130 when interrupted. Set ``AUTOSYNTH_DEBUG=1`` for full tracebacks.
+else, 130 when interrupted (SIGINT, Ctrl-C), 143 when terminated (SIGTERM). Both signals
+unwind the command the same way (a `KeyboardInterrupt`), so what a command does on
+Ctrl-C (a search records its finished trials and writes its outputs) it also does on
+SIGTERM. Set ``AUTOSYNTH_DEBUG=1`` for full tracebacks.
 """
 
 from __future__ import annotations
 
 import importlib
 import os
+import signal
 import sys
+import threading
 
 import click
 import typer
@@ -63,8 +68,57 @@ def _load_commands() -> None:
         _loaded = True
 
 
+_terminated = False
+
+
+def _on_sigterm(signum, frame) -> None:
+    """SIGTERM unwinds like Ctrl-C (cleanup and outputs run); later ones are only noted."""
+    global _terminated
+    if _terminated:
+        return  # already unwinding: let the cleanup finish (a group kill may send several)
+    _terminated = True
+    raise KeyboardInterrupt("terminated (SIGTERM)")
+
+
+def install_signal_handlers() -> dict:
+    """SIGTERM -> `KeyboardInterrupt` (exit 143), and SIGINT -> `KeyboardInterrupt` (exit
+    130) even when this process was started with SIGINT ignored (``cmd &`` in a shell
+    script does that), so ``kill -INT`` stops a search at any moment, not only after
+    a library happens to install a handler. Returns the previous handlers."""
+    global _terminated
+    _terminated = False
+    if sys.platform == "win32" or threading.current_thread() is not threading.main_thread():  # pragma: no cover
+        return {}
+    old = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    return old
+
+
+def _restore_signal_handlers(old: dict) -> None:
+    for sig, handler in old.items():
+        if handler is not None:
+            signal.signal(sig, handler)
+
+
+def _interrupted_exit() -> None:
+    if _terminated:
+        typer.echo("terminated", err=True)
+        sys.exit(143)
+    typer.echo("interrupted", err=True)
+    sys.exit(130)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console-script entry point."""
+    old_handlers = install_signal_handlers()
+    try:
+        return _main(argv)
+    finally:  # a caller in the same process (tests, notebooks) gets its own handlers back
+        _restore_signal_handlers(old_handlers)
+
+
+def _main(argv: list[str] | None) -> int:
     _load_commands()
     debug = os.environ.get("AUTOSYNTH_DEBUG", "") not in ("", "0")
     try:
@@ -72,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         # typer (non-standalone) *returns* the code of typer.Exit and of Ctrl-C (130)
         if isinstance(rv, int) and not isinstance(rv, bool) and rv != 0:
             if rv == 130:
-                typer.echo("interrupted", err=True)
+                _interrupted_exit()
             sys.exit(rv)
     except InputError as e:
         if debug:
@@ -85,8 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     except click.exceptions.Exit as e:
         sys.exit(e.exit_code)
     except (click.exceptions.Abort, KeyboardInterrupt):
-        typer.echo("interrupted", err=True)
-        sys.exit(130)
+        _interrupted_exit()
     except click.exceptions.ClickException as e:
         e.show()
         sys.exit(e.exit_code)
