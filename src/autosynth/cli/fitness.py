@@ -18,7 +18,9 @@ def fitness_cmd(
     target: Optional[str] = typer.Option(None, "--target", help="Target object (mesh or point cloud; any units, it is normalised). Default: the preset's target.path (the Stanford bunny)."),
     preset: str = PresetOpt,
     seed: Optional[int] = typer.Option(None, "--seed", help="Trial seed (default: the preset's seed). D_syn, initialisation and batches derive from it."),
-    out: Path = typer.Option(..., "--out", help="Trial JSON to write (fitness = mean Chamfer on the target x 10^3, lower is better)."),
+    out: Path = typer.Option(..., "--out", help="Trial JSON to write (fitness = mean Chamfer on the target x 10^3, "
+                             "lower is better); an existing file is refused unless --force."),
+    force: bool = typer.Option(False, "--force", help="Replace --out if it exists."),
     device: Optional[str] = typer.Option(None, "--device", help="auto | cpu | cuda | cuda:N (default: the preset's device)."),
     sets: Optional[list[str]] = SetOpt,
 ) -> None:
@@ -32,7 +34,7 @@ def fitness_cmd(
 
     from ..errors import InputError
     from ..fitness import run_trial
-    from ..io import check_writable, write_json
+    from ..io import check_new_output, write_json
     from ..policy import Policy
     from ..target import make_target
 
@@ -45,8 +47,13 @@ def fitness_cmd(
     seed_v = int(cfg.get("seed", 0) if seed is None else seed)
     if seed_v < 0:
         raise InputError(f"--seed must be >= 0, got {seed_v}")
-    check_writable(out)
-    tgt = target or cfg["target"]["path"]
+    check_new_output(out, force)
+    if target is None:
+        from ..paths import require_data_path
+
+        tgt = str(require_data_path(cfg["target"]["path"], "target object", "--target MESH"))
+    else:
+        tgt = target
     # validate the target before any long work (cached for the trial)
     make_target(tgt, int(cfg["target"]["rotations"]), int(cfg["target"]["points"]), int(cfg["target"].get("seed", 0) or 0))
 

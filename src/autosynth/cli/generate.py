@@ -43,12 +43,14 @@ def generate(
     union: Optional[str] = typer.Option(None, "--union", help="fast (merge meshes, the paper's) | boolean (manifold3d) [default: synth.union]."),
     space: Optional[str] = typer.Option(None, "--space", help="Search-space YAML (label -> magnitude table) [default: synth.space or built-in]."),
     gallery: Optional[Path] = typer.Option(None, "--gallery", help="Also write a PNG gallery of the first shapes."),
-    out: Path = typer.Option(..., "--out", help="Output HDF5 file (points (N, P, 3) float32, unit sphere)."),
+    out: Path = typer.Option(..., "--out", help="Output HDF5 file (points (N, P, 3) float32, unit sphere); "
+                             "an existing file is refused unless --force."),
+    force: bool = typer.Option(False, "--force", help="Replace --out (and --gallery) if they exist."),
     preset: str = PresetOpt,
     sets: Optional[list[str]] = SetOpt,
 ) -> None:
     """Generate D_syn(P): N shapes from a policy, P area-uniform points each, normalised to the unit sphere."""
-    from ..io import check_writable
+    from ..io import check_new_output
 
     cfg = load_config(preset, sets)
     sc = cfg["synth"]
@@ -60,9 +62,9 @@ def generate(
     w = int(workers if workers is not None else sc.get("workers", 1))
     nrm = bool(normals if normals is not None else sc.get("normals", False))
     un = str(union if union is not None else sc.get("union", "fast"))
-    check_writable(out)
+    check_new_output(out, force)
     if gallery is not None:
-        check_writable(gallery)
+        check_new_output(gallery, force, "--gallery")
     if n < 1 or p < 1 or w < 1 or s < 0:
         raise InputError(f"need --num-shapes >= 1, --points >= 1, --workers >= 1 and --seed >= 0; "
                          f"got {n}, {p}, {w}, {s}")

@@ -40,7 +40,7 @@ def pipeline_cmd(
 ) -> None:
     """Search the best policy on TARGET, train BPNet and IDAM on its data, evaluate on BOP scenes, write RUN/report.md."""
     from ..errors import InputError
-    from ..paths import resolve_data_path
+    from ..paths import require_data_path
     from ..pipeline import PipelineOptions, run_pipeline
 
     cfg = load_config(preset, sets)
@@ -50,7 +50,14 @@ def pipeline_cmd(
         cfg["pipeline"]["ablations"] = True
     if (bop_root is None) != (dataset is None):
         raise InputError("--bop-root and --dataset go together")
-    tgt = target if target is not None else resolve_data_path(cfg["target"]["path"])
+    # preset defaults point into the checkout's shared data: say what to pass without it
+    tgt = target if target is not None else require_data_path(cfg["target"]["path"], "target object", "--target MESH")
+    if bop_root is None:
+        for name, models in cfg["pipeline"]["render"].items():
+            require_data_path(models, f"object models for the rendered {name} scenes",
+                              "--bop-root ROOT --dataset NAME (a BOP dataset to evaluate on)")
+    if cfg["pipeline"]["ablations"] and designed is None:
+        require_data_path(cfg["pipeline"]["designed"], "designed mesh folder", "--designed MESH_DIR")
     cfg["target"]["path"] = str(Path(tgt).resolve())
     opts = PipelineOptions(
         target=Path(tgt),

@@ -45,14 +45,16 @@ def train_cmd(
 
     if net not in ("bpnet", "idam"):
         get_net(net)  # raises InputError listing the valid names for unknown ones
-    from ..paths import resolve_data_path
+    from ..paths import require_data_path, resolve_data_path
     from ..registration.pairs import BOP_PREFIX
 
     cfg = load_config(preset, sets)
     if device is not None:
         cfg["device"] = device
     if not data.startswith(BOP_PREFIX):  # bop:... is checked by the BOP reader, with its own messages
-        data = resolve_data_path(data)  # "data:common_meshes" = the shared data folder
+        if data.startswith("data:"):  # "data:common_meshes" = the shared data folder
+            require_data_path(data, "training data", "--data D.h5|MESH_DIR|POLICY.json")
+        data = resolve_data_path(data)
         if not data.exists():
             raise InputError("training data not found (expected D.h5, a mesh folder, POLICY.json or "
                              "bop:ROOT/DATASET/SPLIT)", data)
