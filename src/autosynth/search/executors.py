@@ -266,32 +266,69 @@ class LocalExecutor(Executor):
 
     def shutdown(self):
         if self._pool is not None:
-            # terminate running trials now (Ctrl-C or end): their results are not needed
+            # terminate running trials now (Ctrl-C, SIGTERM or end): their results are not
+            # needed. Workers first, then the pool: a worker still starting would otherwise
+            # find the pool's semaphores gone and print a traceback.
             procs = list(getattr(self._pool, "_processes", {}).values())
-            self._pool.shutdown(wait=False, cancel_futures=True)
             for p in procs:
                 if p.is_alive():
                     p.terminate()
             for p in procs:
                 p.join(timeout=5)
+            self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
         self._futures.clear()
 
 
+#: the ``search.ray_resources`` keys: options of ``ray.remote`` for each trial task
+RAY_RESOURCE_KEYS = ("num_cpus", "num_gpus", "memory", "resources")
+
+
+def ray_task_options(resources: dict | None) -> dict[str, Any]:
+    """``ray.remote`` options of a trial task from ``search.ray_resources`` (validated).
+
+    Default one CPU, no GPU. ``memory`` is bytes (null: no reservation), ``resources``
+    a mapping of custom resource names to amounts.
+    """
+    res = dict(resources or {})
+    unknown = sorted(set(res) - set(RAY_RESOURCE_KEYS))
+    if unknown:
+        raise InputError(f"search.ray_resources: unknown key(s) {', '.join(unknown)}; valid: {', '.join(RAY_RESOURCE_KEYS)}")
+    opts: dict[str, Any] = {"num_cpus": 1.0}
+    for key in ("num_cpus", "num_gpus", "memory"):
+        v = res.get(key)
+        if v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise InputError(f"search.ray_resources.{key} must be a number >= 0, got {v!r}")
+        opts[key] = int(v) if key == "memory" else float(v)
+    custom = res.get("resources") or {}
+    if not isinstance(custom, dict) or not all(
+            isinstance(k, str) and isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0
+            for k, v in custom.items()):
+        raise InputError(f"search.ray_resources.resources must map resource names to amounts >= 0, got {custom!r}")
+    if custom:
+        opts["resources"] = {k: float(v) for k, v in custom.items()}
+    return opts
+
+
 @register_executor("ray")
 class RayExecutor(Executor):
-    """Each trial is a Ray task (``num_cpus=1``, no Ray-side retries: the runner retries).
+    """Each trial is a Ray task (no Ray-side retries: the runner retries).
 
     ``ray_address``: ``auto`` or ``HOST:PORT`` of an existing cluster; None starts a
     local instance with ``workers`` CPUs. If Ray is already initialised in this process
     (e.g. by a test or a notebook), that instance is used. At most ``workers`` tasks
-    are in flight. A task whose worker dies is reported with ``died=True, alone=True``
-    (Ray knows which task it was). Requires the ``ray`` extra.
+    are in flight. ``resources`` (``search.ray_resources``) is what each task reserves:
+    ``num_cpus`` (default 1), ``num_gpus``, ``memory``, custom ``resources``. A task whose
+    worker dies is reported with ``died=True, alone=True`` (Ray knows which task it
+    was). Requires the ``ray`` extra.
     """
 
     name = "ray"
 
-    def __init__(self, workers: int = 2, ray_address: str | None = None):
+    def __init__(self, workers: int = 2, ray_address: str | None = None, resources: dict | None = None):
+        self.options = ray_task_options(resources)  # bad values are reported before Ray starts
         try:
             import ray
         except ImportError:
@@ -308,7 +345,7 @@ class RayExecutor(Executor):
             else:
                 ray.init(num_cpus=self.capacity, include_dashboard=False, log_to_driver=False)
             self._started = True
-        self._remote = ray.remote(num_cpus=1, max_retries=0)(execute_trial)
+        self._remote = ray.remote(max_retries=0, **self.options)(execute_trial)
         self._refs: dict[Any, Hashable] = {}
 
     def submit(self, key, fitness, policy, target, config, seed):
@@ -345,7 +382,8 @@ class RayExecutor(Executor):
             self.ray.shutdown()
 
 
-def make_executor(name: str, workers: int = 2, ray_address: str | None = None) -> Executor:
+def make_executor(name: str, workers: int = 2, ray_address: str | None = None, **options: Any) -> Executor:
+    """The executor ``name``; ``options`` go to its factory (``resources=`` for ``ray``)."""
     if name not in EXECUTORS:
         raise InputError(f"unknown executor {name!r}; valid executors: {', '.join(sorted(EXECUTORS))}")
-    return EXECUTORS[name](workers=workers, ray_address=ray_address)
+    return EXECUTORS[name](workers=workers, ray_address=ray_address, **options)
