@@ -1,0 +1,294 @@
+"""Bad input that used to slip through (issue 15): each case exits 2 with a message that
+names the file and the problem, and leaves no output behind."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import stat
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from autosynth import config as C
+from autosynth import io as aio
+from autosynth.errors import InputError
+from autosynth.geometry.meshio import load_object
+from autosynth.search.journal import Journal
+
+from conftest import BUNNY_SMALL, run_cli
+
+LABELS = "2,2,2,2,2,2,2,2,2,2,2"
+
+
+def cli(capsys, *argv):
+    """The console entry point in-process: (exit status, stdout, stderr)."""
+    from autosynth.cli import main
+
+    try:
+        main(list(argv))
+        code = 0
+    except SystemExit as e:
+        code = int(e.code or 0)
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+# ---- silent overwrite ----------------------------------------------------------------------
+
+def test_generate_refuses_an_existing_out_unless_force(tmp_path, capsys):
+    out = tmp_path / "mine.h5"
+    out.write_bytes(b"an unrelated file")
+    args = ["generate", "--labels", LABELS, "--num-shapes", "2", "--points", "16", "--out", str(out), "--preset", "smoke"]
+    code, _, err = cli(capsys, *args)
+    assert code == 2 and "mine.h5" in err and "already exists" in err and "--force" in err, err
+    assert out.read_bytes() == b"an unrelated file"
+    code, _, err = cli(capsys, *args, "--force")
+    assert code == 0, err
+    assert out.read_bytes()[:8] == b"\x89HDF\r\n\x1a\n"
+
+
+def test_fitness_refuses_an_existing_out(tmp_path, capsys):
+    out = tmp_path / "trial.json"
+    out.write_text("{}")
+    code, _, err = cli(capsys, "fitness", "--labels", LABELS, "--target", str(BUNNY_SMALL), "--preset", "smoke",
+                       "--out", str(out))
+    assert code == 2 and "trial.json" in err and "already exists" in err and "--force" in err, err
+    assert out.read_text() == "{}"
+
+
+# ---- exit 1 where it should be 2 -----------------------------------------------------------
+
+def _random_bytes(path: Path, seed: int) -> Path:
+    g = random.Random(seed)
+    path.write_bytes(bytes(g.getrandbits(8) for _ in range(3000)))
+    return path
+
+
+def test_random_bytes_as_model_are_exit_2_naming_the_file(tmp_path, capsys):
+    from autosynth.registration.models import read_checkpoint
+
+    # seed 17 makes torch's unpickler raise IndexError, 11 "pop from empty list"
+    for seed in (17, 11, 0):
+        ckpt = _random_bytes(tmp_path / f"random{seed}.pt", seed)
+        with pytest.raises(InputError, match=f"random{seed}.pt.*not a readable checkpoint"):
+            read_checkpoint(ckpt)
+    a = tmp_path / "a.xyz"
+    np.savetxt(a, np.random.default_rng(0).normal(size=(40, 3)))
+    code, _, err = cli(capsys, "register", "--model", str(tmp_path / "random17.pt"), "--source", str(a), "--target", str(a))
+    assert code == 2 and "random17.pt" in err and "Traceback" not in err, err
+
+
+def test_checkpoint_with_objects_is_refused_without_torchs_advice(tmp_path):
+    import fractions
+
+    import torch
+
+    from autosynth.registration.models import read_checkpoint
+
+    bad = tmp_path / "objects.pt"
+    torch.save({"format": "x", "w": torch.zeros(2), "obj": fractions.Fraction(1, 3)}, bad)
+    with pytest.raises(InputError) as e:
+        read_checkpoint(bad)
+    msg = str(e.value)
+    assert "objects.pt" in msg and "refused: the file contains objects other than tensors (unsafe to load)" in msg
+    assert "weights_only" not in msg and "Re-running" not in msg
+
+
+@pytest.fixture
+def deep_policy(tmp_path):
+    p = tmp_path / "deep.json"
+    p.write_text('{"a":' * 10000 + "1" + "}" * 10000)
+    return p
+
+
+@pytest.mark.parametrize("command", ["generate", "fitness", "show"])
+def test_deeply_nested_policy_json_is_exit_2(tmp_path, capsys, deep_policy, command):
+    out = tmp_path / ("x.png" if command == "show" else "x.h5" if command == "generate" else "x.json")
+    argv = {"generate": ["generate", "--policy", str(deep_policy), "--num-shapes", "2", "--points", "16"],
+            "fitness": ["fitness", "--policy", str(deep_policy), "--target", str(BUNNY_SMALL)],
+            "show": ["show", str(deep_policy)]}[command]
+    code, _, err = cli(capsys, *argv, "--out", str(out), "--preset", "smoke")
+    assert code == 2 and "deep.json" in err and "nested too deeply" in err, err
+    assert not out.exists()
+
+
+def test_space_and_preset_folders_and_deep_yaml_are_exit_2(tmp_path, capsys):
+    folder = tmp_path / "space.yaml"
+    folder.mkdir()
+    out = tmp_path / "d.h5"
+    base = ["generate", "--labels", LABELS, "--num-shapes", "2", "--points", "16", "--out", str(out)]
+    code, _, err = cli(capsys, *base, "--space", str(folder), "--preset", "smoke")
+    assert code == 2 and "space.yaml" in err and "folder" in err, err
+    code, _, err = cli(capsys, *base, "--preset", str(folder))
+    assert code == 2 and "space.yaml" in err and "folder" in err, err
+    deep = tmp_path / "deep.yaml"
+    deep.write_text("[" * 10000 + "]" * 10000)
+    code, _, err = cli(capsys, *base, "--space", str(deep), "--preset", "smoke")
+    assert code == 2 and "deep.yaml" in err and "nested too deeply" in err, err
+    assert not out.exists()
+
+
+# ---- validation ----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("item,match", [
+    ("fitness.iterations=3.5", "expected an integer, got 3.5"),
+    ("fitness.iterations=true", "expected an integer, got true"),
+    ("fitness.iterations=null", "expected an integer, got null"),
+    ("fitness.lr=true", "expected a number, got true"),
+    ("synth.normals=1", "expected true or false, got 1"),
+    ("synth.union=3", "expected a string, got 3"),
+    ("surrogate.widths=[16, 1.5]", "list items must be an integer"),
+    ("surrogate.widths=16", "expected a list"),
+    ("search.ray_resources.num_gpus=yes", "expected a number"),
+])
+def test_set_values_must_have_the_presets_types(item, match):
+    with pytest.raises(InputError, match=match):
+        C.load_preset("quick", [item])
+
+
+def test_values_of_the_right_type_still_pass():
+    cfg = C.load_preset("quick", ["fitness.lr=1", "fitness.iterations=7", "search.ray_address=127.0.0.1:6379",
+                                  "search.ray_resources.num_gpus=1", "search.toy.optimum=[1,2,3,4,5,6,7,8,0,1,2]",
+                                  "registration.pairs.max_rotation_deg=180"])
+    assert cfg["fitness"]["lr"] == 1 and cfg["search"]["ray_address"] == "127.0.0.1:6379"
+    for name in C.available_presets():  # the shipped presets agree with their own schema
+        assert C.check_types(C.load_preset(name)) == []
+
+
+def test_a_preset_file_is_held_to_the_same_types(tmp_path, capsys):
+    import yaml
+
+    cfg = C.load_preset("smoke")
+    cfg["fitness"]["iterations"] = 3.5
+    cfg["synth"]["normals"] = "yes"
+    p = tmp_path / "mine.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    with pytest.raises(InputError) as e:
+        C.load_preset(str(p))
+    msg = str(e.value)
+    assert "mine.yaml" in msg and "fitness.iterations: expected an integer, got 3.5" in msg
+    assert "synth.normals: expected true or false, got 'yes'" in msg
+    code, _, err = cli(capsys, "generate", "--labels", LABELS, "--out", str(tmp_path / "d.h5"), "--preset", str(p))
+    assert code == 2 and "fitness.iterations" in err, err
+
+
+# ---- messages ------------------------------------------------------------------------------
+
+def _cloud(path: Path, n: int) -> Path:
+    np.savetxt(path, np.random.default_rng(n).normal(size=(n, 3)))
+    return path
+
+
+@pytest.mark.parametrize("n", [1, 5])
+@pytest.mark.parametrize("method", ["icp", "model"])
+def test_register_needs_8_points_and_names_the_file(tmp_path, capsys, n, method):
+    few = _cloud(tmp_path / f"few{n}.xyz", n)
+    ok = _cloud(tmp_path / "ok.xyz", 50)
+    pick = ["--method", "icp"] if method == "icp" else ["--model", str(tmp_path / "never-read.pt")]
+    out = tmp_path / "r.json"
+    code, _, err = cli(capsys, "register", *pick, "--source", str(few), "--target", str(ok), "--json", str(out))
+    assert code == 2 and f"few{n}.xyz" in err and f"has {n} points, at least 8 needed" in err, err
+    assert not out.exists()
+
+
+def test_register_reads_with_the_one_loader(tmp_path, capsys):
+    ok = _cloud(tmp_path / "ok.xyz", 50)
+    folder = tmp_path / "folder.ply"
+    folder.mkdir()
+    empty = tmp_path / "empty.ply"
+    empty.write_bytes(b"")
+    loop = tmp_path / "loop.ply"
+    os.symlink(tmp_path / "loop2.ply", loop)
+    os.symlink(loop, tmp_path / "loop2.ply")
+    for path, want in ((folder, "found a folder"), (empty, "empty (0 bytes)"), (loop, "symbolic link loop"),
+                       (tmp_path / "none.ply", "not found")):
+        code, _, err = cli(capsys, "register", "--method", "icp", "--source", str(path), "--target", str(ok))
+        assert code == 2 and path.name in err and want in err, (path, err)
+        assert "Not a ply file" not in err
+
+
+def _truncations(tmp_path: Path) -> list[Path]:
+    """An ASCII PLY cut in its face list, one cut mid-line, and a cut binary PLY."""
+    full = BUNNY_SMALL.read_bytes()
+    out = []
+    for frac in (0.6, 0.999):  # faces missing (0.6 loaded silently before), last line cut
+        p = tmp_path / f"ascii{frac}.ply"
+        p.write_bytes(full[:int(len(full) * frac)])
+        out.append(p)
+    p = tmp_path / "half_vertices.ply"
+    header_end = full.index(b"end_header\n") + len(b"end_header\n")
+    p.write_bytes(full[:header_end + 2000])  # inside the vertex list: 'setting an array element' before
+    out.append(p)
+    m = trimesh.load(BUNNY_SMALL, process=False)
+    binary = trimesh.exchange.ply.export_ply(m, encoding="binary")
+    p = tmp_path / "binary.ply"
+    p.write_bytes(binary[: len(binary) // 2])
+    out.append(p)
+    return out
+
+
+def test_truncated_ply_says_truncated(tmp_path, capsys):
+    for p in _truncations(tmp_path):
+        with pytest.raises(InputError, match=f"{p.name}: truncated"):
+            load_object(p)
+    assert len(load_object(BUNNY_SMALL).mesh.faces) > 0  # the whole file still loads
+    ok = _cloud(tmp_path / "ok.xyz", 50)
+    code, _, err = cli(capsys, "register", "--method", "icp", "--source", str(tmp_path / "ascii0.6.ply"), "--target", str(ok))
+    assert code == 2 and "truncated" in err and "ascii0.6.ply" in err, err
+
+
+def test_out_onto_a_folder_names_the_path(tmp_path, capsys):
+    folder = tmp_path / "a_folder"
+    folder.mkdir()
+    for argv in (["generate", "--labels", LABELS, "--num-shapes", "2", "--points", "16", "--preset", "smoke"],
+                 ["fitness", "--labels", LABELS, "--target", str(BUNNY_SMALL), "--preset", "smoke"],
+                 ["show", str(BUNNY_SMALL), "--preset", "smoke"]):
+        code, _, err = cli(capsys, *argv, "--out", str(folder))
+        assert code == 2 and "a_folder" in err and "folder" in err, (argv, err)
+
+
+def test_cut_off_journal_line_warns_once_without_a_python_warning(tmp_path):
+    out = tmp_path / "run"
+    toy = "autosynth.search.toy:fitness"
+    args = ["search", "--preset", "smoke", "--target", str(BUNNY_SMALL), "--fitness", toy, "--set", "search.toy.work=0",
+            "--trials", "6", "--population", "3", "--executor", "serial", "--seed", "2", "--out", str(out)]
+    assert run_cli(*args).returncode == 0
+    j = out / "journal.jsonl"
+    text = j.read_text()
+    j.write_text(text[: len(text) - 25])
+    r = run_cli(*args, "--resume")
+    assert r.returncode == 0, r.stderr
+    both = r.stdout + r.stderr
+    assert both.count("is cut off") == 1, both
+    assert "Warning" not in both and "run.py" not in both and "src/autosynth" not in both, both
+
+
+# ---- artefacts follow the umask -------------------------------------------------------------
+
+@pytest.mark.parametrize("mask", [0o022, 0o002, 0o077])
+def test_artefacts_follow_the_umask(tmp_path, mask):
+    old = os.umask(mask)
+    try:
+        aio.write_json(tmp_path / "a.json", {"x": 1})
+        aio.write_text(tmp_path / "b.txt", "x")
+        with Journal(tmp_path / "journal.jsonl") as j:
+            j.append({"trial": 0})
+    finally:
+        os.umask(old)
+    want = 0o666 & ~mask
+    for name in ("a.json", "b.txt", "journal.jsonl"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == want, (name, oct(want))
+
+
+def test_no_warnings_module_noise_from_helpers():
+    # the umask helper reads /proc without changing the mask
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        before = os.umask(0o022)
+        os.umask(before)
+        assert aio.current_umask() == before
