@@ -64,7 +64,7 @@ def _ply_header(p: Path) -> tuple[str, list[tuple[str, int, list[tuple]]], int]:
     with open(p, "rb") as fh:
         head = fh.read(1 << 16)
     if not head.startswith(b"ply"):
-        raise InputError("not a PLY file (it does not start with 'ply')", p)
+        raise InputError("cannot parse PLY file: it does not start with 'ply' (not a PLY file)", p)
     end = head.find(b"end_header")
     if end < 0:
         raise InputError("truncated or malformed PLY header (no 'end_header' line)", p)
