@@ -3,7 +3,6 @@ names the file and the problem, and leaves no output behind."""
 
 from __future__ import annotations
 
-import json
 import os
 import random
 import stat
@@ -285,8 +284,7 @@ def test_artefacts_follow_the_umask(tmp_path, mask):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == want, (name, oct(want))
 
 
-def test_no_warnings_module_noise_from_helpers():
-    # the umask helper reads /proc without changing the mask
+def test_current_umask_reads_without_changing_it():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         before = os.umask(0o022)
