@@ -50,6 +50,11 @@ search:               # Algorithm 1 (issue 4)
   executor: local     # serial | local | ray
   workers: 2          # trials run at once (local processes or Ray tasks)
   ray_address: null   # auto | HOST:PORT of a Ray cluster; null starts a local Ray instance
+  ray_resources:      # what each Ray trial task reserves on the cluster (ray.remote options)
+    num_cpus: 1.0     # CPUs per trial (threads: 0 gives the trial this many torch threads)
+    num_gpus: 0.0     # GPUs per trial (1.0 on a GPU cluster: the trial's device auto picks it)
+    memory: null      # bytes of memory per trial, null = no reservation
+    resources: {}     # custom resources per trial, e.g. {big_node: 1}
   retries: 1          # extra attempts for a trial that raises, returns NaN or whose worker dies
   fitness: "autosynth.fitness:run_trial"  # module:function (policy, target, config, seed) -> dict with 'fitness'
   gallery: 8        # shapes of the best policy in gallery.png (0 = none)
