@@ -140,6 +140,52 @@ def test_outlier_sweep_documented_success_rate(outlier_ratio):
     assert ok == 8
 
 
+def test_source_nearest_matches_loop():
+    g = rng(6, "s2t")
+    a, b = g.normal(size=(25, 4)), g.normal(size=(17, 4))
+    got = F.source_nearest(a, b)
+    want = [(i, int(np.argmin(np.linalg.norm(b - a[i], axis=1)))) for i in range(25)]
+    assert got.tolist() == [list(w) for w in want]
+
+
+def _mirror_case(seed):
+    """Correspondences on the ape: 12 true ones, a mirror-image matching of 40 (consistent
+    in every pairwise distance, explained by no rotation) and 60 random outliers."""
+    g = rng(seed, "mirror")
+    pts = make_case(seed, "full").source
+    d = F.diameter(pts)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=int(g.integers(1 << 30))).as_matrix()
+    T[:3, 3] = g.uniform(-0.1, 0.1, 3)
+    M = np.eye(4)
+    M[:3, :3] = T[:3, :3] @ np.diag([-1.0, 1.0, 1.0])  # a reflection, then the pose
+    M[:3, 3] = T[:3, 3]
+    idx = g.choice(len(pts), 112, replace=False)
+    a = pts[idx]
+    b = np.empty_like(a)
+    b[:12] = F.transform(a[:12], T)
+    b[12:52] = F.transform(a[12:52], M)
+    b[52:] = T[:3, 3] + g.uniform(-d / 2, d / 2, size=(60, 3))
+    b += g.normal(scale=0.002 * d, size=b.shape)
+    return a, b, T, d
+
+
+def test_mirror_clique_is_rejected_and_the_rigid_one_found():
+    # Pairwise distances cannot tell a reflection from a rotation: the maximum clique is
+    # the 40 mirrored matches, which plain TEASER++ (max_cliques=1) then cannot fit.
+    # Found on the LM-O ape, whose FPFH matches include such a mirror set (issue 16).
+    for seed in range(3):
+        a, b, T, d = _mirror_case(seed)
+        plain = TE.solve_correspondences(a, b, 0.01 * d, max_cliques=1)
+        assert set(plain.clique.tolist()) >= set(range(12, 52)), "the mirror set is the maximum clique"
+        assert pose_errors(plain.T, T)[0] > 10
+        sol = TE.solve_correspondences(a, b, 0.01 * d, max_cliques=8)
+        r, t = pose_errors(sol.T, T)
+        assert r < 2.0 and t < 0.01 * d, (seed, r, t)
+        assert len(set(sol.inliers.tolist()) & set(range(12))) >= 10 and sol.round > 1
+        assert len(sol.candidates) == sol.searches >= 2
+
+
 # ------------------------------------------------------------------ whole method
 def test_clean_pair_from_clouds_fpfh():
     meth = get_method("teaser")
@@ -196,3 +242,19 @@ def test_factory_validates_parameters():
         get_method("teaser", noise_ratio=-1)
     m = get_method("teaser", noise_ratio=0.02, diameter=0.1)
     assert m.name == "teaser" and m.noise_ratio == 0.02
+    with pytest.raises(InputError, match="max_cliques"):
+        get_method("teaser", max_cliques=0)
+    with pytest.raises(InputError, match="rigid_fraction"):
+        get_method("teaser", rigid_fraction=1.5)
+
+
+def test_depth_views_as_ransac():
+    # issue 16: on camera depth views of the ape plain TEASER++ with mutual matches
+    # recovered 4/10 where RANSAC on the same FPFH recovered 10/10; with RANSAC's
+    # putative set, its voxel and the mirror-clique rejection: 9/10 (10 views, bench_global)
+    ok = 0
+    for seed in (0, 1, 2, 3):  # plain TEASER++ failed on all four
+        case = make_case(seed, "render")
+        res = get_method("teaser").register(case.source, case.target)
+        ok += success(res.pose, case) and not res.failed
+    assert ok >= 3

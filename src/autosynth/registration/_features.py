@@ -226,6 +226,15 @@ def mutual_nearest(feat_a: np.ndarray, feat_b: np.ndarray) -> np.ndarray:
     return np.stack([i[keep], ab[keep]], axis=1).astype(np.int64)
 
 
+def source_nearest(feat_a: np.ndarray, feat_b: np.ndarray) -> np.ndarray:
+    """Index pairs (Na, 2) ``(i, j)``: for every ``a_i`` its nearest ``b_j`` in feature space
+    (the putative set of Open3D's RANSAC on feature matches without the mutual filter)."""
+    if len(feat_a) == 0 or len(feat_b) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    _, ab = cKDTree(feat_b).query(feat_a, k=1)
+    return np.stack([np.arange(len(feat_a)), ab], axis=1).astype(np.int64)
+
+
 def target_nearest(feat_a: np.ndarray, feat_b: np.ndarray) -> np.ndarray:
     """Index pairs (Nb, 2) ``(i, j)``: for every ``b_j`` its nearest ``a_i`` in feature space."""
     if len(feat_a) == 0 or len(feat_b) == 0:

@@ -4,9 +4,10 @@ T-RO 2020), implemented from the paper in NumPy with python-igraph for the maxim
 Pipeline of `Teaser.register(source, target)`:
 
 1. both clouds are voxel down-sampled (``voxel_ratio`` x diameter), normals and FPFH
-   (Open3D) are computed, and putative correspondences are the mutual nearest
-   neighbours in feature space (at most ``max_correspondences``, best descriptor
-   distance first);
+   (Open3D) are computed, and putative correspondences are every source point's nearest
+   target feature, the set Open3D's RANSAC uses (``mutual=True``: mutual nearest
+   neighbours only, as TEASER++'s FPFH example; at most ``max_correspondences``, best
+   descriptor distance first);
 2. translation- and rotation-invariant measurements (TIMs, ``b_j - b_i`` vs ``a_j - a_i``)
    give a pairwise-consistency graph: i and j are consistent when
    ``| ||b_j - b_i|| - ||a_j - a_i|| | <= 2 beta`` (scale known to be 1);
@@ -18,21 +19,29 @@ Pipeline of `Teaser.register(source, target)`:
 4. the rotation is the truncated-least-squares (TLS) estimate over the clique's TIMs
    by graduated non-convexity (GNC, Yang et al. RA-L 2020), with TIM bound ``2 beta``;
 5. the translation is the TLS estimate of ``b_i - R a_i``, one axis at a time, by
-   adaptive voting (exact 1D TLS over the interval arrangement), bound ``beta``.
+   adaptive voting (exact 1D TLS over the interval arrangement), bound ``beta``;
+6. mirror cliques (not in TEASER++): pairwise distances do not tell a reflection from a
+   rotation, and on objects with a near symmetry plane the maximum clique of FPFH
+   matches is often a mirror-image matching that no rotation fits (issue 16). When fewer
+   than ``rigid_fraction`` of the clique survive stages 4-5, its other members are removed
+   and the clique search repeated (at most ``max_cliques`` searches); each search's pose is
+   refined by ICP and the one explaining most of the target is kept. ``max_cliques=1``,
+   ``mutual=True``, ``spacing_floor=2.5`` is the earlier plain TEASER++.
 
 ``beta`` (the noise bound) is ``noise_ratio`` x diameter, where the diameter is the
 source's (estimated from the cloud when not given), scaled up with the voxel when the
-voxel is enlarged to 2.5 x the source's point spacing. The result is flagged
+voxel is enlarged to ``spacing_floor`` x the source's point spacing (default 0: the
+voxel is ``voxel_ratio`` x diameter, as RANSAC's). The result is flagged
 ``failed=True`` when the maximum clique has fewer than ``min_inliers``
 correspondences, when the final pose explains less than ``min_score`` of the target, or
 when the input is degenerate (collinear / planar).
 
-Measured success rates (documented in the README, asserted in ``tests/test_teaser.py``):
+Measured success rates (docs/baselines.md, asserted in ``tests/test_teaser.py``):
 on the LM-O ape (obj 1), 100 correspondences with noise 0.5% of the diameter and
 0 / 50 / 90% random outliers, every one of 8 random poses is recovered (rotation error
-< 2 deg, translation < 1% of the diameter); from clouds (FPFH, 2000 points) 9/10 full
-pairs, 9/10 60% plane cuts and 4/10 camera depth views are recovered, and every miss is
-flagged ``failed`` (``benchmarks/bench_global.py --sweep``).
+< 2 deg, translation < 1% of the diameter); from clouds (FPFH, 2000 points) 10/10 60%
+plane cuts and 9/10 camera depth views (plain TEASER++: 9/10 and 4/10; RANSAC on the same
+features 10/10 and 10/10), every miss flagged ``failed``.
 """
 
 from __future__ import annotations
@@ -294,41 +303,32 @@ def adaptive_voting(values: np.ndarray, bound: float) -> tuple[float, np.ndarray
 @dataclasses.dataclass
 class TeaserSolution:
     """``T`` (4, 4) target-from-source; ``clique`` and ``inliers`` index the correspondences;
-    ``clique_exact`` is False when the clique search hit its node budget."""
+    ``clique_exact`` is False when the clique search hit its node budget; ``round`` is the
+    clique search that gave this solution and ``searches`` how many were run."""
 
     T: np.ndarray
     clique: np.ndarray
     inliers: np.ndarray
     rotation_iterations: int
     clique_exact: bool = True
+    round: int = 1
+    searches: int = 1
+    candidates: list = dataclasses.field(default_factory=list, repr=False)
 
 
-def solve_correspondences(
-    src: np.ndarray,
-    dst: np.ndarray,
-    noise_bound: float,
-    gnc_factor: float = 1.4,
-    max_iterations: int = 100,
-    max_rotation_tims: int = 20000,
-    seed: int = 0,
-    clique_budget: int = 200_000,
-) -> TeaserSolution:
-    """TEASER++ on given correspondences ``dst_i ~ R src_i + t`` (both (N, 3), metres).
+def _rigid_solve(src: np.ndarray, dst: np.ndarray, clique: np.ndarray, noise_bound: float, gnc_factor: float,
+                 max_iterations: int, max_rotation_tims: int, seed: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """GNC-TLS rotation over the clique's TIMs, then adaptive-voting translation.
 
-    ``noise_bound`` (beta) bounds the inlier error of one correspondence. The rotation
-    uses the complete graph of TIMs among the clique (a seeded random subset of
-    ``max_rotation_tims`` of them when the clique is large).
+    Returns ``(T (4, 4), inliers (K,) indices into the correspondences, GNC iterations)``;
+    the inliers are the clique members within ``noise_bound`` of the translation vote on
+    every axis.
     """
-    src = np.asarray(src, dtype=np.float64)
-    dst = np.asarray(dst, dtype=np.float64)
-    n = len(src)
-    edges = consistency_edges(src, dst, noise_bound)
-    clique, exact = max_clique_search(n, edges, clique_budget)
     if len(clique) < 2:
         T = np.eye(4)
         if len(clique) == 1:
             T[:3, 3] = dst[clique[0]] - src[clique[0]]
-        return TeaserSolution(T, clique, clique.copy(), 0, exact)
+        return T, clique.copy(), 0
     i, j = np.triu_indices(len(clique), k=1)
     if len(i) > max_rotation_tims:
         pick = make_rng(seed, "teaser-tims").choice(len(i), size=max_rotation_tims, replace=False)
@@ -345,7 +345,60 @@ def solve_correspondences(
         inl &= m
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
-    return TeaserSolution(T, clique, clique[inl], gnc.iterations, exact)
+    return T, clique[inl], gnc.iterations
+
+
+def solve_correspondences(
+    src: np.ndarray,
+    dst: np.ndarray,
+    noise_bound: float,
+    gnc_factor: float = 1.4,
+    max_iterations: int = 100,
+    max_rotation_tims: int = 20000,
+    seed: int = 0,
+    clique_budget: int = 200_000,
+    max_cliques: int = 1,
+    rigid_fraction: float = 0.5,
+) -> TeaserSolution:
+    """TEASER++ on given correspondences ``dst_i ~ R src_i + t`` (both (N, 3), metres).
+
+    ``noise_bound`` (beta) bounds the inlier error of one correspondence. The rotation
+    uses the complete graph of TIMs among the clique (a seeded random subset of
+    ``max_rotation_tims`` of them when the clique is large).
+
+    Mirror cliques: pairwise distances are also preserved by reflections, so on an object
+    with a near symmetry plane the maximum clique can be a mirror-image matching that no
+    rotation fits (seen on the LM-O ape: cliques of 53-64 FPFH matches that an improper
+    transform explains completely and the best rotation only in part, next to 3-9 true
+    matches). With ``max_cliques`` > 1, when fewer than ``rigid_fraction`` of a clique's
+    members survive the rotation and translation stages, those that did not are removed
+    from the graph and the maximum clique is searched again (at most ``max_cliques``
+    searches). The solution with the most final inliers is returned; every search's
+    solution is in its ``candidates`` (for a verification against the clouds, as
+    `Teaser.register` does). ``max_cliques=1`` is plain TEASER++.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    n = len(src)
+    edges = consistency_edges(src, dst, noise_bound)
+    active = np.ones(n, dtype=bool)
+    found: list[TeaserSolution] = []
+    for rnd in range(max(1, int(max_cliques))):
+        sub_edges = edges[active[edges[:, 0]] & active[edges[:, 1]]] if rnd else edges
+        clique, exact = max_clique_search(n, sub_edges, clique_budget)
+        clique = clique[active[clique]]
+        if rnd and len(clique) < 3:
+            break
+        T, inliers, iters = _rigid_solve(src, dst, clique, noise_bound, gnc_factor, max_iterations,
+                                         max_rotation_tims, seed)
+        found.append(TeaserSolution(T, clique, inliers, iters, exact, rnd + 1))
+        if len(inliers) >= rigid_fraction * len(clique) or len(clique) < 3:
+            break
+        active[np.setdiff1d(clique, inliers)] = False
+    best = max(found, key=lambda x: len(x.inliers))  # first of the largest
+    best.searches = len(found)
+    best.candidates = found
+    return best
 
 
 # ---------------------------------------------------------------------------- method
@@ -363,10 +416,15 @@ class Teaser:
             TEASER++ examples: voxel centres of two samplings differ by up to a voxel).
             With half a voxel most true matches are pairwise inconsistent and the largest
             clique is often made of outliers.
-        max_correspondences: keep at most this many mutual matches (lowest descriptor
-            distance first), default 500.
-        mutual: keep only mutual nearest neighbours in feature space (default True, as
-            TEASER++'s FPFH examples); False = each target point's nearest source feature.
+        max_correspondences: keep at most this many matches (lowest descriptor distance
+            first), default 500.
+        mutual: keep only mutual nearest neighbours in feature space (True, as TEASER++'s
+            FPFH example); default False = each source point's nearest target feature, the
+            putative set of Open3D's RANSAC (2-4x more true matches on depth views).
+        max_cliques, rigid_fraction: mirror-clique rejection (module docstring, stage 6);
+            defaults 8 and 0.8; ``max_cliques=1`` = plain TEASER++.
+        spacing_floor: the voxel is at least this x the source's median point spacing
+            (default 0 = off, the voxel RANSAC uses; 2.5 before issue 16).
         min_inliers: a maximum clique smaller than this gives ``failed=True`` (default 5).
         gnc_factor, max_iterations: GNC schedule.
         icp: refine with Open3D point-to-plane ICP on the full-resolution source (default
@@ -388,8 +446,11 @@ class Teaser:
     fpfh_ratio: float = 5.0
     noise_ratio: float = 0.03
     max_correspondences: int = 500
-    mutual: bool = True
+    mutual: bool = False
     min_inliers: int = 5
+    max_cliques: int = 8
+    rigid_fraction: float = 0.8
+    spacing_floor: float = 0.0
     gnc_factor: float = 1.4
     max_iterations: int = 100
     icp: bool = True
@@ -405,6 +466,10 @@ class Teaser:
             setattr(self, k, F.as_float(f"teaser.{k}", getattr(self, k)))
         self.gnc_factor = F.as_float("teaser.gnc_factor", self.gnc_factor, low=1.0)
         self.min_score = F.as_float("teaser.min_score", self.min_score, low=0.0, low_open=False, high=1.0)
+        self.rigid_fraction = F.as_float("teaser.rigid_fraction", self.rigid_fraction, high=1.0)
+        self.spacing_floor = F.as_float("teaser.spacing_floor", self.spacing_floor, low=0.0, low_open=False)
+        if int(self.max_cliques) < 1:
+            raise InputError(f"teaser.max_cliques must be at least 1, got {self.max_cliques!r}")
         if int(self.max_correspondences) < 3 or int(self.min_inliers) < 3:
             raise InputError("teaser.max_correspondences and teaser.min_inliers must be at least 3")
 
@@ -421,12 +486,12 @@ class Teaser:
         with timer("features"):
             d = self.diameter or F.diameter(src)
             # never finer than the data: FPFH of a sparse cloud is noise
-            vox = max(self.voxel_ratio * d, 2.5 * F.median_spacing(src))
+            vox = max(self.voxel_ratio * d, self.spacing_floor * F.median_spacing(src))
             beta = self.noise_ratio / self.voxel_ratio * vox
             ps = F.prepare(src, vox, self.normal_ratio * vox, self.fpfh_ratio * vox, orient="none")
             pt = F.prepare(tgt, vox, self.normal_ratio * vox, self.fpfh_ratio * vox, orient="none")
         with timer("match"):
-            pairs = F.mutual_nearest(ps.fpfh, pt.fpfh) if self.mutual else F.target_nearest(ps.fpfh, pt.fpfh)
+            pairs = F.mutual_nearest(ps.fpfh, pt.fpfh) if self.mutual else F.source_nearest(ps.fpfh, pt.fpfh)
             if len(pairs) > self.max_correspondences:
                 fd = np.linalg.norm(ps.fpfh[pairs[:, 0]] - pt.fpfh[pairs[:, 1]], axis=1)
                 pairs = pairs[np.sort(np.argsort(fd, kind="stable")[: self.max_correspondences])]
@@ -437,26 +502,40 @@ class Teaser:
         with timer("solve"):
             sol = solve_correspondences(
                 ps.points[pairs[:, 0]], pt.points[pairs[:, 1]], beta,
-                self.gnc_factor, self.max_iterations, seed=self.seed,
+                self.gnc_factor, self.max_iterations, seed=self.seed, max_cliques=int(self.max_cliques),
+                rigid_fraction=self.rigid_fraction,
             )
-        T = sol.T
-        info.update(clique=int(len(sol.clique)), inliers=int(len(sol.inliers)),
-                    gnc_iterations=sol.rotation_iterations, clique_exact=sol.clique_exact)
-        failed = len(sol.clique) < self.min_inliers or len(sol.inliers) < 3
-        if failed:
+        tol = max(self.icp_ratio * d, beta)
+        # every clique search's solution is a hypothesis; with one search this is plain
+        # TEASER++ (+ ICP); with several, the one explaining most of the target wins
+        cands = [c for c in sol.candidates if len(c.clique) >= self.min_inliers and len(c.inliers) >= 3]
+        if not cands:
+            info.update(clique=int(len(sol.clique)), inliers=int(len(sol.inliers)), clique_searches=sol.searches)
             info["reason"] = (f"maximum clique of {len(sol.clique)} correspondences "
                               f"({len(sol.inliers)} final inliers), {self.min_inliers} needed")
-        else:
+            return RegistrationResult(sol.T, len(sol.clique) / max(1, len(pairs)), timer.total(), timer.timings,
+                                      True, info)
+        best = None
+        for c in cands:
+            T = c.T
+            fit = rmse = None
             if self.icp:
                 with timer("refine"):
                     T, fit, rmse = F.icp_refine(src, pt.pcd, T, self.icp_ratio * d)
-                info.update(icp_fitness=fit, icp_rmse=rmse)
-            explained = F.explained_fraction(T, src, pt.points, max(self.icp_ratio * d, beta))
-            info["explained"] = explained
-            if explained < self.min_score:
-                failed = True
-                info["reason"] = f"pose explains {explained:.3f} of the target, min_score {self.min_score}"
-        score = len(sol.clique) / max(1, len(pairs))
+            with timer("verify"):
+                explained = F.explained_fraction(T, src, pt.points, tol)
+            if best is None or explained > best[0] + 1e-12:
+                best = (explained, T, c, fit, rmse)
+        explained, T, c, fit, rmse = best
+        info.update(clique=int(len(c.clique)), inliers=int(len(c.inliers)),
+                    gnc_iterations=c.rotation_iterations, clique_exact=c.clique_exact,
+                    clique_round=c.round, clique_searches=sol.searches, explained=explained)
+        if fit is not None:
+            info.update(icp_fitness=fit, icp_rmse=rmse)
+        failed = explained < self.min_score
+        if failed:
+            info["reason"] = f"pose explains {explained:.3f} of the target, min_score {self.min_score}"
+        score = len(c.clique) / max(1, len(pairs))
         return RegistrationResult(T, score, timer.total(), timer.timings, failed, info)
 
 
