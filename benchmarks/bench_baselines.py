@@ -39,6 +39,13 @@ ROWS: list[tuple[str, str, dict]] = [
     ("Super4PCS", "super4pcs", {}),
     ("PPF voting + ICP", "ppf", {}),
 ]
+try:  # OpenCV's PPF next to ours when the optional extra `opencv` is installed
+    import cv2
+
+    if hasattr(cv2, "ppf_match_3d"):
+        ROWS.append(("PPF (OpenCV) + ICP", "ppf-opencv", {}))
+except ImportError:
+    pass
 OBJECTS = (1, 6, 9)
 
 

@@ -158,6 +158,7 @@ _BUILTIN = {
     "teaser": "autosynth.registration.teaser",
     "super4pcs": "autosynth.registration.super4pcs",
     "ppf": "autosynth.registration.ppf",
+    "ppf-opencv": "autosynth.registration.ppf_opencv",  # optional extra `opencv`
     "bpnet": "autosynth.registration.bpnet",
     "idam": "autosynth.registration.idam",
 }
