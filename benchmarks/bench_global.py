@@ -6,6 +6,11 @@ an independent sample of the posed model cut by a random plane to 60% of its poi
 Success = rotation < 2 deg and translation < 1% of the diameter. Runtimes are also given
 as a ratio to ICP measured in the same run.
 
+Part 3, ``--super4pcs-scaling``: Super4PCS's pair extraction (pairs at 0.6 d +- 0.02 d)
+on N = 1k / 5k / 20k points of the ape, all pairs (``brute``) against the grid shell query
+(``grid``), checked identical; and Super4PCS seconds per registration pair (60% cut) at
+those N with either pair search, same poses.
+
 Part 2, ``--sweep``: the documented success rates (README "Global registration
 baselines"): TEASER++ on 100 known correspondences with 0 / 50 / 90% outliers; every
 global method on full pairs, 60% cuts and camera depth views, and TEASER++ from clouds
@@ -33,7 +38,7 @@ from autosynth.registration.base import get_method
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_baselines import ROWS  # noqa: E402  (one list of methods for both benchmarks)
 
-GLOBAL = [r for r in ROWS if r[1] in ("teaser", "super4pcs", "ppf")]
+GLOBAL = [r for r in ROWS if r[1] in ("ransac", "teaser", "super4pcs", "ppf", "ppf-opencv")]
 
 
 def _run(method, cases):
@@ -96,13 +101,63 @@ def sweep(pairs: int) -> dict:
     return out
 
 
+def super4pcs_scaling(sizes=(1000, 5000, 20000), pairs: int = 2, brute_max: int = 20000) -> dict:
+    from autosynth.registration import super4pcs as S4
+    from autosynth.registration import _features as F
+
+    out: dict = {"pair_extraction": {}, "registration": {}}
+    for n in sizes:
+        c = make_case(7, "full", source_points=n, target_points=100)
+        d = F.diameter(c.source)
+        row = {}
+        res = {}
+        for meth in ("brute", "grid") if n <= brute_max else ("grid",):
+            t0 = time.perf_counter()
+            res[meth] = S4.pairs_at_distance(c.source, 0.6 * d, 0.02 * d, method=meth)
+            row[f"{meth}_seconds"] = time.perf_counter() - t0
+        row["pairs"] = int(len(res["grid"]))
+        row["same"] = bool(np.array_equal(res["brute"], res["grid"])) if "brute" in res else None
+        out["pair_extraction"][str(n)] = row
+        print(f"pairs at 0.6d+-0.02d, N={n}: {row}", flush=True)
+    for n in sizes:
+        cases = [make_case(1000 + i, "cut", source_points=n, target_points=n, overlap=0.6) for i in range(pairs)]
+        row = {}
+        poses = {}
+        for meth in ("brute", "grid"):
+            m = get_method("super4pcs", pair_search=meth)
+            poses[meth] = []
+            secs = []
+            for c in cases:
+                t0 = time.perf_counter()
+                poses[meth].append(m.register(c.source, c.target).pose)
+                secs.append(time.perf_counter() - t0)
+            row[f"{meth}_seconds_per_pair"] = float(np.mean(secs))
+        row["same_poses"] = bool(all(np.allclose(a, b, atol=1e-9) for a, b in zip(poses["brute"], poses["grid"])))
+        row["success"] = float(np.mean([success(p, c) for p, c in zip(poses["grid"], cases)]))
+        out["registration"][str(n)] = row
+        print(f"super4pcs registration, N={n}: {row}", flush=True)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pairs", type=int, default=2, help="pairs per size in the timing table")
     ap.add_argument("--sweep", action="store_true", help="also measure the documented success rates")
     ap.add_argument("--sweep-pairs", type=int, default=10, help="pairs per sweep setting")
+    ap.add_argument("--super4pcs-scaling", action="store_true", help="only part 3 (Super4PCS pair search scaling)")
+    ap.add_argument("--sizes", default="1000,5000,20000", help="point counts of part 3")
+    ap.add_argument("--brute-max", type=int, default=20000, help="part 3: skip the all-pairs extraction above "
+                    "this many points (its N^2 distances take minutes at 20k on a loaded machine)")
     ap.add_argument("--out", default=str(REPO_ROOT / "benchmarks" / "results" / "global.json"))
     a = ap.parse_args(argv)
+    if a.super4pcs_scaling:
+        res = super4pcs_scaling(tuple(int(x) for x in a.sizes.split(",")), a.pairs, a.brute_max)
+        out = a.out if a.out != ap.get_default("out") else str(REPO_ROOT / "benchmarks" / "results"
+                                                               / "global_super4pcs.json")
+        write_json(out, {**res, "object": "bop_lmo obj_000001 (ape)",
+                         "provenance": provenance(benchmark="bench_global", argv=sys.argv[1:])})
+        print(f"wrote {out}")
+        return
     res = {"timing": timing(a.pairs)}
     print(f"{'points':<8}{'method':<16}{'success':>8}{'failed':>8}{'silent':>8}{'med. rot err':>14}{'s / pair':>10}"
           f"{'x ICP':>8}")

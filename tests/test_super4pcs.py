@@ -62,6 +62,28 @@ def test_congruent_sets_match_brute_force(n, eps):
     assert (0, 1, 2, 3) in got
 
 
+@pytest.mark.parametrize("n,dist,eps", [(2, 0.5, 0.1), (60, 0.3, 0.02), (300, 1.0, 0.05), (800, 0.05, 0.04),
+                                        (900, 1.5, 0.01)])
+def test_pairs_in_shell_match_all_pairs(n, dist, eps):
+    g = rng(8, "shell", n)
+    pts = g.uniform(-1, 1, size=(n, 3))
+    pts[n // 2 :] = np.round(pts[n // 2 :], 1)  # duplicates and pairs at exactly dist +- eps
+    brute = S4.pairs_at_distance(pts, dist, eps, method="brute")
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    want = np.argwhere((np.abs(d - dist) <= eps) & ~np.eye(n, dtype=bool))
+    assert np.array_equal(brute, want)
+    assert np.array_equal(S4.pairs_in_shell(pts, dist, eps), want)
+    assert np.array_equal(S4.pairs_in_shell(pts, dist, eps, cell=eps / 2, chunk=97), want)
+    assert np.array_equal(S4.pairs_at_distance(pts, dist, eps, method="grid"), want)
+
+
+def test_pair_search_is_validated():
+    with pytest.raises(InputError, match="pair_search"):
+        get_method("super4pcs", pair_search="sphere")
+    with pytest.raises(ValueError, match="method"):
+        S4.pairs_at_distance(np.zeros((3, 3)), 1.0, 0.1, method="sphere")
+
+
 def test_select_base_is_coplanar_and_wide():
     case = make_case(0, "full", target_points=500)
     g = rng(8, "base")

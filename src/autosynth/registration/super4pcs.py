@@ -7,7 +7,9 @@ A *base* is four (nearly) coplanar, wide-apart points of the target. Its diagona
 source congruent to the base (up to the tolerance ``eps``) is found as follows:
 
 * all source point pairs at distance ``d1 = |b0 b1| +- eps`` and ``d2 = |b2 b3| +- eps``
-  (vectorised over the ``sample_size`` sample, both orderings);
+  in the ``sample_size`` sample, both orderings (`pairs_at_distance`: every pair for small
+  samples, or `pairs_in_shell`, a grid standing in for the paper's sphere rasterisation,
+  that compares only cells whose distance range meets the shell);
 * Super4PCS's smart indexing: the intermediate points ``p + r1 (q - p)`` of the first
   pair set are hashed in a grid (cell ``2 eps``, each filed under the <= 8 cells its
   eps-ball touches); each pair of the second set looks up only the cell of its own
@@ -130,8 +132,18 @@ def select_base(points: np.ndarray, max_dist: float, eps: float, rng: np.random.
 
 
 # ---------------------------------------------------------------------------- congruent sets
-def pairs_at_distance(points: np.ndarray, dist: float, eps: float) -> np.ndarray:
-    """Ordered index pairs (K, 2) ``(i, j)``, i != j, with ``| ||p_j - p_i|| - dist | <= eps``."""
+def pairs_at_distance(points: np.ndarray, dist: float, eps: float, method: str = "auto") -> np.ndarray:
+    """Ordered index pairs (K, 2) ``(i, j)``, i != j, with ``| ||p_j - p_i|| - dist | <= eps``.
+
+    Sorted by ``(i, j)``. ``method``: ``"brute"`` (every pair, in row blocks),
+    ``"grid"`` (`pairs_in_shell`: the points are filed in a grid and only cells whose
+    distance range meets the shell are compared, as Super4PCS's sphere rasterisation) or
+    ``"auto"`` (grid from 2000 points on, where it was faster). Both give the same array.
+    """
+    if method not in ("auto", "brute", "grid"):
+        raise ValueError(f"method must be auto, brute or grid, got {method!r}")
+    if method == "grid" or (method == "auto" and len(points) >= 2000):
+        return pairs_in_shell(points, dist, eps)
     n = len(points)
     out = []
     for s in range(0, n, 512):
@@ -143,12 +155,81 @@ def pairs_at_distance(points: np.ndarray, dist: float, eps: float) -> np.ndarray
     return np.concatenate(out).astype(np.int64) if out else np.zeros((0, 2), dtype=np.int64)
 
 
+def pairs_in_shell(points: np.ndarray, dist: float, eps: float, cell: float | None = None,
+                   chunk: int = 2_000_000) -> np.ndarray:
+    """`pairs_at_distance` by a grid: point pairs are tested only between cells that can
+    hold a pair in the shell ``[dist - eps, dist + eps]``.
+
+    The points (N, 3) are filed in cubic cells of side ``cell`` (default ``2 eps``). Two
+    cells with centres ``c_a, c_b`` can hold such a pair only if ``| ||c_b - c_a|| - dist |
+    <= eps + sqrt(3) cell``; those cell pairs come from a kd-tree over the occupied cell
+    centres, and only their points are compared (in chunks of ``chunk`` point pairs). The
+    work is the pairs in that thickened shell instead of all N^2; the output itself is
+    still quadratic in N for a fixed relative ``eps``. Returns (K, 2) int64 sorted by (i, j).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    n = len(p)
+    if n < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    h = float(cell) if cell else 2.0 * float(eps)
+    h = max(h, 1e-12)
+    q = np.floor((p - p.min(axis=0)) / h).astype(np.int64)
+    key = _cell_keys(q)
+    order = np.argsort(key, kind="stable")  # points grouped by cell, index order inside
+    first = np.concatenate([[True], key[order][1:] != key[order][:-1]])
+    inv = np.empty(n, dtype=np.int64)
+    inv[order] = np.cumsum(first) - 1
+    cells = q[order][first]
+    count = np.bincount(inv, minlength=len(cells))
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    centre = (cells + 0.5) * h
+    slack = eps + np.sqrt(3.0) * h
+    tree = cKDTree(centre)
+    cp = tree.query_pairs(r=dist + slack, output_type="ndarray").astype(np.int64)
+    if len(cp):
+        cd = np.linalg.norm(centre[cp[:, 1]] - centre[cp[:, 0]], axis=1)
+        cp = cp[cd >= dist - slack]
+    if dist - eps <= np.sqrt(3.0) * h:  # a pair inside one cell can be in the shell
+        same = np.arange(len(cells))
+        cp = np.concatenate([cp, np.stack([same, same], axis=1)])
+    out = []
+    if len(cp):
+        ca, cb = cp[:, 0], cp[:, 1]
+        work = count[ca] * count[cb]
+        bounds = np.searchsorted(np.cumsum(work), np.arange(chunk, int(work.sum()) + chunk, chunk), side="right")
+        lo = 0
+        for hi in np.unique(np.concatenate([bounds, [len(cp)]])):
+            hi = int(min(max(hi, lo + 1), len(cp)))
+            a, b, w = ca[lo:hi], cb[lo:hi], work[lo:hi]
+            lo = hi
+            if w.sum() == 0:
+                continue
+            pair = np.repeat(np.arange(len(a)), w)
+            k = np.arange(int(w.sum())) - np.repeat(np.cumsum(w) - w, w)  # rank inside the cell pair
+            nb = count[b][pair]
+            i = order[start[a][pair] + k // nb]
+            j = order[start[b][pair] + k % nb]
+            dd = np.linalg.norm(p[j] - p[i], axis=1)
+            # a pair inside one cell comes twice (both orders): keep i < j there
+            keep = (np.abs(dd - dist) <= eps) & np.where(a[pair] == b[pair], i < j, True)
+            out.append(np.stack([i[keep], j[keep]], axis=1))
+            if lo >= len(cp):
+                break
+    if not out:
+        return np.zeros((0, 2), dtype=np.int64)
+    pairs = np.concatenate(out)
+    # each unordered pair once: add the other order and sort by (i, j)
+    code = np.sort(np.concatenate([pairs[:, 0] * n + pairs[:, 1], pairs[:, 1] * n + pairs[:, 0]]))
+    return np.stack([code // n, code % n], axis=1).astype(np.int64)
+
+
 def _cell_keys(cells: np.ndarray) -> np.ndarray:
     c = cells.astype(np.int64) + (1 << 20)
     return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
 
 
-def congruent_sets(points: np.ndarray, base: Base, eps: float, angle_tol: float) -> np.ndarray:
+def congruent_sets(points: np.ndarray, base: Base, eps: float, angle_tol: float,
+                   pair_search: str = "auto") -> np.ndarray:
     """All 4-point sets (K, 4) of ``points`` (N, 3) congruent to ``base``, as indices.
 
     A set ``(i, j, k, l)`` matches ``(b0, b1, b2, b3)`` when ``| |p_i p_j| - d1 | <= eps``,
@@ -156,12 +237,12 @@ def congruent_sets(points: np.ndarray, base: Base, eps: float, angle_tol: float)
     ``p_k + r2 (p_l - p_k)`` are within ``eps``, and the angle between ``p_j - p_i`` and
     ``p_l - p_k`` is within ``angle_tol`` radians of the base's. Intermediate points are
     matched by grid hashing (Super4PCS), so the search is linear in the number of pairs
-    (plus a sort).
+    (plus a sort); ``pair_search`` is `pairs_at_distance`'s ``method``.
     Rows are sorted lexicographically.
     """
     pts = np.asarray(points, dtype=np.float64)
-    P1 = pairs_at_distance(pts, base.d1, eps)
-    P2 = pairs_at_distance(pts, base.d2, eps)
+    P1 = pairs_at_distance(pts, base.d1, eps, pair_search)
+    P2 = pairs_at_distance(pts, base.d2, eps, pair_search)
     if len(P1) == 0 or len(P2) == 0:
         return np.zeros((0, 4), dtype=np.int64)
     e1 = pts[P1[:, 0]] + base.r1 * (pts[P1[:, 1]] - pts[P1[:, 0]])
@@ -228,6 +309,9 @@ class Super4PCS:
         terminate_lcp: stop early at this LCP (default 0.95).
         icp: refine with Open3D point-to-plane ICP (target normals estimated) within the LCP
             tolerance (default True).
+        pair_search: how pairs at a base's diagonal length are found in the sample:
+            ``"auto"`` (default), ``"brute"`` (all pairs) or ``"grid"`` (`pairs_in_shell`);
+            the same pairs either way.
         seed: seed of the random samples and bases.
     """
 
@@ -243,6 +327,7 @@ class Super4PCS:
     min_lcp: float = 0.6
     terminate_lcp: float = 0.95
     icp: bool = True
+    pair_search: str = "auto"
     seed: int = 0
     name: str = "super4pcs"
 
@@ -257,6 +342,8 @@ class Super4PCS:
         self.min_lcp = F.as_float("super4pcs.min_lcp", self.min_lcp, low=0.0, low_open=False, high=1.0)
         if int(self.sample_size) < 4 or int(self.verify_size) < 4:
             raise InputError("super4pcs.sample_size and verify_size must be at least 4")
+        if self.pair_search not in ("auto", "brute", "grid"):
+            raise InputError(f"super4pcs.pair_search must be auto, brute or grid, got {self.pair_search!r}")
         if int(self.min_bases) < 1 or int(self.max_bases) < int(self.min_bases):
             raise InputError("super4pcs needs 1 <= min_bases <= max_bases")
 
@@ -297,7 +384,7 @@ class Super4PCS:
             n_bases += 1
             with timer("congruent"):
                 angle_tol = 2.0 * np.arcsin(min(1.0, eps / min(base.d1, base.d2)))
-                quads = congruent_sets(S, base, eps, angle_tol)
+                quads = congruent_sets(S, base, eps, angle_tol, self.pair_search)
             if len(quads) == 0:
                 continue
             n_cand += len(quads)
