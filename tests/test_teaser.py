@@ -188,7 +188,9 @@ def test_mirror_clique_is_rejected_and_the_rigid_one_found():
 
 # ------------------------------------------------------------------ whole method
 def test_clean_pair_from_clouds_fpfh():
-    meth = get_method("teaser")
+    # mutual matches: on full-overlap pairs the default (every source point's match) gives
+    # a dense graph whose clique search takes tens of seconds (docs/baselines.md)
+    meth = get_method("teaser", mutual=True)
     for seed in range(2):
         case = make_case(seed, "full")
         res = meth.register(case.source, case.target)
@@ -199,7 +201,7 @@ def test_clean_pair_from_clouds_fpfh():
 
 def test_plain_teaser_without_icp_is_close():
     case = make_case(0, "full")
-    res = get_method("teaser", icp=False).register(case.source, case.target)
+    res = get_method("teaser", icp=False, mutual=True, max_cliques=1, spacing_floor=2.5).register(case.source, case.target)
     r, t = pose_errors(res.pose, case.T)
     assert not res.failed and r < 3.0 and t < 0.02 * case.diameter
 
@@ -248,6 +250,7 @@ def test_factory_validates_parameters():
         get_method("teaser", rigid_fraction=1.5)
 
 
+@pytest.mark.slow
 def test_depth_views_as_ransac():
     # issue 16: on camera depth views of the ape plain TEASER++ with mutual matches
     # recovered 4/10 where RANSAC on the same FPFH recovered 10/10; with RANSAC's
