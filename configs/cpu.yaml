@@ -149,7 +149,10 @@ eval:                 # BOP evaluation (issue 6); lengths relative to the object
     voxel_ratio: 0.03     # down-sampling voxel and feature scale
     noise_ratio: 0.03     # noise bound beta
     max_correspondences: 500
-    mutual: true          # mutual nearest FPFH matches (false: every target point's match)
+    mutual: false         # false: every source point's nearest target FPFH (RANSAC's set); true: mutual
+    max_cliques: 8        # clique searches when a clique is not rigid (mirror cliques; 1 = plain TEASER++)
+    rigid_fraction: 0.8   # a clique is rigid when this fraction survives rotation + translation
+    spacing_floor: 0.0    # voxel >= this x the source's point spacing (0: the voxel RANSAC uses)
     min_inliers: 5
     icp: true             # point-to-plane refinement (false = plain TEASER++)
     icp_ratio: 0.02       # ICP distance threshold
@@ -166,6 +169,7 @@ eval:                 # BOP evaluation (issue 6); lengths relative to the object
     verify_size: 200      # target points scoring each candidate
     min_bases: 10
     terminate_lcp: 0.95
+    pair_search: auto     # pairs at a diagonal's length: auto | brute (all pairs) | grid (shell cells)
     diameter: null
   ppf:                  # Drost PPF voting + ICP (issue 8); lengths x d
     dist_ratio: 0.05      # distance step and sampling voxel
@@ -179,6 +183,21 @@ eval:                 # BOP evaluation (issue 6); lengths relative to the object
     cluster_angle_deg: 24.0
     cluster_ratio: 0.1
     icp_ratio: 0.03
+    diameter: null
+  ppf-opencv:           # OpenCV's PPF3DDetector + ICP (issue 16, extra `opencv`); same steps as ppf
+    dist_ratio: 0.05
+    angle_bins: 30
+    ref_fraction: 0.2
+    min_score: 0.6
+    icp: true
+    refine_top: 3
+    target_normals: auto
+    cluster_ratio: 0.1
+    icp_ratio: 0.03
+    icp_iterations: 100   # OpenCV ICP: iterations, tolerance, rejection scale, pyramid levels
+    icp_tolerance: 0.005
+    icp_rejection_scale: 2.5
+    icp_levels: 4
     diameter: null
   render:               # `autosynth render-bop`: scenes rendered from real object models
     objects: [data:bop_lmo/models, data:bop_tudl/models]
