@@ -224,3 +224,48 @@ def test_two_threads_bitwise_determinism(data_dir):
     b = run_trial(POLICY, None, cfg, seed=8)
     assert a["threads"] == 2
     assert a["fitness"] == b["fitness"] and a["curve"] == b["curve"]
+
+
+# ----------------------------------------------------------------------------- fidelity
+def test_score_read_from_a_longer_run_equals_the_shorter_trial(data_dir):
+    """Constant-LR Adam + a batch stream fixed by (seed, iteration): the fitness scored at
+    iteration 6 of a 14-iteration run is the 6-iteration trial's fitness to the last bit."""
+    short = run_trial(POLICY, None, _smoke("fitness.iterations=6"), seed=3)
+    mid = run_trial(POLICY, None, _smoke("fitness.iterations=10"), seed=3)
+    long = run_trial(POLICY, None, _smoke("fitness.iterations=14"), seed=3, score_at=[6, 10, 99])
+    assert long["fitness_at"] == {"6": short["fitness"], "10": mid["fitness"], "14": long["fitness"]}
+    assert short["fitness_at"] == {"6": short["fitness"]} and short["resumed_from"] == 0
+    # scoring on the way does not perturb training
+    plain = run_trial(POLICY, None, _smoke("fitness.iterations=14"), seed=3)
+    assert plain["fitness"] == long["fitness"] and plain["curve"] == long["curve"]
+
+
+def test_resume_from_checkpoint_equals_an_uninterrupted_trial(data_dir, tmp_path):
+    ck = tmp_path / "t.ckpt"
+    first = run_trial(POLICY, None, _smoke("fitness.iterations=5"), seed=2, checkpoint=ck)
+    assert ck.is_file() and first["resumed_from"] == 0
+    cont = run_trial(POLICY, None, _smoke("fitness.iterations=12"), seed=2, resume=ck,
+                     checkpoint=tmp_path / "t12.ckpt", score_at=[3, 8])
+    whole = run_trial(POLICY, None, _smoke("fitness.iterations=12"), seed=2, score_at=[8])
+    assert cont["resumed_from"] == 5
+    assert cont["fitness"] == whole["fitness"]
+    assert cont["fitness_at"] == {"8": whole["fitness_at"]["8"], "12": whole["fitness"]}
+    again = run_trial(POLICY, None, _smoke("fitness.iterations=15"), seed=2, resume=tmp_path / "t12.ckpt")
+    assert again["fitness"] == run_trial(POLICY, None, _smoke("fitness.iterations=15"), seed=2)["fitness"]
+
+
+def test_resume_rejects_a_foreign_or_broken_checkpoint(data_dir, tmp_path):
+    ck = tmp_path / "t.ckpt"
+    run_trial(POLICY, None, _smoke("fitness.iterations=4"), seed=2, checkpoint=ck)
+    with pytest.raises(InputError, match="another policy"):
+        run_trial(POLICY, None, _smoke("fitness.iterations=8"), seed=3, resume=ck)
+    with pytest.raises(InputError, match="another policy"):
+        run_trial(POLICY, None, _smoke("fitness.iterations=8", "fitness.lr=0.01"), seed=2, resume=ck)
+    with pytest.raises(InputError, match="beyond"):
+        run_trial(POLICY, None, _smoke("fitness.iterations=3"), seed=2, resume=ck)
+    bad = tmp_path / "bad.ckpt"
+    bad.write_text("not a checkpoint")
+    with pytest.raises(InputError, match="bad.ckpt"):
+        run_trial(POLICY, None, _smoke("fitness.iterations=8"), seed=2, resume=bad)
+    with pytest.raises(InputError, match="not found"):
+        run_trial(POLICY, None, _smoke("fitness.iterations=8"), seed=2, resume=tmp_path / "none.ckpt")

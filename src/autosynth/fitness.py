@@ -19,7 +19,7 @@ import math
 import multiprocessing
 import os
 import time
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -81,13 +81,28 @@ def trial_threads(config: Mapping[str, Any]) -> int:
 
 # ----------------------------------------------------------------------------- training
 def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int, lr: float, seed: int,
-                    device: str = "cpu", log_every: int = 25, progress: Progress | None = None) -> dict[str, Any]:
+                    device: str = "cpu", log_every: int = 25, progress: Progress | None = None,
+                    score_at: Sequence[int] = (), on_score: Callable[[int, Any], None] | None = None,
+                    start_iteration: int = 0, optimizer_state: Mapping[str, Any] | None = None,
+                    keep_optimizer: bool = False) -> dict[str, Any]:
     """Train ``model`` in place on ``data`` (N, P, 3) float32 with Adam and Chamfer loss.
 
     Batches are drawn epoch by epoch from a permutation stream ``seeding.rng(seed,
     "batches")`` (without replacement within an epoch). Returns ``curve`` (list of
     ``{"iteration", "train_chamfer"}``, the mean batch loss x1e3 over each window of
     ``log_every`` iterations), ``seconds``, ``iters_per_s`` and ``final_loss`` (x1e3).
+
+    The learning rate is constant and the batch of iteration t depends only on ``seed``
+    and t, so iteration t of a long run is the same computation as the last iteration of
+    a t-iteration run. ``on_score(t, model)`` is called after iteration t for every t in
+    ``score_at`` (the model is put back into training mode afterwards; scoring in eval
+    mode under ``no_grad`` changes neither the weights nor the BatchNorm statistics).
+
+    Continuation: ``start_iteration`` > 0 with the ``optimizer_state`` saved after that
+    many iterations (``keep_optimizer=True`` returns it as ``optimizer_state``) and the
+    model holding the weights of then continues the run to ``iterations``: the batch
+    stream is replayed up to ``start_iteration`` without computing anything, so the
+    continued run is the same computation as one uninterrupted run.
     """
     import torch
 
@@ -103,13 +118,26 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
     x_all = torch.from_numpy(np.array(data, dtype=np.float32)).to(device)
     # foreach: one multi-tensor update per step instead of a dozen small ops per parameter
     opt = torch.optim.Adam(model.parameters(), lr=float(lr), foreach=True)
+    start = int(start_iteration)
+    if start < 0 or start > int(iterations):
+        raise InputError(f"start_iteration must be in [0, iterations={iterations}], got {start}")
+    if start and optimizer_state is None:
+        raise InputError("continuing a run (start_iteration > 0) needs its optimizer_state")
+    if optimizer_state is not None:
+        opt.load_state_dict(optimizer_state)
+    scores = {int(t) for t in score_at}
     rng = seeding.rng(seed, "batches")
     order = np.empty(0, dtype=np.int64)
+    # replay the batch stream of the iterations already done (index draws only)
+    for _ in range(start):
+        while len(order) < bs:
+            order = np.concatenate([order, rng.permutation(n)])
+        order = order[bs:]
     model.train()
     curve: list[dict[str, float]] = []
     window: list[float] = []
     t0 = time.perf_counter()
-    for it in range(1, int(iterations) + 1):
+    for it in range(start + 1, int(iterations) + 1):
         while len(order) < bs:
             order = np.concatenate([order, rng.permutation(n)])
         take, order = order[:bs], order[bs:]
@@ -127,13 +155,20 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
                 raise FloatingPointError(f"training diverged at iteration {it} (loss {value})")
             if progress:
                 progress("train", it, int(iterations), {"train_chamfer": value})
+        if on_score is not None and it in scores:
+            on_score(it, model)
+            model.train()
     seconds = time.perf_counter() - t0
-    return {
+    done = int(iterations) - start
+    out = {
         "curve": curve,
         "seconds": seconds,
-        "iters_per_s": int(iterations) / seconds if seconds > 0 else float("inf"),
+        "iters_per_s": done / seconds if seconds > 0 else float("inf"),
         "final_loss": curve[-1]["train_chamfer"] if curve else float("nan"),
     }
+    if keep_optimizer:
+        out["optimizer_state"] = opt.state_dict()
+    return out
 
 
 def evaluate_chamfer(model, data: np.ndarray, batch_size: int = 25, device: str = "cpu") -> np.ndarray:
@@ -152,8 +187,50 @@ def evaluate_chamfer(model, data: np.ndarray, batch_size: int = 25, device: str 
 
 
 # ----------------------------------------------------------------------------- one trial
+def _checkpoint_key(pol, seed: int, config: Mapping[str, Any]) -> str:
+    """What a checkpoint must match to be continued: everything but fitness.iterations."""
+    from .config import config_hash
+
+    fit = {k: v for k, v in dict(config.get("fitness") or {}).items() if k != "iterations"}
+    sections = {k: config.get(k) for k in ("synth", "target", "surrogate", "device")}
+    return f"{pol}|{int(seed)}|" + config_hash({**sections, "fitness": fit})
+
+
+def save_checkpoint(path, *, key: str, iteration: int, model, optimizer_state, d_syn: np.ndarray) -> None:
+    """Write a trial's training state (atomically: a temporary file renamed into place)."""
+    import torch
+
+    path = os.fspath(path)
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save({"format": "autosynth-fitness-checkpoint-1", "key": key, "iteration": int(iteration),
+                "model": model.state_dict(), "optimizer": optimizer_state,
+                "d_syn": np.ascontiguousarray(d_syn)}, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, key: str) -> dict[str, Any]:
+    """Read a checkpoint written by `save_checkpoint`; InputError naming the file if it
+    is unreadable or belongs to another (policy, seed, config)."""
+    import torch
+
+    path = os.fspath(path)
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise InputError(f"{path}: checkpoint not found") from None
+    except Exception as e:  # noqa: BLE001 - any unreadable file is bad input
+        raise InputError(f"{path}: not a readable fitness checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ck, dict) or ck.get("format") != "autosynth-fitness-checkpoint-1":
+        raise InputError(f"{path}: not a fitness checkpoint")
+    if ck.get("key") != key:
+        raise InputError(f"{path}: checkpoint of another policy, seed or config "
+                         f"({ck.get('key')!r}, expected {key!r})")
+    return ck
+
+
 def run_trial(policy, target, config: Mapping[str, Any], seed: int,
-              progress: Progress | None = None) -> dict[str, Any]:
+              progress: Progress | None = None, *, score_at: Sequence[int] = (),
+              checkpoint=None, resume=None) -> dict[str, Any]:
     """Fitness of ``policy`` on ``target``: train the surrogate on D_syn(policy), score on D_tgt.
 
     Args:
@@ -164,6 +241,19 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
             top-level ``device`` and ``threads``).
         seed: trial seed (>= 0); D_syn, initialisation and batches use seeds derived from it.
         progress: optional callback ``(phase, done, total, info)``.
+        score_at: iterations (< fitness.iterations) at which D_tgt is also scored on the
+            way; ``fitness_at`` maps each of them and the last iteration to its fitness.
+            The fitness at t read from a longer run equals a t-iteration trial's fitness
+            to the last bit (constant learning rate, batch of iteration t fixed by the
+            seed): one long run gives the whole learning curve of the fitness.
+        checkpoint: optional path; the training state after the last iteration (weights,
+            Adam state, D_syn) is written there.
+        resume: optional path of a checkpoint of the same (policy, seed, config) at fewer
+            iterations; training continues from it instead of starting over, and the
+            fitness equals that of an uninterrupted trial. ``seconds`` then counts only
+            the continuation, and ``resumed_from`` gives the checkpoint's iteration.
+            ``seconds_at`` gives, for each key of ``fitness_at``, the seconds a trial
+            stopping there would have taken (scoring on the way excluded).
 
     Returns:
         A JSON-ready dict: ``fitness`` (mean Chamfer on D_tgt x1e3), ``fitness_std``,
@@ -228,22 +318,48 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
         t0 = time.perf_counter()
         d_tgt = make_target(target_path, rotations, tpoints, tseed)
         t_target = time.perf_counter() - t0
-        if progress:
-            progress("generate", 0, num_shapes, {})
-        t0 = time.perf_counter()
-        d_syn = generate_points(pol, num_shapes, spec.points, seeding.derive_int(seed, "fitness", "dsyn"),
-                                workers=int(syn.get("workers", 1) or 1), space=space,
-                                union=str(syn.get("union", "fast")))
-        t_gen = time.perf_counter() - t0
-        if progress:
-            progress("generate", num_shapes, num_shapes, {})
-
+        key = _checkpoint_key(pol, seed, config)
+        ck = load_checkpoint(resume, key) if resume else None
+        start = int(ck["iteration"]) if ck else 0
+        if start > iterations:
+            raise InputError(f"{resume}: checkpoint at iteration {start}, beyond fitness.iterations={iterations}")
         model = SurrogateAE(spec)
-        init_parameters(model, seeding.torch_generator(seed, "fitness", "init"))
+        if ck is None:
+            if progress:
+                progress("generate", 0, num_shapes, {})
+            t0 = time.perf_counter()
+            d_syn = generate_points(pol, num_shapes, spec.points, seeding.derive_int(seed, "fitness", "dsyn"),
+                                    workers=int(syn.get("workers", 1) or 1), space=space,
+                                    union=str(syn.get("union", "fast")))
+            t_gen = time.perf_counter() - t0
+            if progress:
+                progress("generate", num_shapes, num_shapes, {})
+            init_parameters(model, seeding.torch_generator(seed, "fitness", "init"))
+        else:
+            d_syn, t_gen = np.asarray(ck["d_syn"]), 0.0
+            model.load_state_dict(ck["model"])
         model.to(device)
+        fitness_at: dict[str, float] = {}
+        seconds_at: dict[str, float] = {}
+        scoring = [0.0]  # seconds spent scoring on the way (not part of a shorter trial)
+
+        def score(it: int, m) -> None:
+            s0 = time.perf_counter()
+            fitness_at[str(it)] = float((evaluate_chamfer(m, d_tgt, eval_batch, device) * SCALE).mean())
+            s1 = time.perf_counter()
+            # what an `it`-iteration trial would have taken (without train_fitness)
+            seconds_at[str(it)] = s1 - t_start - scoring[0]
+            scoring[0] += s1 - s0
+
         tr = train_surrogate(model, d_syn, iterations=iterations, batch_size=batch_size, lr=lr,
                              seed=seeding.derive_int(seed, "fitness", "train"), device=device,
-                             log_every=log_every, progress=progress)
+                             log_every=log_every, progress=progress,
+                             score_at=[t for t in score_at if start < int(t) < iterations], on_score=score,
+                             start_iteration=start, optimizer_state=ck["optimizer"] if ck else None,
+                             keep_optimizer=checkpoint is not None)
+        if checkpoint is not None:
+            save_checkpoint(checkpoint, key=key, iteration=iterations, model=model,
+                            optimizer_state=tr["optimizer_state"], d_syn=d_syn)
         t0 = time.perf_counter()
         per_rot = evaluate_chamfer(model, d_tgt, eval_batch, device) * SCALE
         train_fit = (float(evaluate_chamfer(model, d_syn[:train_eval], eval_batch, device).mean() * SCALE)
@@ -263,8 +379,13 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
     fitness = float(per_rot.mean())
     if not math.isfinite(fitness):
         raise FloatingPointError("the fitness is not finite (training diverged)")
+    fitness_at[str(iterations)] = fitness
+    seconds_at[str(iterations)] = time.perf_counter() - t_start - scoring[0]
     return {
         "fitness": fitness,
+        "fitness_at": fitness_at,
+        "seconds_at": seconds_at,
+        "resumed_from": start,
         "fitness_std": float(per_rot.std()),
         "policy": pol.to_dict(),
         "labels": str(pol),
