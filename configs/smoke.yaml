@@ -44,6 +44,8 @@ search:               # Algorithm 1 (issue 4)
   trials: 8         # M: individuals evaluated in all, initial population included
   removal: loser      # loser (Algorithm 1) | worst | oldest (regularized evolution)
   reevaluate: false   # true: re-evaluate both contestants of each tournament (noisy fitness)
+  rungs: null        # multi-fidelity: ascending fitness.iterations budgets, e.g. [500, 2000, 8000]; null = one
+  eta: 3             # rungs: promote the best 1/eta of those told at a rung (asynchronous successive halving)
   executor: local     # serial | local | ray
   workers: 2          # trials run at once (local processes or Ray tasks)
   ray_address: null   # auto | HOST:PORT of a Ray cluster; null starts a local Ray instance
@@ -56,6 +58,7 @@ search:               # Algorithm 1 (issue 4)
     noise: 0.0        # std of seeded Gaussian noise added to the toy loss
     fault: none       # none | raise | nan | kill: fault injected for tests
     fault_rate: 0.0   # fraction of (policy, seed) pairs that fault
+    fidelity: 0.0     # size of a per-policy bias fading as 1/sqrt(fitness.iterations) (multi-fidelity tests)
 
 registration:         # pairs, BPNet, IDAM (issue 5); sizes in the README's registration section
   pairs:              # one pair = full model cloud + rendered partial view + pose

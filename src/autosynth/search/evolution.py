@@ -42,6 +42,25 @@ population is always read sorted by trial number, so the job asked for trial ``t
 depends only on the seed and on the set of results told before it, never on timing or
 on the order of an iterable. A run is replayed from its journal with `replay`.
 
+Multi-fidelity (``rungs``)
+-------------------------
+With ``rungs`` (ascending training budgets, e.g. ``[500, 2000, 8000]``) and ``eta``,
+every individual is first evaluated at ``rungs[0]`` and only the promising ones are
+trained further, in the spirit of asynchronous successive halving (ASHA, Li et al.
+2020): an individual evaluated at rung r is *promoted* to rung r+1 when it is among
+the best ``floor(n_r / eta)`` of the ``n_r`` individuals told at rung r so far (ties by
+trial number) and was not promoted before. `ask` issues pending promotions first,
+highest rung first, and only then a new child, so the trial budget M still counts
+individuals (rung-0 evaluations); promotions are extra jobs (``kind == "promote"``,
+``member`` = the individual, ``rung``, ``iterations``) that continue the individual's
+training from its checkpoint (the runner's business, not this object's). The run ends
+when M individuals are told and no promotion is left. A tournament compares the two
+contestants at the highest rung both have reached, so they are always compared at the
+same fidelity; ``worst`` removal compares rung-0 fitness, which everybody has. The best
+individual is the best one at the highest rung reached (`best`). A failed promotion
+leaves the individual at its last rung (never promoted again). ``reevaluate`` cannot
+be combined with rungs.
+
 Failures
 --------
 A job told with ``fitness=None`` (or a non-finite value) is *failed*: a failed
@@ -67,7 +86,7 @@ DEFAULT_OPS: tuple[str, ...] = (
 )
 
 REMOVALS = ("loser", "worst", "oldest")
-KINDS = ("init", "child", "reeval", "random")
+KINDS = ("init", "child", "reeval", "random", "promote")
 
 Labels = tuple[int, ...]
 
@@ -139,8 +158,10 @@ class Job:
 
     ``trial``: unique job number (the journal's ``trial``); ``kind``: ``init`` (random
     member of the initial population), ``child`` (mutation of ``parent``), ``reeval``
-    (re-evaluation of member ``member``) or ``random`` (baselines, refills);
-    ``removed``: member removed from the population when this child was created.
+    (re-evaluation of member ``member``), ``random`` (baselines, refills) or
+    ``promote`` (member ``member`` trained on to rung ``rung``); ``removed``: member
+    removed from the population when this child was created. With a rung schedule
+    every job carries its ``rung`` and training budget ``iterations`` (None without).
     """
 
     trial: int
@@ -150,19 +171,24 @@ class Job:
     removed: int | None = None
     tournament: tuple[int, int] | None = None
     member: int | None = None
+    rung: int | None = None
+    iterations: int | None = None
 
     @property
     def counts(self) -> bool:
         """Whether the job is an individual counting towards the trial budget M."""
-        return self.kind != "reeval"
+        return self.kind not in ("reeval", "promote")
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d = {
             "trial": self.trial, "kind": self.kind, "labels": list(self.labels),
             "parent": self.parent, "removed": self.removed,
             "tournament": None if self.tournament is None else list(self.tournament),
             "member": self.member,
         }
+        if self.rung is not None:
+            d["rung"], d["iterations"] = self.rung, self.iterations
+        return d
 
 
 @dataclass
@@ -170,8 +196,15 @@ class Member:
     trial: int
     labels: Labels
     parent: int | None
-    fitness: float | None = None  # None while pending
+    fitness: float | None = None  # None while pending (with rungs: the rung-0 fitness)
     evaluated: bool = False
+    rungs: dict[int, float | None] = field(default_factory=dict)  # rung -> fitness told (None: failed)
+    promoted: int = 0  # highest rung asked for (pending or told)
+
+    def top_rung(self) -> int | None:
+        """Highest rung with a finite fitness (None if none)."""
+        ok = [r for r, f in self.rungs.items() if f is not None]
+        return max(ok) if ok else None
 
 
 @dataclass
@@ -204,8 +237,13 @@ class Evolution:
     name = "evolution"
 
     def __init__(self, space: Any = None, population: int = 6, trials: int = 16, seed: int = 0,
-                 removal: str = "loser", reevaluate: bool = False):
+                 removal: str = "loser", reevaluate: bool = False, rungs: Sequence[int] | None = None,
+                 eta: int = 3):
         self.space = as_label_space(space)
+        self.rungs = check_rungs(rungs, eta)
+        self.eta = int(eta)
+        if self.rungs and reevaluate:
+            raise ValueError("reevaluate cannot be combined with a rung schedule")
         if removal not in REMOVALS:
             raise ValueError(f"unknown removal {removal!r}; valid: {', '.join(REMOVALS)}")
         if int(population) < 2:
@@ -228,15 +266,40 @@ class Evolution:
 
     # -- queries -----------------------------------------------------------------------
     def finished(self) -> bool:
-        return self.told >= self.M and not self.pending
+        return self.told >= self.M and not self.pending and self._promotion() is None
+
+    def _promotion(self) -> tuple[int, int] | None:
+        """(member, rung it goes to) of the next promotion, highest rung first (ASHA)."""
+        if not self.rungs:
+            return None
+        for r in range(len(self.rungs) - 2, -1, -1):
+            told = [m for m in self.history.values() if r in m.rungs]
+            best = sorted((m for m in told if m.rungs[r] is not None), key=lambda m: (m.rungs[r], m.trial))
+            for m in best[:len(told) // self.eta]:
+                if m.promoted <= r:
+                    return m.trial, r + 1
+        return None
+
+    def _compare_at(self, pair: tuple[int, int]) -> dict[int, float | None]:
+        """Fitness of both contestants at the highest rung both have reached."""
+        if not self.rungs:
+            return {m: self.members[m].fitness for m in pair}
+        r = min(self.members[m].top_rung() for m in pair)
+        return {m: self.members[m].rungs[r] for m in pair}
 
     def population_size(self) -> int:
         """Members in the population, pending ones included."""
         return len(self.members)
 
     def best(self) -> Member | None:
+        """The best individual (at the highest rung reached, with a rung schedule)."""
         done = [m for m in self.history.values() if m.evaluated and m.fitness is not None]
-        return min(done, key=lambda m: (m.fitness, m.trial)) if done else None
+        if not done:
+            return None
+        if self.rungs:
+            top = max(m.top_rung() for m in done)
+            return min((m for m in done if m.top_rung() == top), key=lambda m: (m.rungs[top], m.trial))
+        return min(done, key=lambda m: (m.fitness, m.trial))
 
     # -- ask ---------------------------------------------------------------------------
     def _new_trial(self) -> int:
@@ -256,11 +319,17 @@ class Evolution:
                                        tournament=tour.pair), tid=tour.tid)
             if not tour.waiting and tour.fresh.keys() >= set(tour.pair) and self.issued < self.M:
                 return self._close_tournament(tour)
+        promo = self._promotion()
+        if promo is not None:
+            m, r = promo
+            self.history[m].promoted = r
+            return self._issue(Job(self._new_trial(), self.history[m].labels, "promote", member=m,
+                                   rung=r, iterations=self.rungs[r]))
         if self.issued >= self.M:
             return None
         if self.issued < self.k:
             t = self._new_trial()
-            return self._issue(Job(t, self.space.random(self._rng(t)), "init"))
+            return self._issue(Job(t, self.space.random(self._rng(t)), "init", **self._rung0()))
         locked = {m for tour in self.open.values() for m in tour.pair}
         cands = sorted(m.trial for m in self.members.values()
                        if m.evaluated and m.fitness is not None and m.trial not in locked)
@@ -274,7 +343,7 @@ class Evolution:
                 self.open[t] = tour
                 return self._issue(Job(t, self.members[pair[0]].labels, "reeval", member=pair[0],
                                        tournament=pair), tid=t)
-            return self._make_child(t, g, pair, {m: self.members[m].fitness for m in pair})
+            return self._make_child(t, g, pair, self._compare_at(pair))
         if not self.pending and not self.open:
             t = self._new_trial()
             g = self._rng(t)
@@ -282,13 +351,16 @@ class Evolution:
                 parent = self.members[cands[0]]
                 child = self.space.mutate(parent.labels, g)
                 self.vacancies -= 1
-                return self._issue(Job(t, child, "child", parent=parent.trial))
+                return self._issue(Job(t, child, "child", parent=parent.trial, **self._rung0()))
             self.vacancies = max(0, self.vacancies - 1)
-            return self._issue(Job(t, self.space.random(g), "random"))
+            return self._issue(Job(t, self.space.random(g), "random", **self._rung0()))
         return None
 
     def _rng(self, t: int) -> np.random.Generator:
         return seeding.rng(self.seed, "evolution", t)
+
+    def _rung0(self) -> dict[str, int]:
+        return {"rung": 0, "iterations": self.rungs[0]} if self.rungs else {}
 
     def _close_tournament(self, tour: _Tournament) -> Job:
         del self.open[tour.tid]
@@ -307,7 +379,7 @@ class Evolution:
             for m in pair:
                 self._drop(m)
             self.vacancies = max(0, self.vacancies - 1)
-            return self._issue(Job(t, self.space.random(g), "random", tournament=pair))
+            return self._issue(Job(t, self.space.random(g), "random", tournament=pair, **self._rung0()))
         child = self.space.mutate(self.members[winner].labels, g)
         removed = None
         if self.vacancies > 0:
@@ -325,7 +397,8 @@ class Evolution:
                     removed = min(m.trial for m in free)
             self._drop(removed)
             self.removed_log.append((t, removed))
-        return self._issue(Job(t, child, "child", parent=winner, removed=removed, tournament=pair))
+        return self._issue(Job(t, child, "child", parent=winner, removed=removed, tournament=pair,
+                               **self._rung0()))
 
     def _drop(self, m: int) -> None:
         self.members.pop(m, None)
@@ -334,6 +407,8 @@ class Evolution:
         self.pending[job.trial] = job
         if job.kind == "reeval":
             self._job_tournament[job.trial] = tid
+        elif job.kind == "promote":
+            pass
         else:
             self.issued += 1
             mem = Member(job.trial, job.labels, job.parent)
@@ -348,6 +423,9 @@ class Evolution:
             raise KeyError(f"trial {trial} was not asked or was already told")
         job = self.pending.pop(trial)
         f = _finite(fitness)
+        if job.kind == "promote":
+            self.history[job.member].rungs[job.rung] = f
+            return
         if job.kind == "reeval":
             tid = self._job_tournament[trial]
             tour = self.open.get(tid)
@@ -361,6 +439,8 @@ class Evolution:
         self.told += 1
         mem = self.history[trial]
         mem.fitness, mem.evaluated = f, True
+        if self.rungs:
+            mem.rungs[0] = f
         if f is None and trial in self.members:
             self._drop(trial)
             self.vacancies += 1
@@ -386,7 +466,17 @@ class Evolution:
             labels = self.space.check(r["labels"])
             pair = tuple(r["tournament"]) if r.get("tournament") else None
             f = _finite(r.get("fitness"))
-            if kind == "reeval":
+            if kind == "promote":
+                if not self.rungs:
+                    raise ValueError(f"trial {t} is a promotion but this search has no rung schedule")
+                m, rung = int(r["member"]), int(r["rung"])
+                if m not in self.history or not 0 < rung < len(self.rungs):
+                    raise ValueError(f"trial {t} promotes unknown member {m} or to unknown rung {rung}")
+                self.history[m].promoted = max(self.history[m].promoted, rung)
+                job = Job(t, labels, "promote", member=m, rung=rung, iterations=self.rungs[rung])
+                self.pending[t] = job
+                self.tell(t, f)
+            elif kind == "reeval":
                 m = int(r["member"])
                 tid = None
                 for tour in self.open.values():
@@ -411,7 +501,8 @@ class Evolution:
                     self.removed_log.append((t, int(removed)))
                 elif kind in ("child", "random") and self.vacancies > 0:
                     self.vacancies -= 1
-                job = Job(t, labels, kind, parent=r.get("parent"), removed=removed, tournament=pair)
+                job = Job(t, labels, kind, parent=r.get("parent"), removed=removed, tournament=pair,
+                          **self._rung0())
                 self._issue(job)
                 self.tell(t, f)
             self.next_trial = max(self.next_trial, t + 1)
@@ -420,3 +511,21 @@ class Evolution:
         for tour in self.open.values():
             tour.unasked = [m for m in tour.pair if m in tour.waiting and m in self.members]
             tour.waiting = set(tour.unasked)
+
+
+def check_rungs(rungs: Sequence[int] | None, eta: int = 3) -> tuple[int, ...]:
+    """Validate a rung schedule: None/empty (single fidelity) or ascending positive
+    integers; ``eta`` >= 2. Returns the rungs as a tuple (empty: no schedule)."""
+    if rungs is None or (isinstance(rungs, (list, tuple)) and len(rungs) == 0):
+        return ()
+    if not isinstance(rungs, (list, tuple)):
+        raise ValueError(f"rungs must be a list of training budgets, got {rungs!r}")
+    try:
+        out = tuple(int(v) for v in rungs)
+    except (TypeError, ValueError):
+        raise ValueError(f"rungs must be integers, got {list(rungs)!r}") from None
+    if any(v < 1 for v in out) or any(b <= a for a, b in zip(out, out[1:])):
+        raise ValueError(f"rungs must be positive and strictly ascending, got {list(out)}")
+    if isinstance(eta, bool) or int(eta) != eta or int(eta) < 2:
+        raise ValueError(f"eta (promotion ratio) must be an integer >= 2, got {eta!r}")
+    return out if len(out) > 1 else ()

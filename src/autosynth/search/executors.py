@@ -70,14 +70,17 @@ def worker_name() -> str:
     return f"{platform.node()}:{os.getpid()}"
 
 
-def execute_trial(fitness: str, policy: dict, target: str | None, config: dict, seed: int) -> dict[str, Any]:
-    """Run one trial and turn every exception and non-finite fitness into an outcome."""
+def execute_trial(fitness: str, policy: dict, target: str | None, config: dict, seed: int,
+                  options: dict | None = None) -> dict[str, Any]:
+    """Run one trial and turn every exception and non-finite fitness into an outcome.
+    ``options`` are extra keyword arguments of the fitness function (the multi-fidelity
+    schedule's ``checkpoint`` and ``resume`` paths)."""
     started, t0 = _now(), time.perf_counter()
     out: dict[str, Any] = {"ok": False, "fitness": None, "result": {}, "error": None,
                            "worker": worker_name(), "died": False, "alone": False}
     try:
         fn = resolve_fitness(fitness)
-        res = fn(policy, target, config, int(seed))
+        res = fn(policy, target, config, int(seed), **(options or {}))
         if not isinstance(res, dict) or "fitness" not in res:
             raise TypeError(f"fitness function returned {type(res).__name__}, expected a dict with 'fitness'")
         value = res["fitness"]
@@ -103,7 +106,7 @@ class Executor:
     capacity = 1
 
     def submit(self, key: Hashable, fitness: str, policy: dict, target: str | None, config: dict,
-               seed: int) -> None:
+               seed: int, options: dict | None = None) -> None:
         raise NotImplementedError
 
     def wait(self, timeout: float | None = None) -> list[tuple[Hashable, dict]]:
@@ -127,10 +130,10 @@ class SerialExecutor(Executor):
         self.capacity = 1
         self._task: tuple | None = None
 
-    def submit(self, key, fitness, policy, target, config, seed):
+    def submit(self, key, fitness, policy, target, config, seed, options=None):
         if self._task is not None:
             raise RuntimeError("serial executor runs one task at a time")
-        self._task = (key, (fitness, policy, target, config, seed))
+        self._task = (key, (fitness, policy, target, config, seed, options))
 
     def wait(self, timeout=None):
         if self._task is None:
@@ -223,13 +226,13 @@ class LocalExecutor(Executor):
             self._pool = pool
         return self._pool
 
-    def submit(self, key, fitness, policy, target, config, seed):
+    def submit(self, key, fitness, policy, target, config, seed, options=None):
         pool = self._ensure_pool()
         try:
-            fut = pool.submit(execute_trial, fitness, policy, target, config, seed)
+            fut = pool.submit(execute_trial, fitness, policy, target, config, seed, options)
         except BrokenProcessPool:
             self._rebuild()
-            fut = self._ensure_pool().submit(execute_trial, fitness, policy, target, config, seed)
+            fut = self._ensure_pool().submit(execute_trial, fitness, policy, target, config, seed, options)
         self._futures[fut] = key
 
     def _rebuild(self) -> None:
@@ -311,8 +314,8 @@ class RayExecutor(Executor):
         self._remote = ray.remote(num_cpus=1, max_retries=0)(execute_trial)
         self._refs: dict[Any, Hashable] = {}
 
-    def submit(self, key, fitness, policy, target, config, seed):
-        self._refs[self._remote.remote(fitness, policy, target, config, seed)] = key
+    def submit(self, key, fitness, policy, target, config, seed, options=None):
+        self._refs[self._remote.remote(fitness, policy, target, config, seed, options)] = key
 
     def wait(self, timeout=None):
         if not self._refs:

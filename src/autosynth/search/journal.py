@@ -6,11 +6,14 @@ record (DESIGN.md requires the first five):
 
 ``trial`` (int, unique), ``parent`` (trial number or null), ``policy`` (op -> label),
 ``fitness`` (float, null when failed), ``status`` (``ok`` | ``failed``), ``kind``
-(``init`` | ``child`` | ``reeval`` | ``random``), ``labels`` (list of 11 ints),
+(``init`` | ``child`` | ``reeval`` | ``random`` | ``promote``), ``labels`` (list of 11 ints),
 ``removed``/``tournament``/``member`` (what Algorithm 1 did), ``seed`` (of the attempt
 that produced the result), ``error`` (last error or null), ``attempts`` (one entry per
 failed attempt: error, seed, seconds, worker), ``seconds``, ``started``, ``finished``
 (UTC ISO times), ``worker`` (host:pid), ``result`` (other keys the fitness returned).
+With a rung schedule (``search.rungs``) also ``rung`` and ``iterations`` (the training
+budget of that evaluation); a ``promote`` record is member ``member`` trained on to
+``rung``, continued from its checkpoint, and has the member's seed.
 
 Reading: a last line that is cut off or unparsable (a run killed while writing) is
 dropped with a warning; any other bad line is an `InputError` naming the line.
@@ -30,7 +33,7 @@ from ..io import dumps_json
 
 JOURNAL_NAME = "journal.jsonl"
 STATUSES = ("ok", "failed")
-KINDS = ("init", "child", "reeval", "random")
+KINDS = ("init", "child", "reeval", "random", "promote")
 #: fields that depend on timing or on the machine, not on the seed
 VOLATILE = ("seconds", "started", "finished", "worker", "attempts", "result", "error")
 

@@ -14,7 +14,7 @@ def best_so_far(records: Sequence[dict[str, Any]]) -> tuple[list[int], list[floa
     trials and re-evaluations carry the previous best."""
     xs, ys, best = [], [], None
     for r in sorted(records, key=lambda r: r["trial"]):
-        if r.get("kind") == "reeval":
+        if r.get("kind") in ("reeval", "promote"):  # promotions: another fidelity
             continue
         f = r.get("fitness")
         if f is not None and (best is None or f < best):
@@ -33,17 +33,17 @@ def plot_search(records: Sequence[dict[str, Any]], out_png: str | Path, title: s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ind = [r for r in records if r.get("kind") != "reeval"]
+    ind = [r for r in records if r.get("kind") not in ("reeval", "promote")]
     ok = [r for r in ind if r.get("fitness") is not None]
     bad = [r for r in ind if r.get("fitness") is None]
-    re = [r for r in records if r.get("kind") == "reeval" and r.get("fitness") is not None]
+    re = [r for r in records if r.get("kind") in ("reeval", "promote") and r.get("fitness") is not None]
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
     if ok:
         ax.scatter([r["trial"] for r in ok], [r["fitness"] for r in ok], s=14, alpha=0.7,
                    label="trial fitness", color="tab:blue")
     if re:
         ax.scatter([r["trial"] for r in re], [r["fitness"] for r in re], s=10, alpha=0.5, marker="s",
-                   label="re-evaluation", color="tab:gray")
+                   label="re-evaluation / promotion (longer training)", color="tab:gray")
     xs, ys = best_so_far(records)
     if xs:
         ax.step(xs, ys, where="post", color="tab:orange", lw=2, label="best so far")

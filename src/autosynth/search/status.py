@@ -58,7 +58,7 @@ def summarize(run: str | os.PathLike, top: int = 5) -> dict[str, Any]:
     recs = jr.records
     s = cfg.get("search") or {}
     total = int(s.get("trials", 0) or 0)
-    ind = [r for r in recs if r.get("kind") != "reeval"]
+    ind = [r for r in recs if r.get("kind") not in ("reeval", "promote")]
     ok = sorted((r for r in ind if r.get("fitness") is not None), key=lambda r: (r["fitness"], r["trial"]))
     done = len(ind)
     alive = _pid_alive(info.get("pid")) and info.get("host", None) in (None, os.uname().nodename)

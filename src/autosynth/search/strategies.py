@@ -1,6 +1,8 @@
 """Search strategies behind one ask/tell interface, in a registry users may extend.
 
-``evolution``  Algorithm 1 (`autosynth.search.evolution.Evolution`).
+``evolution``  Algorithm 1 (`autosynth.search.evolution.Evolution`); with
+               ``search.rungs`` (and ``search.eta``) multi-fidelity: successive-halving
+               promotions of the promising individuals to longer training budgets.
 ``random``     the paper's *no-feedback* baseline: M uniformly random policies.
 ``full-range`` every operation at its largest label, evaluated M times with M seeds
                (the same budget; the spread of its fitness is the noise level).
@@ -17,7 +19,7 @@ from typing import Any, Callable, Iterable
 
 from .. import seeding
 from ..errors import InputError
-from .evolution import REMOVALS, Evolution, Job, Member, _finite, as_label_space
+from .evolution import REMOVALS, Evolution, Job, Member, _finite, as_label_space, check_rungs
 
 
 class _Independent:
@@ -116,7 +118,8 @@ def register_strategy(name: str) -> Callable[[Factory], Factory]:
 @register_strategy("evolution")
 def _evolution(space, cfg, seed):
     return Evolution(space, population=int(cfg["population"]), trials=int(cfg["trials"]), seed=seed,
-                     removal=str(cfg.get("removal", "loser")), reevaluate=bool(cfg.get("reevaluate", False)))
+                     removal=str(cfg.get("removal", "loser")), reevaluate=bool(cfg.get("reevaluate", False)),
+                     rungs=cfg.get("rungs"), eta=cfg.get("eta", 3))
 
 
 @register_strategy("random")
@@ -149,6 +152,14 @@ def check_search_config(cfg: dict[str, Any]) -> None:
                              f"raise --trials or lower --population")
         if cfg.get("removal", "loser") not in REMOVALS:
             raise InputError(f"unknown search.removal {cfg.get('removal')!r}; valid: {', '.join(REMOVALS)}")
+    try:
+        rungs = check_rungs(cfg.get("rungs"), cfg.get("eta", 3))
+    except ValueError as e:
+        raise InputError(f"search.rungs / search.eta: {e}") from None
+    if rungs and name != "evolution":
+        raise InputError(f"search.rungs (multi-fidelity) needs search.strategy evolution, got {name!r}")
+    if rungs and cfg.get("reevaluate"):
+        raise InputError("search.rungs cannot be combined with search.reevaluate")
 
 
 def make_strategy(space: Any, cfg: dict[str, Any], seed: int):

@@ -11,11 +11,21 @@ can be killed half-way. Faults can be injected for tests: ``fault`` is ``raise``
 ``nan`` or ``kill`` (the process kills itself with SIGKILL) and ``fault_rate`` the
 fraction of (policy, seed) pairs affected, chosen by hash (so a retry with another
 seed may succeed). Settings come from the config's ``search.toy`` section.
+
+Fidelity (for the multi-fidelity schedule): with ``fidelity`` > 0 the value also holds
+``fidelity * u(labels) / sqrt(fitness.iterations)``, a per-policy bias in [0, fidelity)
+that fades with the training budget, so short and long "trainings" rank policies
+differently. ``checkpoint=`` writes a small JSON state (labels, seed, iterations) and
+``resume=`` continues from one (it must be of the same labels and seed and of fewer
+iterations; ``resumed_from`` in the result says from where), as the surrogate's
+checkpoints do.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
+import math
 import os
 import signal
 import time
@@ -63,12 +73,31 @@ def _fault_hit(labels: Sequence[int], seed: int, rate: float) -> bool:
     return u < rate
 
 
-def fitness(policy: Any, target: str | None, config: dict[str, Any], seed: int) -> dict[str, Any]:
+def _bias(labels: Sequence[int]) -> float:
+    """A per-policy number in [0, 1) (hash of the labels)."""
+    return int.from_bytes(hashlib.sha256(f"bias:{list(labels)}".encode()).digest()[:8], "big") / 2.0**64
+
+
+def fitness(policy: Any, target: str | None, config: dict[str, Any], seed: int,
+            checkpoint: str | os.PathLike | None = None,
+            resume: str | os.PathLike | None = None) -> dict[str, Any]:
     """Toy trial: same signature and result keys (``fitness``, ``policy``, ``seed``,
     ``seconds``) as `autosynth.fitness.run_trial`. ``target`` is ignored."""
     t0 = time.perf_counter()
     toy = dict((config.get("search") or {}).get("toy") or {})
     labels = labels_of(policy)
+    iterations = int((config.get("fitness") or {}).get("iterations") or 1)
+    start = 0
+    if resume is not None:
+        try:
+            state = json.loads(open(resume).read())
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{resume}: cannot read toy checkpoint ({e})") from None
+        if state.get("labels") != list(labels) or state.get("seed") != int(seed):
+            raise ValueError(f"{resume}: checkpoint of another policy or seed")
+        start = int(state["iterations"])
+        if start > iterations:
+            raise ValueError(f"{resume}: checkpoint at {start} iterations, beyond {iterations}")
     optimum = toy.get("optimum") or DEFAULT_OPTIMUM
     fault = toy.get("fault") or "none"
     hit = fault != "none" and _fault_hit(labels, int(seed), float(toy.get("fault_rate", 0.0)))
@@ -85,9 +114,18 @@ def fitness(policy: Any, target: str | None, config: dict[str, Any], seed: int) 
     noise = float(toy.get("noise", 0.0))
     if noise > 0:
         value += float(seeding.rng(int(seed), "toy-noise").normal(0.0, noise))
+    fid = float(toy.get("fidelity", 0.0) or 0.0)
+    if fid > 0:
+        value += fid * _bias(labels) / math.sqrt(iterations)
     if hit and fault == "nan":
         value = float("nan")
+    if checkpoint is not None:
+        tmp = f"{checkpoint}.tmp{os.getpid()}"
+        with open(tmp, "w") as fh:
+            fh.write(json.dumps({"labels": list(labels), "seed": int(seed), "iterations": iterations}))
+        os.replace(tmp, checkpoint)
     return {
+        "resumed_from": start,
         "fitness": value,
         "policy": dict(zip(DEFAULT_OPS, labels)),
         "seed": int(seed),
