@@ -433,6 +433,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default=None, help="per-trial results folder (default runs/bench_fidelity[_smoke])")
     ap.add_argument("--out", default=None)
     ap.add_argument("--plan", action="store_true", help="print the queue of stages (cached ones included) and exit")
+    ap.add_argument("--report", action="store_true", help="write the JSON and plot from the cache, run nothing")
     args = ap.parse_args(argv)
 
     if args.smoke:
@@ -525,7 +526,10 @@ def main(argv=None) -> int:
             print(f"plot failed: {e}", file=sys.stderr)
         return res
 
-    res = write(run_tasks(tasks, cache, args.workers, write))
+    if args.report:
+        res = write([json.loads(f.read_text()) for f in sorted(cache.glob("*.json"))] if cache.is_dir() else [])
+    else:
+        res = write(run_tasks(tasks, cache, args.workers, write))
     print(f"\nwrote {out.relative_to(ROOT) if out.is_relative_to(ROOT) else out}")
     for k, v in (res.get("between_budgets") or {}).items():
         print(f"  {k:>11}: spearman {v['spearman']:+.2f} [{v['spearman_ci'][0]:+.2f}, {v['spearman_ci'][1]:+.2f}]"
