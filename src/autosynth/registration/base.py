@@ -128,6 +128,20 @@ def register_method(name: str) -> Callable[[Callable[..., Registrar]], Callable[
     return deco
 
 
+def params_factory(cls: type, name: str, arg: str | None, kwargs: dict[str, Any]) -> Any:
+    """``cls(**kwargs)`` for a dataclass method that takes no ``:ARG``; unknown parameter
+    names are an `InputError` listing the valid ones (the ``name`` field is not a parameter)."""
+    import dataclasses
+
+    if arg:
+        raise InputError(f"{name} takes no argument after ':', got {arg!r}")
+    fields = {f.name for f in dataclasses.fields(cls)} - {"name"}
+    bad = sorted(set(kwargs) - fields)
+    if bad:
+        raise InputError(f"unknown {name} parameter(s) {', '.join(bad)}; valid: {', '.join(sorted(fields))}")
+    return cls(**kwargs)
+
+
 def register_lazy(name: str, module: str) -> None:
     """Declare that importing ``module`` registers method ``name`` (imported on first use)."""
     _LAZY[name] = module

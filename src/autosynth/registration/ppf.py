@@ -45,7 +45,7 @@ from scipy.spatial import cKDTree
 from ..errors import InputError
 from ..seeding import rng as make_rng
 from . import _features as F
-from .base import RegistrationResult, Timer, check_cloud, register_method
+from .base import RegistrationResult, Timer, check_cloud, params_factory, register_method
 
 
 # ---------------------------------------------------------------------------- features
@@ -383,10 +383,4 @@ class PPF:
 @register_method("ppf")
 def make_ppf(arg: str | None = None, **kwargs) -> PPF:
     """Factory for ``get_method("ppf", **params)``; see `PPF` for the parameters."""
-    if arg:
-        raise InputError(f"ppf takes no argument after ':', got {arg!r}")
-    fields = {f.name for f in dataclasses.fields(PPF)} - {"name"}
-    bad = sorted(set(kwargs) - fields)
-    if bad:
-        raise InputError(f"unknown ppf parameter(s) {', '.join(bad)}; valid: {', '.join(sorted(fields))}")
-    return PPF(**kwargs)
+    return params_factory(PPF, "ppf", arg, kwargs)

@@ -39,7 +39,7 @@ import numpy as np
 
 from ..errors import InputError
 from . import _features as F
-from .base import RegistrationResult, Timer, check_cloud, register_method
+from .base import RegistrationResult, Timer, check_cloud, params_factory, register_method
 
 EXTRA_HINT = ("ppf-opencv needs OpenCV's contrib module ppf_match_3d: install the optional extra "
               "with pip install 'autosynth[opencv]' (package opencv-contrib-python-headless)")
@@ -203,10 +203,4 @@ class PPFOpenCV:
 @register_method("ppf-opencv")
 def make_ppf_opencv(arg: str | None = None, **kwargs) -> PPFOpenCV:
     """Factory for ``get_method("ppf-opencv", **params)``; see `PPFOpenCV` for the parameters."""
-    if arg:
-        raise InputError(f"ppf-opencv takes no argument after ':', got {arg!r}")
-    fields = {f.name for f in dataclasses.fields(PPFOpenCV)} - {"name"}
-    bad = sorted(set(kwargs) - fields)
-    if bad:
-        raise InputError(f"unknown ppf-opencv parameter(s) {', '.join(bad)}; valid: {', '.join(sorted(fields))}")
-    return PPFOpenCV(**kwargs)
+    return params_factory(PPFOpenCV, "ppf-opencv", arg, kwargs)

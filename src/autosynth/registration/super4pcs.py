@@ -46,7 +46,7 @@ from scipy.spatial import cKDTree
 from ..errors import InputError
 from ..seeding import rng as make_rng
 from . import _features as F
-from .base import RegistrationResult, Timer, check_cloud, register_method
+from .base import RegistrationResult, Timer, check_cloud, params_factory, register_method
 
 
 # ---------------------------------------------------------------------------- bases
@@ -443,10 +443,4 @@ class Super4PCS:
 @register_method("super4pcs")
 def make_super4pcs(arg: str | None = None, **kwargs) -> Super4PCS:
     """Factory for ``get_method("super4pcs", **params)``; see `Super4PCS` for the parameters."""
-    if arg:
-        raise InputError(f"super4pcs takes no argument after ':', got {arg!r}")
-    fields = {f.name for f in dataclasses.fields(Super4PCS)} - {"name"}
-    bad = sorted(set(kwargs) - fields)
-    if bad:
-        raise InputError(f"unknown super4pcs parameter(s) {', '.join(bad)}; valid: {', '.join(sorted(fields))}")
-    return Super4PCS(**kwargs)
+    return params_factory(Super4PCS, "super4pcs", arg, kwargs)

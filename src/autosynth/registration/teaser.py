@@ -53,7 +53,7 @@ import numpy as np
 from ..errors import InputError
 from ..seeding import rng as make_rng
 from . import _features as F
-from .base import RegistrationResult, Timer, check_cloud, register_method
+from .base import RegistrationResult, Timer, check_cloud, params_factory, register_method
 
 
 # ---------------------------------------------------------------------------- stages
@@ -542,10 +542,4 @@ class Teaser:
 @register_method("teaser")
 def make_teaser(arg: str | None = None, **kwargs) -> Teaser:
     """Factory for ``get_method("teaser", **params)``; see `Teaser` for the parameters."""
-    if arg:
-        raise InputError(f"teaser takes no argument after ':', got {arg!r}")
-    fields = {f.name for f in dataclasses.fields(Teaser)} - {"name"}
-    bad = sorted(set(kwargs) - fields)
-    if bad:
-        raise InputError(f"unknown teaser parameter(s) {', '.join(bad)}; valid: {', '.join(sorted(fields))}")
-    return Teaser(**kwargs)
+    return params_factory(Teaser, "teaser", arg, kwargs)
