@@ -205,14 +205,11 @@ def nll_loss(log_p, labels):
 
 
 def _marginals(N: int, M: int, like):
-    mu = torch_cat_full(like, [(N, 1.0 / (N + M)), (1, M / (N + M))])
-    nu = torch_cat_full(like, [(M, 1.0 / (N + M)), (1, N / (N + M))])
-    return mu, nu
-
-
-def torch_cat_full(like, parts):
+    """Row and column marginals of the dustbin OT, (N+1,) and (M+1,), summing to 1 each."""
     torch = _torch()
-    return torch.cat([like.new_full((n,), float(v)) for n, v in parts])
+    mu = torch.cat([like.new_full((N,), 1.0 / (N + M)), like.new_full((1,), M / (N + M))])
+    nu = torch.cat([like.new_full((M,), 1.0 / (N + M)), like.new_full((1,), N / (N + M))])
+    return mu, nu
 
 
 class _ScaledSinkhorn:
@@ -366,11 +363,6 @@ def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None):
     return out[0], out[1]
 
 
-def fpfh_input(x, radii) -> Any:
-    """(B, N, 33) FPFH of normalised clouds (B, N, 3): rotation-invariant point features."""
-    return models.fpfh_features(x, radii).to(x.dtype)
-
-
 def _build(cfg: dict):
     torch = _torch()
     nn = torch.nn
@@ -427,7 +419,7 @@ def _build(cfg: dict):
             self.naive = False
 
         def point_features(self, x):
-            return x if self.features == "xyz" else fpfh_input(x, self.fpfh_radius)
+            return x if self.features == "xyz" else models.fpfh_features(x, self.fpfh_radius).to(x.dtype)
 
         def graph(self, x, f):
             """(B, N, k, 2F[+1]) edge features, concatenated (the reference form)."""
@@ -438,7 +430,7 @@ def _build(cfg: dict):
             parts = [f[bi, idx], f[:, :, None].expand(B, N, k, F_)]
             if self.features != "xyz":
                 parts.append((x[bi, idx] - x[:, :, None]).norm(dim=-1, keepdim=True))
-            return torch.cat(parts, dim=-1), idx
+            return torch.cat(parts, dim=-1)
 
         def first_layer(self, x, f):
             """The first edge layer with the linear map distributed over the gather:
@@ -457,7 +449,7 @@ def _build(cfg: dict):
             fs0, ft0 = self.point_features(src), self.point_features(tgt)
             ps, pt = [], []
             if self.naive:
-                es, et = self.graph(src, fs0)[0], self.graph(tgt, ft0)[0]
+                es, et = self.graph(src, fs0), self.graph(tgt, ft0)
                 for layer in self.edges:
                     es, et = layer(es, et, naive=True)
                     ps.append(es.amax(dim=2))
