@@ -19,6 +19,7 @@ demo: $(STAMP)
 	$(BIN)/autosynth pipeline --preset quick --out runs/demo --resume
 
 test: $(STAMP)
+	$(BIN)/python -m ruff check src tests benchmarks experiments setup.py
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)

@@ -54,8 +54,8 @@ def main(argv=None):
             depth = ds.depth(s, im)
             gts = ds.target_gts(s, im)
             for g in gts:
-                ds.model(g.obj_id).renderer  # build scenes and trees outside the timings (once per model)
-                ds.model(g.obj_id).kdtree
+                _ = ds.model(g.obj_id).renderer  # build scenes and trees outside the timings (once per model)
+                _ = ds.model(g.obj_id).kdtree
             work.append((cam, depth, gts, [[perturb(g.pose, r) for _ in range(a.methods)] for g in gts]))
         n_inst = sum(len(w[2]) for w in work) * a.methods  # evaluated (estimate, instance) pairs
         t = {}
@@ -67,7 +67,7 @@ def main(argv=None):
 
         def each(fn):
             def run():
-                for cam, depth, gts, ests in work:
+                for cam, _depth, gts, ests in work:
                     for g, es in zip(gts, ests):
                         m = ds.model(g.obj_id)
                         for e in es:

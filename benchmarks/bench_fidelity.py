@@ -245,7 +245,7 @@ def bootstrap(a, b, n: int = 4000, seed: int = 0, level: float = 0.95) -> dict[s
     return out
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _bootstrap_cached(a: tuple, b: tuple, seed: int) -> dict:
     return bootstrap(a, b, seed=seed)
 
@@ -381,7 +381,7 @@ def plot(summary: dict, budgets: list[int], path: Path) -> None:
         c = cmap(k % 20)
         bs = [b for b in budgets if str(b) in fm[p]]
         axes[0].plot(bs, [fm[p][str(b)] for b in bs], "-o", color=c, label=p, lw=1.8, ms=4)
-        for sd, curve in summary["fitness"][p].items():
+        for _sd, curve in summary["fitness"][p].items():
             bs_s = [b for b in budgets if str(b) in curve]
             axes[0].plot(bs_s, [curve[str(b)] for b in bs_s], ":", color=c, lw=0.8)
         # rank among the policies measured at each budget: crossings become visible

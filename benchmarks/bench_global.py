@@ -102,8 +102,8 @@ def sweep(pairs: int) -> dict:
 
 
 def super4pcs_scaling(sizes=(1000, 5000, 20000), pairs: int = 2, brute_max: int = 20000) -> dict:
-    from autosynth.registration import super4pcs as S4
     from autosynth.registration import _features as F
+    from autosynth.registration import super4pcs as S4
 
     out: dict = {"pair_extraction": {}, "registration": {}}
     for n in sizes:

@@ -22,7 +22,6 @@ Writes benchmarks/results/bench_synth.json.
 from __future__ import annotations
 
 import argparse
-
 import time
 from pathlib import Path
 
@@ -128,7 +127,7 @@ def main() -> None:
         # interleaved rounds, best of each: robust to other jobs on a shared machine
         best = {m: (np.inf, np.inf) for m in methods}
         for _ in range(a.rounds):
-            for m, (n, fn) in methods.items():
+            for m, (_n, fn) in methods.items():
                 t, c = _time(fn)
                 best[m] = (min(best[m][0], t), min(best[m][1], c))
         t_naive = best[next(iter(methods))]

@@ -58,7 +58,7 @@ def main() -> None:
     models["designed set itself"] = (out / f"{args.net}-designed-set", designed, None)
     import shutil
 
-    for name, (mdir, data, _) in models.items():
+    for mdir, data, _ in models.values():
         if (mdir / "best.pt").exists():
             continue
         resume = (mdir / "last.pt").exists()
@@ -76,7 +76,7 @@ def main() -> None:
         rep = out / "eval" / ds
         cmd = ["evaluate", "--bop-root", str(bop), "--dataset", ds, "--split", "test", "--out", str(rep),
                "--preset", args.preset]
-        for name, (mdir, _, _) in models.items():
+        for mdir, _, _ in models.values():
             cmd += ["--method", f"{args.net}:{mdir}"]
         run_cli(*cmd)
         evals[ds] = json.loads((rep / "summary.json").read_text())

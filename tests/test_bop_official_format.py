@@ -48,12 +48,12 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import run_cli
 
 from autosynth.errors import InputError
 from autosynth.eval.bop import BopDataset
 from autosynth.eval.report import SUMMARY_KEYS, evaluate, method_label
 from autosynth.eval.results_csv import Estimate, read_results_csv, results_file_name, write_results_csv
-from conftest import run_cli
 
 FX, FY, CX, CY = 572.4114, 573.57043, 325.2611, 242.04899
 

@@ -5,10 +5,9 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import run_cli
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
-
-from conftest import run_cli
 
 from autosynth.config import load_preset
 from autosynth.errors import InputError
@@ -17,8 +16,7 @@ from autosynth.eval.bop_writer import SceneOptions, named_camera, write_scenes
 from autosynth.eval.noise import NoiseModel
 from autosynth.io import sha256_file
 from autosynth.registration import models
-from autosynth.registration.pairs import (BopPairDataset, PairConfig, is_bop_split, load_bop_items,
-                                          parse_bop_split)
+from autosynth.registration.pairs import BopPairDataset, PairConfig, is_bop_split, load_bop_items, parse_bop_split
 from autosynth.registration.train import train
 
 SCENE_KW = dict(noise=NoiseModel.none(), camera=named_camera("tudl", 0.5),

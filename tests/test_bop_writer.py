@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from autosynth import seeding
 from autosynth.errors import InputError
 from autosynth.eval.bop import BopDataset, load_ply_mesh
 from autosynth.eval.bop_writer import SceneOptions, dataset_name_for, named_camera, write_scenes
 from autosynth.eval.noise import NoiseModel
 from autosynth.eval.raycast import ModelRenderer
 from autosynth.geometry.render import Camera
-from autosynth import seeding
 
 
 def test_layout_and_json(bop_scenes):

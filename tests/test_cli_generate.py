@@ -5,11 +5,10 @@ from __future__ import annotations
 import json
 
 import pytest
+from conftest import run_cli
 
 from autosynth.policy import Policy
 from autosynth.synth import generate_points, read_dataset
-
-from conftest import run_cli
 
 LABELS = "3,3,3,3,3,3,3,3,3,2,4"
 

@@ -10,7 +10,6 @@ import time
 import numpy as np
 import pytest
 import trimesh
-
 from conftest import run_cli
 
 SMALL = ["--preset", "smoke", "--set", "registration.train.iterations=3", "--set", "registration.train.val_every=3",

@@ -4,9 +4,9 @@ import csv
 import json
 
 import pytest
+from conftest import DATA, run_cli
 
 from autosynth.eval.report import SUMMARY_KEYS
-from conftest import DATA, run_cli
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,8 @@ from autosynth.errors import InputError
 from autosynth.search.executors import LocalExecutor, SerialExecutor, execute_trial, make_executor, resolve_fitness
 from autosynth.search.journal import deterministic_view, read_journal
 from autosynth.search.run import run_search, trial_seed
-from autosynth.search.toy import DEFAULT_OPTIMUM, _fault_hit, closed_form, fitness as toy_fitness
+from autosynth.search.toy import DEFAULT_OPTIMUM, _fault_hit, closed_form
+from autosynth.search.toy import fitness as toy_fitness
 
 TOY = "autosynth.search.toy:fitness"
 POLICY = dict(zip(("rotation", "translation", "scale", "shear_x", "shear_y", "shear_z", "stretch_x",

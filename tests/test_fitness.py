@@ -8,13 +8,12 @@ import pickle
 
 import numpy as np
 import pytest
+from conftest import BUNNY, BUNNY_SMALL, run_cli
 
 from autosynth.config import load_preset
 from autosynth.errors import InputError
 from autosynth.fitness import run_trial, trial_threads
 from autosynth.target import clear_cache, make_target
-
-from conftest import BUNNY, BUNNY_SMALL, run_cli
 
 POLICY = "2,2,2,1,1,1,2,2,2,1,0"
 KEYS = {"fitness", "policy", "seed", "seconds", "curve", "peak_rss_mb", "iters_per_s", "provenance"}

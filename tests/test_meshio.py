@@ -11,7 +11,6 @@ from autosynth.errors import InputError
 from autosynth.geometry.meshio import load_object, normalize_unit_sphere
 
 
-
 def _check_normalised(o):
     lo, hi = o.points.min(0), o.points.max(0)
     np.testing.assert_allclose((lo + hi) / 2, 0, atol=1e-9)

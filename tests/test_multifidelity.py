@@ -7,6 +7,7 @@ import json
 import math
 
 import pytest
+from conftest import BUNNY_SMALL
 
 from autosynth.config import load_preset
 from autosynth.errors import InputError
@@ -15,8 +16,6 @@ from autosynth.search.journal import deterministic_view, read_journal
 from autosynth.search.run import run_search
 from autosynth.search.strategies import check_search_config
 from autosynth.search.toy import DEFAULT_OPTIMUM, _bias, closed_form
-
-from conftest import BUNNY_SMALL
 
 RUNGS = (1, 4, 16)
 TOY = "autosynth.search.toy:fitness"

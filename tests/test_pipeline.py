@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import BUNNY_SMALL, run_cli
 
 pytestmark = pytest.mark.slow

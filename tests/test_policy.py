@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from autosynth.errors import InputError
 from autosynth.policy import OPS, Policy, SearchSpace, as_policy
@@ -155,8 +157,6 @@ def test_space_is_hashable_and_comparable():
     assert {a: 1}[b] == 1
     assert SearchSpace(primitives=("sphere",)) != a
 
-
-from hypothesis import given, settings, strategies as st
 
 
 @settings(max_examples=60, deadline=None)

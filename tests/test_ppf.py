@@ -11,8 +11,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from autosynth.errors import InputError
-from autosynth.registration import get_method
 from autosynth.registration import _features as F
+from autosynth.registration import get_method
 from autosynth.registration import ppf as P
 from autosynth.registration._cases import make_case, pose_errors, success
 from autosynth.seeding import rng

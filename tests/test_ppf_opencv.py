@@ -77,9 +77,8 @@ def test_bad_input_and_parameters():
 
 @needs_cv
 def test_register_cli(tmp_path):
-    from conftest import run_cli
-
     import trimesh
+    from conftest import run_cli
 
     case = make_case(2, "render", source_points=1500, target_points=1500)
     src, tgt = tmp_path / "src.ply", tmp_path / "tgt.ply"

@@ -8,12 +8,11 @@ import shapely.geometry
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from autosynth.errors import InputError
 from autosynth.geometry import primitives as prim_mod
 from autosynth.geometry.compose import _manifold_trim, sdf_truncate, sdf_union, truncate_mesh, union
-from autosynth.geometry.primitives import (available_primitives, get_primitive, point_triangle_distance,
-                                           register_primitive, sdf_convex_polygon_2d)
+from autosynth.geometry.primitives import available_primitives, get_primitive, point_triangle_distance, register_primitive, sdf_convex_polygon_2d
 from autosynth.geometry.transforms import Transform, transform_plane
-from autosynth.errors import InputError
 from autosynth.seeding import rng
 
 ALL = available_primitives()
@@ -93,7 +92,7 @@ def test_user_primitive_registry():
         bad = register_primitive("test_open", lambda: trimesh.Trimesh(*trimesh.creation.box().vertices[None],
                                                                       faces=trimesh.creation.box().faces[:10]))
         with pytest.raises(InputError, match="closed"):
-            bad.mesh
+            _ = bad.mesh
     finally:
         prim_mod._REGISTRY.pop(name, None)
         prim_mod._REGISTRY.pop("test_open", None)

@@ -24,11 +24,10 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import BUNNY_SMALL
 
 from autosynth.paths import REPO_ROOT
 from autosynth.search.journal import read_journal
-
-from conftest import BUNNY_SMALL
 
 ray = pytest.importorskip("ray")
 

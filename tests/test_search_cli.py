@@ -12,10 +12,9 @@ import time
 
 import numpy as np
 import pytest
+from conftest import BUNNY_SMALL, run_cli
 
 from autosynth.search.journal import deterministic_view, read_journal
-
-from conftest import BUNNY_SMALL, run_cli
 
 TOY = "autosynth.search.toy:fitness"
 

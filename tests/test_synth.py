@@ -17,8 +17,18 @@ from autosynth.geometry.sampling import normalize_unit_sphere, sample_triangles,
 from autosynth.geometry.transforms import Transform, transform_plane
 from autosynth.policy import Policy, SearchSpace
 from autosynth.seeding import rng
-from autosynth.synth import (build_mesh, generate_dataset, generate_meshes, generate_points, read_dataset,
-                             sample_points, sample_points_mesh, sample_shape_spec, write_dataset, write_generated)
+from autosynth.synth import (
+    build_mesh,
+    generate_dataset,
+    generate_meshes,
+    generate_points,
+    read_dataset,
+    sample_points,
+    sample_points_mesh,
+    sample_shape_spec,
+    write_dataset,
+    write_generated,
+)
 
 MID = Policy.from_labels("4,4,4,4,4,4,4,4,4,2,4")
 

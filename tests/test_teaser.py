@@ -9,8 +9,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from autosynth.errors import InputError
-from autosynth.registration import get_method
 from autosynth.registration import _features as F
+from autosynth.registration import get_method
 from autosynth.registration import teaser as TE
 from autosynth.registration._cases import make_case, make_correspondences, pose_errors, success
 from autosynth.seeding import rng
@@ -31,7 +31,7 @@ def _exhaustive_clique_size(n: int, edges: np.ndarray) -> int:
 @pytest.mark.parametrize("n,density", [(6, 0.5), (10, 0.3), (12, 0.6), (13, 0.8), (14, 0.5)])
 def test_max_clique_matches_exhaustive_search(n, density):
     g = rng(1, "clique", n)
-    for rep in range(3):
+    for _rep in range(3):
         i, j = np.triu_indices(n, k=1)
         keep = g.random(len(i)) < density
         edges = np.stack([i[keep], j[keep]], axis=1)
@@ -97,7 +97,7 @@ def _brute_force_tls_rotation(a, b, bound):
 @pytest.mark.parametrize("n,n_out", [(6, 1), (8, 2), (9, 4), (10, 3)])
 def test_gnc_tls_rotation_matches_brute_force(n, n_out):
     g = rng(3, "gnc", n, n_out)
-    for rep in range(4):
+    for _rep in range(4):
         R = Rotation.random(random_state=int(g.integers(1 << 30))).as_matrix()
         a = g.normal(size=(n, 3))
         b = a @ R.T + g.normal(scale=0.01, size=(n, 3))

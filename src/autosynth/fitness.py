@@ -19,7 +19,8 @@ import math
 import multiprocessing
 import os
 import time
-from typing import Any, Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -267,7 +268,7 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
     from .config import config_hash
     from .device import pick_device, set_threads
     from .io import provenance
-    from .nn.surrogate import SurrogateSpec, SurrogateAE, count_parameters, init_parameters
+    from .nn.surrogate import SurrogateAE, SurrogateSpec, count_parameters, init_parameters
     from .paths import resolve_data_path
     from .policy import SearchSpace, as_policy
     from .synth import generate_points

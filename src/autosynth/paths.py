@@ -79,7 +79,7 @@ def require_data_path(p: str | os.PathLike, what: str, instead: str) -> Path:
     s = str(p)
     if s.startswith(DATA_PREFIX):
         data = shared_data_dir()
-        where = ("the shared data folder {} does not exist".format(data) if not data.is_dir()
+        where = (f"the shared data folder {data} does not exist" if not data.is_dir()
                  else f"it is not in the shared data folder {data}")
         hint = "" if in_checkout() else " (this is an installed copy: the preset defaults point into a checkout's data)"
         raise InputError(f"{what} {s!r} not found: {where}{hint}; pass {instead}, "

@@ -26,9 +26,10 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -125,7 +126,7 @@ class SearchSpace:
         _check_label(op, label)
         return self.table[op][int(label)]
 
-    def magnitudes(self, policy: "Policy") -> dict[str, float]:
+    def magnitudes(self, policy: Policy) -> dict[str, float]:
         """``op -> magnitude`` for every operation of ``policy``."""
         return {op: self.table[op][l] for op, l in zip(OPS, policy.labels)}
 
@@ -137,7 +138,7 @@ class SearchSpace:
         }
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any], path: str | os.PathLike | None = None) -> "SearchSpace":
+    def from_dict(cls, d: Mapping[str, Any], path: str | os.PathLike | None = None) -> SearchSpace:
         if not isinstance(d, Mapping):
             raise InputError("search space must be a mapping", path)
         unknown = set(d) - {"ops", "primitives", "truncation_depth"}
@@ -168,7 +169,7 @@ class SearchSpace:
             raise InputError(str(e), path) from None
 
     @classmethod
-    def from_yaml(cls, path: str | os.PathLike) -> "SearchSpace":
+    def from_yaml(cls, path: str | os.PathLike) -> SearchSpace:
         """Load a table from YAML: ``{ops: {rotation: [9 values], ...}, primitives: [...],
         truncation_depth: [lo, hi]}``; operations left out keep the built-in values."""
         from .config import load_yaml
@@ -176,7 +177,7 @@ class SearchSpace:
         return cls.from_dict(load_yaml(path, "search-space file"), path)
 
     @classmethod
-    def default(cls) -> "SearchSpace":
+    def default(cls) -> SearchSpace:
         return _DEFAULT_SPACE
 
 
@@ -238,7 +239,7 @@ class Policy:
         return dict(zip(OPS, self.labels))
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any], path: str | os.PathLike | None = None) -> "Policy":
+    def from_dict(cls, d: Mapping[str, Any], path: str | os.PathLike | None = None) -> Policy:
         """From ``{op: label}``; a wrapper ``{"policy": {...}}`` (trial/best files) is accepted."""
         if isinstance(d, Mapping) and "policy" in d and isinstance(d["policy"], Mapping):
             d = d["policy"]
@@ -256,7 +257,7 @@ class Policy:
             raise InputError(str(e), path) from None
 
     @classmethod
-    def from_labels(cls, labels: str | Sequence[int]) -> "Policy":
+    def from_labels(cls, labels: str | Sequence[int]) -> Policy:
         """From ``"1,2,...,11 labels"`` or a sequence of ints."""
         if isinstance(labels, str):
             parts = [p.strip() for p in labels.split(",")]
@@ -272,7 +273,7 @@ class Policy:
         return cls(tuple(labels))
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "Policy":
+    def load(cls, path: str | os.PathLike) -> Policy:
         from .io import read_json
 
         return cls.from_dict(read_json(path, "policy file"), path)
@@ -290,16 +291,16 @@ class Policy:
 
     # --- construction and search moves -------------------------------------------
     @classmethod
-    def random(cls, rng: np.random.Generator) -> "Policy":
+    def random(cls, rng: np.random.Generator) -> Policy:
         """A uniformly random policy (the paper's no-feedback baseline)."""
         return cls(tuple(int(x) for x in rng.integers(0, NUM_LABELS, size=len(OPS))))
 
     @classmethod
-    def full_range(cls) -> "Policy":
+    def full_range(cls) -> Policy:
         """Every label at its largest value (the paper's full-range baseline)."""
         return cls((NUM_LABELS - 1,) * len(OPS))
 
-    def mutate(self, rng: np.random.Generator) -> "Policy":
+    def mutate(self, rng: np.random.Generator) -> Policy:
         """Copy with exactly one operation (uniform) changed to a different label (uniform)."""
         i = int(rng.integers(len(OPS)))
         new = int(rng.integers(NUM_LABELS - 1))
@@ -313,7 +314,7 @@ class Policy:
         return (space or _DEFAULT_SPACE).magnitudes(self)
 
 
-def as_policy(p: "Policy | Mapping[str, Any] | str | Sequence[int]") -> Policy:
+def as_policy(p: Policy | Mapping[str, Any] | str | Sequence[int]) -> Policy:
     """Accept a `Policy`, a ``{op: label}`` dict, a ``"l1,...,l11"`` string or 11 ints."""
     if isinstance(p, Policy):
         return p

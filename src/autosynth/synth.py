@@ -38,17 +38,19 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Iterator, Mapping
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any
 
 import numpy as np
 import trimesh
 
 from . import seeding
 from .errors import InputError
-from .geometry.compose import truncate_mesh, union as union_meshes, UNIONS
+from .geometry.compose import UNIONS, truncate_mesh
+from .geometry.compose import union as union_meshes
 from .geometry.primitives import get_primitive
 from .geometry.sampling import normalize_unit_sphere
 from .geometry.transforms import Transform, transform_plane

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 import typer
 
@@ -19,6 +19,6 @@ SetOpt = typer.Option(
 )
 
 
-def load_config(preset: str, sets: Optional[list[str]]) -> dict[str, Any]:
+def load_config(preset: str, sets: list[str] | None) -> dict[str, Any]:
     """The preset with the command line's ``--set`` overrides applied."""
     return load_preset(preset, sets or [])

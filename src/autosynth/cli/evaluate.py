@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -20,12 +19,12 @@ def evaluate_cmd(
     split: str = typer.Option("test", "--split", help="Split folder (test, test_primesense, ...)."),
     out: Path = typer.Option(..., "--out", help="Report folder (summary.json, table.md/csv, instances.csv, "
                              "results/*.csv, recall_*.png)."),
-    max_instances: Optional[int] = typer.Option(None, "--max-instances", help="Score only the first N target "
+    max_instances: int | None = typer.Option(None, "--max-instances", help="Score only the first N target "
                                                 "instances (default: eval.max_instances of the preset; 0 = all)."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed for point sampling (default: the preset's seed)."),
+    seed: int | None = typer.Option(None, "--seed", help="Seed for point sampling (default: the preset's seed)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
     preset: str = PresetOpt,
-    sets: Optional[list[str]] = SetOpt,
+    sets: list[str] | None = SetOpt,
 ) -> None:
     """Register every BOP target instance with each method and score it (Table-1 metrics, BOP'19 AR).
 
@@ -50,24 +49,24 @@ def evaluate_cmd(
 @app.command("render-bop")
 def render_bop_cmd(
     out: Path = typer.Option(..., "--out", help="BOP root to write (DATASET/ goes inside)."),
-    models: Optional[Path] = typer.Option(None, "--models", help="A BOP models/ folder (mm). Default: every "
+    models: Path | None = typer.Option(None, "--models", help="A BOP models/ folder (mm). Default: every "
                                           "folder in eval.render.objects of the preset."),
-    dataset: Optional[str] = typer.Option(None, "--dataset", help="Dataset name (default: from the models "
+    dataset: str | None = typer.Option(None, "--dataset", help="Dataset name (default: from the models "
                                           "folder, bop_lmo/models -> lmo)."),
-    scenes: Optional[int] = typer.Option(None, "--scenes", help="Scenes (default eval.render.scenes)."),
-    images_per_scene: Optional[int] = typer.Option(None, "--images-per-scene", help="Images per scene "
+    scenes: int | None = typer.Option(None, "--scenes", help="Scenes (default eval.render.scenes)."),
+    images_per_scene: int | None = typer.Option(None, "--images-per-scene", help="Images per scene "
                                                    "(default eval.render.images_per_scene)."),
     split: str = typer.Option("test", "--split", help="Split folder to write: test (default; with "
                               "test_targets_bop19.json) or a training split such as train, train_real, train_pbr, "
                               "train_primesense (no targets file). A split can be added to an existing "
                               "OUT/DATASET rendered from the same models."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed (default: the preset's seed). Splits other than "
+    seed: int | None = typer.Option(None, "--seed", help="Seed (default: the preset's seed). Splits other than "
                                        "test draw their scenes from (seed, split), so a train split never repeats "
                                        "the test scenes; use a different seed as well."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing split folder (other splits "
                                    "are kept)."),
     preset: str = PresetOpt,
-    sets: Optional[list[str]] = SetOpt,
+    sets: list[str] | None = SetOpt,
 ) -> None:
     """Render BOP-format scenes (test or training split) of real object models at known poses.
 

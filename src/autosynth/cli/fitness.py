@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -13,16 +12,16 @@ from .common import PresetOpt, SetOpt, load_config
 
 @app.command("fitness")
 def fitness_cmd(
-    policy: Optional[Path] = typer.Option(None, "--policy", help="Policy JSON ({operation: label 0..8}); a trial or best_policy.json works too."),
-    labels: Optional[str] = typer.Option(None, "--labels", help="The policy as 11 comma-separated labels (instead of --policy)."),
-    target: Optional[str] = typer.Option(None, "--target", help="Target object (mesh or point cloud; any units, it is normalised). Default: the preset's target.path (the Stanford bunny)."),
+    policy: Path | None = typer.Option(None, "--policy", help="Policy JSON ({operation: label 0..8}); a trial or best_policy.json works too."),
+    labels: str | None = typer.Option(None, "--labels", help="The policy as 11 comma-separated labels (instead of --policy)."),
+    target: str | None = typer.Option(None, "--target", help="Target object (mesh or point cloud; any units, it is normalised). Default: the preset's target.path (the Stanford bunny)."),
     preset: str = PresetOpt,
-    seed: Optional[int] = typer.Option(None, "--seed", help="Trial seed (default: the preset's seed). D_syn, initialisation and batches derive from it."),
+    seed: int | None = typer.Option(None, "--seed", help="Trial seed (default: the preset's seed). D_syn, initialisation and batches derive from it."),
     out: Path = typer.Option(..., "--out", help="Trial JSON to write (fitness = mean Chamfer on the target x 10^3, "
                              "lower is better); an existing file is refused unless --force."),
     force: bool = typer.Option(False, "--force", help="Replace --out if it exists."),
-    device: Optional[str] = typer.Option(None, "--device", help="auto | cpu | cuda | cuda:N (default: the preset's device)."),
-    sets: Optional[list[str]] = SetOpt,
+    device: str | None = typer.Option(None, "--device", help="auto | cpu | cuda | cuda:N (default: the preset's device)."),
+    sets: list[str] | None = SetOpt,
 ) -> None:
     """Train the surrogate autoencoder on D_syn(POLICY) and report its Chamfer distance on the target.
 

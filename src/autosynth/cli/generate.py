@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
+from ..errors import InputError
 from . import app
 from .common import PresetOpt, SetOpt, load_config
-from ..errors import InputError
 
 
-def resolve_policy(policy: Optional[Path], labels: Optional[str]):
+def resolve_policy(policy: Path | None, labels: str | None):
     """The policy from ``--policy FILE`` or ``--labels L1,...,L11`` (exactly one)."""
     from ..policy import Policy
 
@@ -21,7 +20,7 @@ def resolve_policy(policy: Optional[Path], labels: Optional[str]):
     return Policy.load(policy) if policy is not None else Policy.from_labels(labels)
 
 
-def resolve_space(space: Optional[str]):
+def resolve_space(space: str | None):
     from ..paths import resolve_data_path
     from ..policy import SearchSpace
 
@@ -30,24 +29,24 @@ def resolve_space(space: Optional[str]):
 
 @app.command("generate")
 def generate(
-    policy: Optional[Path] = typer.Option(None, "--policy", help="Policy JSON: {operation: label 0..8} for the 11 operations."),
-    labels: Optional[str] = typer.Option(
+    policy: Path | None = typer.Option(None, "--policy", help="Policy JSON: {operation: label 0..8} for the 11 operations."),
+    labels: str | None = typer.Option(
         None, "--labels",
         help="11 comma-separated labels 0..8 in canonical order: rotation, translation, scale, shear_x, "
         "shear_y, shear_z, stretch_x, stretch_y, stretch_z, num_primitives, truncation."),
-    num_shapes: Optional[int] = typer.Option(None, "--num-shapes", help="Number of shapes N [default: synth.num_shapes]."),
-    points: Optional[int] = typer.Option(None, "--points", help="Points per shape P [default: synth.points]."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Dataset seed (>= 0) [default: preset seed]."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Generation processes [default: synth.workers]; the output does not depend on it."),
-    normals: Optional[bool] = typer.Option(None, "--normals/--no-normals", help="Also store unit normals [default: synth.normals]."),
-    union: Optional[str] = typer.Option(None, "--union", help="fast (merge meshes, the paper's) | boolean (manifold3d) [default: synth.union]."),
-    space: Optional[str] = typer.Option(None, "--space", help="Search-space YAML (label -> magnitude table) [default: synth.space or built-in]."),
-    gallery: Optional[Path] = typer.Option(None, "--gallery", help="Also write a PNG gallery of the first shapes."),
+    num_shapes: int | None = typer.Option(None, "--num-shapes", help="Number of shapes N [default: synth.num_shapes]."),
+    points: int | None = typer.Option(None, "--points", help="Points per shape P [default: synth.points]."),
+    seed: int | None = typer.Option(None, "--seed", help="Dataset seed (>= 0) [default: preset seed]."),
+    workers: int | None = typer.Option(None, "--workers", help="Generation processes [default: synth.workers]; the output does not depend on it."),
+    normals: bool | None = typer.Option(None, "--normals/--no-normals", help="Also store unit normals [default: synth.normals]."),
+    union: str | None = typer.Option(None, "--union", help="fast (merge meshes, the paper's) | boolean (manifold3d) [default: synth.union]."),
+    space: str | None = typer.Option(None, "--space", help="Search-space YAML (label -> magnitude table) [default: synth.space or built-in]."),
+    gallery: Path | None = typer.Option(None, "--gallery", help="Also write a PNG gallery of the first shapes."),
     out: Path = typer.Option(..., "--out", help="Output HDF5 file (points (N, P, 3) float32, unit sphere); "
                              "an existing file is refused unless --force."),
     force: bool = typer.Option(False, "--force", help="Replace --out (and --gallery) if they exist."),
     preset: str = PresetOpt,
-    sets: Optional[list[str]] = SetOpt,
+    sets: list[str] | None = SetOpt,
 ) -> None:
     """Generate D_syn(P): N shapes from a policy, P area-uniform points each, normalised to the unit sphere."""
     from ..io import check_new_output

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -13,28 +12,28 @@ from .common import PresetOpt, SetOpt, load_config
 
 @app.command("pipeline")
 def pipeline_cmd(
-    target: Optional[Path] = typer.Option(
+    target: Path | None = typer.Option(
         None, "--target", help="Real object to adapt to (PLY/OBJ/OFF/STL mesh or PLY/PCD/XYZ/NPY cloud). "
         "Default: the preset's target.path (the Stanford bunny)."
     ),
     out: Path = typer.Option(..., "--out", help="Run folder (created)."),
     preset: str = PresetOpt,
-    sets: Optional[list[str]] = SetOpt,
-    bop_root: Optional[Path] = typer.Option(
+    sets: list[str] | None = SetOpt,
+    bop_root: Path | None = typer.Option(
         None, "--bop-root", help="Root of a real BOP dataset collection (ROOT/DATASET/...). "
         "Default: render BOP scenes from the real object models in the shared data."
     ),
-    dataset: Optional[str] = typer.Option(None, "--dataset", help="BOP dataset name under --bop-root (lm, lmo, tudl, ...)."),
+    dataset: str | None = typer.Option(None, "--dataset", help="BOP dataset name under --bop-root (lm, lmo, tudl, ...)."),
     split: str = typer.Option("test", "--split", help="BOP split to evaluate."),
     ablations: bool = typer.Option(
         False, "--ablations", help="Also train on the no-feedback random policy, the full-range policy "
         "and the designed mesh set (paper Tables 1-3 and 6)."
     ),
-    designed: Optional[Path] = typer.Option(
+    designed: Path | None = typer.Option(
         None, "--designed", help="ModelNet-style mesh folder for the designed training set "
         "(default: pipeline.designed, the curated common meshes)."
     ),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Run seed (default: the preset's seed)."),
+    seed: int | None = typer.Option(None, "--seed", help="Run seed (default: the preset's seed)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out (same configuration); cached stages are skipped."),
     force: bool = typer.Option(False, "--force", help="Clear --out if it holds another run's results."),
 ) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import typer
@@ -38,11 +37,11 @@ def register_cmd(
     source: Path = typer.Option(..., "--source", help="Source cloud (the model), metres: PLY/OBJ/OFF/STL mesh "
                                 "(its vertices) or PLY/PCD/XYZ/PTS/NPY cloud; at least 8 points."),
     target: Path = typer.Option(..., "--target", help="Target cloud (the observation), metres; at least 8 points."),
-    model: Optional[Path] = typer.Option(None, "--model", help="A training run folder (its best.pt) or a checkpoint file."),
-    method: Optional[str] = typer.Option(None, "--method", help="A registration method by name: icp, fgr, ransac, "
+    model: Path | None = typer.Option(None, "--model", help="A training run folder (its best.pt) or a checkpoint file."),
+    method: str | None = typer.Option(None, "--method", help="A registration method by name: icp, fgr, ransac, "
                                          "teaser, bpnet:RUN, idam:RUN, ..."),
     refine: bool = typer.Option(False, "--refine", help="With --model: refine the network's pose by ICP (Open3D)."),
-    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the full result (pose, score, timings) as JSON."),
+    json_out: Path | None = typer.Option(None, "--json", help="Also write the full result (pose, score, timings) as JSON."),
     device: str = typer.Option("auto", "--device", help="auto, cpu, cuda or cuda:N (learned models)."),
 ) -> None:
     """Register --source onto --target; prints the 4x4 pose T_target_from_source."""

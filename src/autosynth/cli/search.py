@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -15,29 +14,29 @@ from .common import PresetOpt, SetOpt, load_config
 def search_cmd(
     out: Path = typer.Option(..., "--out", help="Run folder (journal.jsonl, config.yaml, best_policy.json, "
                              "search.png, gallery.png)."),
-    target: Optional[Path] = typer.Option(None, "--target", help="Target object (PLY/OBJ/OFF/STL/PCD, any "
+    target: Path | None = typer.Option(None, "--target", help="Target object (PLY/OBJ/OFF/STL/PCD, any "
                                           "unit: it is normalised to the unit sphere), or a folder of them (D_tgt's rotations "
                                           "are spread over its objects). Default: target.path."),
     preset: str = PresetOpt,
-    strategy: Optional[str] = typer.Option(None, "--strategy", help="evolution (Algorithm 1) | random "
+    strategy: str | None = typer.Option(None, "--strategy", help="evolution (Algorithm 1) | random "
                                            "(no-feedback baseline) | full-range. Default: search.strategy."),
-    trials: Optional[int] = typer.Option(None, "--trials", help="M: individuals evaluated in all, the initial "
+    trials: int | None = typer.Option(None, "--trials", help="M: individuals evaluated in all, the initial "
                                          "population included. Default: search.trials."),
-    population: Optional[int] = typer.Option(None, "--population", help="k: population size (>= 2). "
+    population: int | None = typer.Option(None, "--population", help="k: population size (>= 2). "
                                              "Default: search.population."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Trials run at once. Default: search.workers."),
-    executor: Optional[str] = typer.Option(None, "--executor", help="serial (in process) | local (worker "
+    workers: int | None = typer.Option(None, "--workers", help="Trials run at once. Default: search.workers."),
+    executor: str | None = typer.Option(None, "--executor", help="serial (in process) | local (worker "
                                            "processes) | ray (Ray tasks). Default: search.executor."),
-    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="With --executor ray: 'auto' or "
+    ray_address: str | None = typer.Option(None, "--ray-address", help="With --executor ray: 'auto' or "
                                               "HOST:PORT of a running cluster; unset starts a local Ray."),
-    fitness: Optional[str] = typer.Option(None, "--fitness", help="Fitness function as module:function "
+    fitness: str | None = typer.Option(None, "--fitness", help="Fitness function as module:function "
                                           "(policy, target, config, seed) -> {'fitness': loss, ...}. "
                                           "Default: search.fitness (the surrogate autoencoder)."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Run seed (every trial's seed derives from it). "
+    seed: int | None = typer.Option(None, "--seed", help="Run seed (every trial's seed derives from it). "
                                        "Default: the preset's seed."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its journal "
                                 "(refused if the configuration differs)."),
-    sets: Optional[list[str]] = SetOpt,
+    sets: list[str] | None = SetOpt,
 ) -> None:
     """Search the policy whose synthetic shapes best train the surrogate for TARGET.
 

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
+from ..errors import InputError
 from . import app
 from .common import PresetOpt, SetOpt, load_config
-from ..errors import InputError
 
 
 @app.command("show")
@@ -17,11 +16,11 @@ def show(
     source: Path = typer.Argument(..., help="A dataset D.h5 (from `autosynth generate`), a policy JSON, or a real "
                                   "object (mesh PLY/OBJ/OFF/STL or cloud PLY/PCD/XYZ/NPY), shown normalised."),
     out: Path = typer.Option(..., "--out", help="Output PNG."),
-    num: Optional[int] = typer.Option(None, "--num", help="Shapes to draw [default: synth.gallery_shapes]."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed for a policy's shapes [default: preset seed]."),
+    num: int | None = typer.Option(None, "--num", help="Shapes to draw [default: synth.gallery_shapes]."),
+    seed: int | None = typer.Option(None, "--seed", help="Seed for a policy's shapes [default: preset seed]."),
     meshes: bool = typer.Option(False, "--meshes/--points", help="Draw meshes (rebuilt from the stored specs) or points."),
     preset: str = PresetOpt,
-    sets: Optional[list[str]] = SetOpt,
+    sets: list[str] | None = SetOpt,
 ) -> None:
     """Draw a grid of shapes, in the unit sphere, to a PNG a person can look at.
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -21,15 +20,15 @@ def train_cmd(
                              "GT poses. data:REL = the shared data folder."),
     out: Path = typer.Option(..., "--out", help="Run folder to create (best.pt, last.pt, log.csv, metrics.json, config.yaml)."),
     preset: str = PresetOpt,
-    seed: Optional[int] = typer.Option(None, "--seed", help="Run seed (default: the preset's seed)."),
+    seed: int | None = typer.Option(None, "--seed", help="Run seed (default: the preset's seed)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
-    init: Optional[Path] = typer.Option(None, "--init", help="Fine-tune: start from the weights of this run folder's "
+    init: Path | None = typer.Option(None, "--init", help="Fine-tune: start from the weights of this run folder's "
                                         "best.pt (or this checkpoint file), with a fresh optimizer, in a new --out; the "
                                         "checkpoint must hold the same network and registration.NET config. The "
                                         "provenance records its path and SHA-256. Not with --resume."),
-    device: Optional[str] = typer.Option(None, "--device", help="auto, cpu, cuda or cuda:N (default: the preset's)."),
+    device: str | None = typer.Option(None, "--device", help="auto, cpu, cuda or cuda:N (default: the preset's)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
-    sets: Optional[list[str]] = SetOpt,
+    sets: list[str] | None = SetOpt,
 ) -> None:
     """Train BPNet or IDAM on registration pairs rendered from --data.
 

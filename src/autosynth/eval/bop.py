@@ -48,15 +48,15 @@ import dataclasses
 import functools
 import math
 import re
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
+from .. import seeding
 from ..errors import InputError
 from ..geometry.render import Camera, backproject
 from ..io import read_json
-from .. import seeding
 from .metrics import symmetry_transforms
 
 MM = 1e-3  # BOP lengths are millimetres

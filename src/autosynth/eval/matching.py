@@ -10,7 +10,7 @@ the correctness threshold. Recall = matched targets / targets (BOP'19), and
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -34,7 +34,7 @@ class NoiseModel:
     dropout: float = 0.0
 
     @classmethod
-    def none(cls) -> "NoiseModel":
+    def none(cls) -> NoiseModel:
         """No noise at all (exact depth up to the PNG quantisation)."""
         return cls(0.0, 1.0, 0.0, 20.0, 0.0)
 

@@ -32,8 +32,9 @@ import math
 import os
 import re
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -225,7 +226,10 @@ def score(
         rot = np.array([r["rot_err_deg"] for r in pr], dtype=float)
         tr = np.array([r["trans_err_cm"] for r in pr], dtype=float) / 100.0
         ad = np.array([r["add_over_d"] for r in pr], dtype=float)
-        frac = (lambda a, th: float((a < th).mean()) if n else 0.0)
+
+        def frac(a, th, n=n):
+            return float((a < th).mean()) if n else 0.0
+
         ar_vsd, rec_vsd = average_recall(groups[lab], "vsd", M.VSD_THRESHOLDS, n_taus)
         ar_mssd, rec_mssd = average_recall(groups[lab], "mssd", M.MSSD_THRESHOLDS)
         ar_mspd, rec_mspd = average_recall(groups[lab], "mspd", M.MSPD_THRESHOLDS_PX)

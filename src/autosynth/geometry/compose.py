@@ -14,7 +14,7 @@ Union has two engines behind one switch (`UNIONS` registry):
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import trimesh

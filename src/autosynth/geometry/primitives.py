@@ -29,9 +29,10 @@ Add your own with `register_primitive(name, make_mesh, sdf)`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import trimesh

@@ -10,7 +10,7 @@ in the camera frame, in the units of the meshes (metres inside the library), and
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -36,7 +36,7 @@ class Camera:
         object.__setattr__(self, "height", int(self.height))
 
     @classmethod
-    def from_fov(cls, width: int = 320, height: int = 320, fov_deg: float = 60.0) -> "Camera":
+    def from_fov(cls, width: int = 320, height: int = 320, fov_deg: float = 60.0) -> Camera:
         """Square pixels, principal point at the image centre, horizontal field of view."""
         f = 0.5 * width / np.tan(np.deg2rad(fov_deg) / 2)
         K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])

@@ -141,7 +141,7 @@ class Transform:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Transform":
+    def from_dict(cls, d: dict) -> Transform:
         return cls(
             alpha=float(d["alpha"]),
             rotvec=tuple(float(v) for v in d["rotvec"]),

@@ -23,7 +23,7 @@ on the same parameters; the tests check both forms agree.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch

@@ -10,8 +10,9 @@ the output always has ``points`` points, whatever N of the input.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import nn
@@ -33,7 +34,7 @@ class SurrogateSpec:
     dynamic: bool = True
 
     @classmethod
-    def from_config(cls, section: Mapping[str, Any]) -> "SurrogateSpec":
+    def from_config(cls, section: Mapping[str, Any]) -> SurrogateSpec:
         """Build from a preset's ``surrogate`` mapping, validating every size."""
         known = set(cls.__dataclass_fields__)
         unknown = sorted(set(section) - known)

@@ -5,6 +5,6 @@ Every method, learned or classical, implements `Registrar` from `base` and retur
 by name from the registry.
 """
 
-from .base import RegistrationResult, Registrar, available_methods, get_method, register_method
+from .base import Registrar, RegistrationResult, available_methods, get_method, register_method
 
 __all__ = ["RegistrationResult", "Registrar", "available_methods", "get_method", "register_method"]

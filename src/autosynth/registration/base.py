@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any, Callable, Protocol, runtime_checkable
+from collections.abc import Callable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -94,7 +95,7 @@ class Timer:
         self.timings: dict[str, float] = {}
         self._t0 = time.perf_counter()
 
-    def __call__(self, name: str) -> "_Section":
+    def __call__(self, name: str) -> _Section:
         return _Section(self, name)
 
     def total(self) -> float:

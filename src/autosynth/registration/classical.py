@@ -68,7 +68,7 @@ class ClassicalParams:
     seed: int = 0
 
     @classmethod
-    def from_kwargs(cls, method: str, **kw: Any) -> "ClassicalParams":
+    def from_kwargs(cls, method: str, **kw: Any) -> ClassicalParams:
         names = {f.name for f in dataclasses.fields(cls)}
         bad = sorted(set(kw) - names)
         if bad:

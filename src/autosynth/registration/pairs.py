@@ -48,8 +48,9 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -118,7 +119,7 @@ class PairConfig:
             raise InputError(f"registration.pairs.max_rotation_deg must be in [0, 180], got {self.max_rotation_deg}")
 
     @classmethod
-    def from_config(cls, section: dict[str, Any] | None) -> "PairConfig":
+    def from_config(cls, section: dict[str, Any] | None) -> PairConfig:
         """Build from the ``registration.pairs`` dict (unknown keys are an error)."""
         section = dict(section or {})
         names = {f.name for f in dataclasses.fields(cls)}

@@ -28,8 +28,8 @@ class DegenerateAlignmentWarning(UserWarning):
 class Alignment(NamedTuple):
     """R: (B, 3, 3) rotations; t: (B, 3) translations (same dtype/device as the input)."""
 
-    R: "object"
-    t: "object"
+    R: object
+    t: object
 
 
 def _check(src, tgt, weights, lib: str):

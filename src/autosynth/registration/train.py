@@ -44,8 +44,7 @@ from ..device import peak_rss_mb
 from ..errors import InputError
 from ..eval.metrics import rotation_error_deg  # one definition, shared with the evaluation
 from . import models
-from .pairs import (BopPairDataset, Pair, PairConfig, PairDataset, load_bop_items, load_training_meshes,
-                    parse_bop_split, read_pairs, write_pairs)
+from .pairs import BopPairDataset, Pair, PairConfig, PairDataset, load_bop_items, load_training_meshes, parse_bop_split, read_pairs, write_pairs
 
 TRAIN_DEFAULTS: dict[str, Any] = {
     "num_shapes": 256,

@@ -72,8 +72,9 @@ contestant loses. When no individual is left to breed from, a random policy is d
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 

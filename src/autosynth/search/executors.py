@@ -28,13 +28,14 @@ import os
 import platform
 import signal
 import time
+from collections.abc import Callable, Hashable
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any, Callable, Hashable
+from typing import Any
 
 from ..errors import InputError
 from ..io import dumps_json
 
-EXECUTORS: dict[str, Callable[..., "Executor"]] = {}
+EXECUTORS: dict[str, Callable[..., Executor]] = {}
 
 
 def register_executor(name: str):
@@ -63,7 +64,7 @@ def resolve_fitness(path: str) -> Callable[..., dict]:
 
 
 def _now() -> str:
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="milliseconds")
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds")
 
 
 def worker_name() -> str:

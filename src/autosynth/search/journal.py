@@ -24,9 +24,10 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from ..errors import InputError
 from ..io import dumps_json
@@ -131,7 +132,7 @@ class Journal:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fd: int | None = None
 
-    def open(self, good_bytes: int | None = None) -> "Journal":
+    def open(self, good_bytes: int | None = None) -> Journal:
         """Open for appending; with ``good_bytes``, first cut the file to that length
         (removes a cut-off last line left by a killed run)."""
         fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o666)  # umask applies
@@ -155,7 +156,7 @@ class Journal:
             os.close(self._fd)
             self._fd = None
 
-    def __enter__(self) -> "Journal":
+    def __enter__(self) -> Journal:
         return self if self._fd is not None else self.open()
 
     def __exit__(self, *exc) -> None:

@@ -15,7 +15,8 @@ A strategy is any object with ``ask() -> Job | None``, ``tell(trial, fitness)``,
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterable
+from collections.abc import Callable, Iterable
+from typing import Any
 
 from .. import seeding
 from ..errors import InputError
