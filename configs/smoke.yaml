@@ -5,7 +5,7 @@ seed: 0
 device: auto          # auto | cpu | cuda | cuda:N
 threads: 0            # torch intra-op threads; 0 = all cores available to the process
 
-synth:                # D_syn(P): shapes from primitives (issue 2)
+synth:                # D_syn(P): shapes from primitives
   num_shapes: 256     # shapes in a generated dataset (autosynth generate default)
   points: 1024        # points per shape
   union: fast         # fast (merge meshes, the paper's) | boolean (manifold3d)
@@ -14,13 +14,13 @@ synth:                # D_syn(P): shapes from primitives (issue 2)
   space: null         # path to a search-space YAML (label -> magnitude); null = built-in table
   gallery_shapes: 16  # shapes drawn by `autosynth show` and `generate --gallery`
 
-target:               # D_tgt from one real object (issue 3)
+target:               # D_tgt from one real object
   path: data:stanford_bunny/bun_zipper.ply
   rotations: 8
   points: 128
   seed: 0            # seed of the rotations and point sampling (the same for every trial)
 
-surrogate:            # DGCNN autoencoder (issue 3)
+surrogate:            # DGCNN autoencoder
   points: 128
   k: 8
   widths: [16, 16, 32]
@@ -29,7 +29,7 @@ surrogate:            # DGCNN autoencoder (issue 3)
   decoder: [128]
   dynamic: true       # recompute the kNN graph in feature space per EdgeConv (DGCNN)
 
-fitness:              # one trial (issue 3)
+fitness:              # one trial
   num_shapes: 16
   iterations: 10
   batch_size: 4
@@ -38,7 +38,7 @@ fitness:              # one trial (issue 3)
   eval_batch: 8       # clouds per forward pass when scoring
   train_eval_shapes: 4  # D_syn shapes also scored after training (train_fitness); 0 = skip
 
-search:               # Algorithm 1 (issue 4)
+search:               # Algorithm 1
   strategy: evolution # evolution | random | full-range
   population: 4     # k: individuals in the population (>= 2)
   trials: 8         # M: individuals evaluated in all, initial population included
@@ -65,7 +65,7 @@ search:               # Algorithm 1 (issue 4)
     fault_rate: 0.0   # fraction of (policy, seed) pairs that fault
     fidelity: 0.0     # size of a per-policy bias fading as 1/sqrt(fitness.iterations) (multi-fidelity tests)
 
-registration:         # pairs, BPNet, IDAM (issue 5); sizes in the README's registration section
+registration:         # pairs, BPNet, IDAM; sizes in the README's registration section
   pairs:              # one pair = full model cloud + rendered partial view + pose
     source_points: 64
     target_points: 48
@@ -122,7 +122,7 @@ registration:         # pairs, BPNet, IDAM (issue 5); sizes in the README's regi
     log_every: 1
     workers: 0            # DataLoader processes making pairs
 
-eval:                 # BOP evaluation (issue 6); lengths relative to the object diameter d
+eval:                 # BOP evaluation; lengths relative to the object diameter d
   max_instances: 8      # target instances scored by `evaluate` (0 = all)
   model_points: 512     # source cloud: points sampled on the model surface
   observed_points: 512  # target cloud: at most this many observed points (seeded subset)
@@ -145,7 +145,7 @@ eval:                 # BOP evaluation (issue 6); lengths relative to the object
     ransac_confidence: 0.999
     refine: true
     seed: 0
-  teaser:               # TEASER++ (issue 8): FPFH + max clique + GNC-TLS; lengths x d
+  teaser:               # TEASER++: FPFH + max clique + GNC-TLS; lengths x d
     voxel_ratio: 0.04     # down-sampling voxel and feature scale
     noise_ratio: 0.04     # noise bound beta
     max_correspondences: 300
@@ -159,7 +159,7 @@ eval:                 # BOP evaluation (issue 6); lengths relative to the object
     min_score: 0.6        # min fraction of the target explained, else failed
     gnc_factor: 1.4
     diameter: null        # metres; null = estimated from the source
-  super4pcs:            # Super4PCS (issue 8); lengths x d
+  super4pcs:            # Super4PCS; lengths x d
     overlap: 0.9          # estimated fraction of the target on the model
     delta_ratio: 0.02     # LCP / congruence tolerance
     sample_size: 300
@@ -171,7 +171,7 @@ eval:                 # BOP evaluation (issue 6); lengths relative to the object
     terminate_lcp: 0.95
     pair_search: auto     # pairs at a diagonal's length: auto | brute (all pairs) | grid (shell cells)
     diameter: null
-  ppf:                  # Drost PPF voting + ICP (issue 8); lengths x d
+  ppf:                  # Drost PPF voting + ICP; lengths x d
     dist_ratio: 0.07      # distance step and sampling voxel
     angle_bins: 30        # angle step 360/30 = 12 deg
     ref_fraction: 0.1     # scene reference points
@@ -184,7 +184,7 @@ eval:                 # BOP evaluation (issue 6); lengths relative to the object
     cluster_ratio: 0.1
     icp_ratio: 0.03
     diameter: null
-  ppf-opencv:           # OpenCV's PPF3DDetector + ICP (issue 16, extra `opencv`); same steps as ppf
+  ppf-opencv:           # OpenCV's PPF3DDetector + ICP (extra `opencv`); same steps as ppf
     dist_ratio: 0.07
     angle_bins: 30
     ref_fraction: 0.1
@@ -214,7 +214,7 @@ eval:                 # BOP evaluation (issue 6); lengths relative to the object
     edge_dropout: 0.5   # probability of losing a pixel at a depth discontinuity
     dropout: 0.0        # probability of losing any pixel
 
-pipeline:             # end to end (issue 7): autosynth pipeline
+pipeline:             # end to end: autosynth pipeline
   ablations: false    # also train on no-feedback, full-range and designed sets (--ablations)
   designed: data:common_meshes   # mesh folder standing in for ModelNet40 (--designed)
   classical: [icp, fgr, ransac]  # baselines evaluated next to the networks

@@ -46,15 +46,15 @@ def _root(
 
 # Command modules, in the order shown by --help. Each defines its command on `app`.
 COMMAND_MODULES = (
-    "generate",  # issue 2: shape engine
-    "show",  # issue 2: shape engine
-    "fitness",  # issue 3: surrogate and fitness
-    "search",  # issue 4
-    "status",  # issue 4
-    "train",  # registration (issue 5)
-    "register",  # registration (issue 5)
-    "evaluate",  # issue 6: evaluate, render-bop
-    "pipeline",  # issue 7: end to end
+    "generate",  # D_syn(P) from a policy
+    "show",  # gallery of a dataset or policy
+    "fitness",  # one surrogate trial
+    "search",  # Algorithm 1
+    "status",  # progress of a search run
+    "train",  # BPNet / IDAM training
+    "register",  # one pair with any method
+    "evaluate",  # BOP evaluation, and render-bop
+    "pipeline",  # the whole method end to end
 )
 
 _loaded = False
