@@ -24,7 +24,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from autosynth import seeding
-from autosynth.eval.bop import load_ply_mesh
+from autosynth.bop import load_ply_mesh
 from autosynth.eval.metrics import pose_errors
 from autosynth.io import provenance, write_json
 from autosynth.paths import REPO_ROOT, shared_data_dir

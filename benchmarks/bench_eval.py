@@ -21,8 +21,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from autosynth import seeding
+from autosynth.bop import BopDataset
 from autosynth.eval import metrics as M
-from autosynth.eval.bop import BopDataset
 from autosynth.eval.bop_writer import SceneOptions, write_scenes
 from autosynth.eval.raycast import paste, union_box
 from autosynth.geometry.render import render_depth

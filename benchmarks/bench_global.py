@@ -31,12 +31,14 @@ import numpy as np
 
 from autosynth.io import provenance, write_json
 from autosynth.paths import REPO_ROOT
-from autosynth.registration import teaser as TE
-from autosynth.registration._cases import make_case, make_correspondences, pose_errors, success
 from autosynth.registration.base import get_method
+from autosynth.registration.baselines import teaser as TE
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(REPO_ROOT))  # the test helpers' case builder: tests/support/cases.py
 from bench_baselines import ROWS  # noqa: E402  (one list of methods for both benchmarks)
+
+from tests.support.cases import make_case, make_correspondences, pose_errors, success  # noqa: E402
 
 GLOBAL = [r for r in ROWS if r[1] in ("ransac", "teaser", "super4pcs", "ppf", "ppf-opencv")]
 
@@ -102,8 +104,8 @@ def sweep(pairs: int) -> dict:
 
 
 def super4pcs_scaling(sizes=(1000, 5000, 20000), pairs: int = 2, brute_max: int = 20000) -> dict:
-    from autosynth.registration import _features as F
-    from autosynth.registration import super4pcs as S4
+    from autosynth.registration.baselines import features as F
+    from autosynth.registration.baselines import super4pcs as S4
 
     out: dict = {"pair_extraction": {}, "registration": {}}
     for n in sizes:

@@ -49,7 +49,7 @@ def _rss_mb() -> float:
 def _meshes():
     import trimesh
 
-    from autosynth.registration.pairs import normalize_mesh
+    from autosynth.registration.pairs.make import normalize_mesh
 
     return [normalize_mesh(m) for m in (trimesh.creation.box(extents=(1.0, 0.6, 0.3)), trimesh.creation.cone(0.5, 1.0),
                                         trimesh.creation.torus(1.0, 0.3), trimesh.creation.icosphere(2))]
@@ -59,8 +59,8 @@ def bench_net(name: str, cfg: dict, steps: int, seed: int = 0) -> dict:
     import torch
 
     from autosynth import seeding
-    from autosynth.registration import models
-    from autosynth.registration.pairs import PairConfig, PairDataset
+    from autosynth.registration.learned import models
+    from autosynth.registration.pairs.make import PairConfig, PairDataset
 
     reg = cfg["registration"]
     pcfg = PairConfig.from_config(reg["pairs"])
@@ -147,7 +147,7 @@ def _agreement(model, spec, batch, seed: int) -> dict:
     import torch
 
     from autosynth import seeding
-    from autosynth.registration import models
+    from autosynth.registration.learned import models
 
     out = {}
     for dtype in (torch.float32, torch.float64):
@@ -199,15 +199,15 @@ def bench_surrogate(cfg: dict, steps: int, seed: int = 0) -> dict | None:
 
 
 def icp_pose(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, max_dist: float) -> np.ndarray:
-    from autosynth.registration.models import icp_refine
+    from autosynth.registration.learned.models import icp_refine
 
     return icp_refine(src, tgt, init, max_dist, iterations=50)
 
 
 def accuracy(run: Path) -> dict:
-    from autosynth.registration import models
-    from autosynth.registration.pairs import read_pairs
-    from autosynth.registration.train import evaluate_pairs, pose_metrics
+    from autosynth.registration.learned import models
+    from autosynth.registration.learned.train import evaluate_pairs, pose_metrics
+    from autosynth.registration.pairs.make import read_pairs
 
     m = json.loads((run / "metrics.json").read_text())
     pairs = read_pairs(run / "val_pairs.h5")

@@ -58,7 +58,7 @@ def surrogate_chamfer(clouds: np.ndarray, cfg: dict, seed: int) -> float:
 def real_object_pairs(cfg: dict, n: int, seed: int) -> list:
     """``n`` registration pairs from the real LM-O and TUD-L models (training pair protocol)."""
     from autosynth.paths import resolve_data_path
-    from autosynth.registration.pairs import PairConfig, PairDataset, load_mesh_file, mesh_files
+    from autosynth.registration.pairs.make import PairConfig, PairDataset, load_mesh_file, mesh_files
 
     meshes = []
     for models in cfg["pipeline"]["render"].values():
@@ -69,7 +69,7 @@ def real_object_pairs(cfg: dict, n: int, seed: int) -> list:
 
 def pair_accuracy(spec: str, pairs: list) -> dict:
     from autosynth.registration.base import get_method
-    from autosynth.registration.train import pose_metrics
+    from autosynth.registration.learned.train import pose_metrics
 
     method = get_method(spec)
     pred = np.stack([method.register(p.source, p.target).pose for p in pairs])
@@ -108,8 +108,8 @@ def main() -> None:
     from autosynth.io import read_json
     from autosynth.paths import resolve_data_path
     from autosynth.policy import Policy
-    from autosynth.registration.pairs import load_mesh_file, mesh_files
-    from autosynth.registration.train import train
+    from autosynth.registration.learned.train import train
+    from autosynth.registration.pairs.make import load_mesh_file, mesh_files
     from autosynth.synth import generate_meshes, generate_points
 
     cfg = load_preset(args.preset)

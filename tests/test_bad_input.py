@@ -68,7 +68,7 @@ def _random_bytes(path: Path, seed: int) -> Path:
 
 
 def test_random_bytes_as_model_are_exit_2_naming_the_file(tmp_path, capsys):
-    from autosynth.registration.models import read_checkpoint
+    from autosynth.registration.learned.models import read_checkpoint
 
     # seed 17 makes torch's unpickler raise IndexError, 11 "pop from empty list"
     for seed in (17, 11, 0):
@@ -86,7 +86,7 @@ def test_checkpoint_with_objects_is_refused_without_torchs_advice(tmp_path):
 
     import torch
 
-    from autosynth.registration.models import read_checkpoint
+    from autosynth.registration.learned.models import read_checkpoint
 
     bad = tmp_path / "objects.pt"
     torch.save({"format": "x", "w": torch.zeros(2), "obj": fractions.Fraction(1, 3)}, bad)

@@ -8,8 +8,8 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from autosynth.bop import BopDataset
 from autosynth.errors import InputError
-from autosynth.eval.bop import BopDataset
 from autosynth.eval.report import SUMMARY_KEYS, evaluate
 from autosynth.eval.results_csv import Estimate, read_results_csv, write_results_csv
 
@@ -156,7 +156,7 @@ def test_malformed_files_are_named(bop_scenes, tmp_path, case):
 
 
 def test_check_bop_root(bop_scenes, tmp_path):
-    from autosynth.eval.bop import check_bop_root
+    from autosynth.bop import check_bop_root
 
     assert check_bop_root(bop_scenes, "lmo") == bop_scenes / "lmo"
     for args in ((tmp_path, "lmo"), (bop_scenes, ""), (bop_scenes, "lmo", "val")):

@@ -50,8 +50,8 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
+from autosynth.bop import BopDataset
 from autosynth.errors import InputError
-from autosynth.eval.bop import BopDataset
 from autosynth.eval.report import SUMMARY_KEYS, evaluate, method_label
 from autosynth.eval.results_csv import Estimate, read_results_csv, results_file_name, write_results_csv
 

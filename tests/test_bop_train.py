@@ -9,15 +9,15 @@ from conftest import run_cli
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
 
+from autosynth.bop import BopDataset
 from autosynth.config import load_preset
 from autosynth.errors import InputError
-from autosynth.eval.bop import BopDataset
 from autosynth.eval.bop_writer import SceneOptions, named_camera, write_scenes
 from autosynth.eval.noise import NoiseModel
 from autosynth.io import sha256_file
-from autosynth.registration import models
-from autosynth.registration.pairs import BopPairDataset, PairConfig, is_bop_split, load_bop_items, parse_bop_split
-from autosynth.registration.train import train
+from autosynth.registration.learned import models
+from autosynth.registration.learned.train import train
+from autosynth.registration.pairs.make import BopPairDataset, PairConfig, is_bop_split, load_bop_items, parse_bop_split
 
 SCENE_KW = dict(noise=NoiseModel.none(), camera=named_camera("tudl", 0.5),
                 options=SceneOptions(occluders=0, distance_m=(0.5, 0.7)))

@@ -7,8 +7,8 @@ import pytest
 from PIL import Image
 
 from autosynth import seeding
+from autosynth.bop import BopDataset, load_ply_mesh
 from autosynth.errors import InputError
-from autosynth.eval.bop import BopDataset, load_ply_mesh
 from autosynth.eval.bop_writer import SceneOptions, dataset_name_for, named_camera, write_scenes
 from autosynth.eval.noise import NoiseModel
 from autosynth.eval.raycast import ModelRenderer

@@ -7,8 +7,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from autosynth.errors import InputError
-from autosynth.registration import bpnet, models
 from autosynth.registration.base import RegistrationResult, get_method
+from autosynth.registration.learned import bpnet, models
 
 SMALL = {"k": 6, "widths": [8, 8, 16, 16], "embedding": 16, "heads": 4, "ff": 32, "sinkhorn_iters": 10, "match_radius": 0.15}
 

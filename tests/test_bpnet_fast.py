@@ -10,8 +10,8 @@ from scipy import stats
 from scipy.spatial.transform import Rotation
 
 from autosynth import seeding
-from autosynth.registration import bpnet, models
-from autosynth.registration.pairs import random_rotation
+from autosynth.registration.learned import bpnet, models
+from autosynth.registration.pairs.make import random_rotation
 
 SMALL = {"k": 6, "widths": [8, 8, 16, 16], "embedding": 16, "heads": 2, "ff": 32, "sinkhorn_iters": 10,
          "match_radius": 0.2}
@@ -114,7 +114,7 @@ def test_ransac_head_recovers_pose_with_half_outliers():
     assert ang < 1.0 and np.linalg.norm(pose[:3, 3] - t) < 0.02
     assert 95 <= n_in <= 110
     # plain least squares on the same correspondences is far off: the head is what helps
-    from autosynth.registration._features import kabsch
+    from autosynth.registration.baselines.features import kabsch
 
     ls = kabsch(src, tgt)
     assert np.degrees(Rotation.from_matrix(ls[:3, :3] @ R.T).magnitude()) > 5.0
@@ -175,8 +175,8 @@ def test_smoke_training_with_full_rotations_lowers_the_loss(tmp_path):
     import trimesh
 
     from autosynth.config import load_preset
-    from autosynth.registration.pairs import normalize_mesh
-    from autosynth.registration.train import train
+    from autosynth.registration.learned.train import train
+    from autosynth.registration.pairs.make import normalize_mesh
 
     cfg = load_preset("smoke", ["registration.pairs.max_rotation_deg=180", "registration.train.iterations=120",
                                 "registration.train.log_every=10", "registration.train.val_every=120",

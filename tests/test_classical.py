@@ -5,11 +5,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from autosynth import seeding
+from autosynth.bop import load_ply_mesh
 from autosynth.errors import InputError
-from autosynth.eval.bop import load_ply_mesh
 from autosynth.eval.metrics import pose_errors
 from autosynth.registration.base import RegistrationResult, available_methods, get_method
-from autosynth.registration.classical import ClassicalParams, cloud_diameter
+from autosynth.registration.baselines.classical import ClassicalParams, cloud_diameter
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ from scipy.spatial.transform import Rotation
 
 from autosynth import seeding
 from autosynth.errors import InputError
-from autosynth.registration import idam, models
 from autosynth.registration.base import get_method
+from autosynth.registration.learned import idam, models
 
 SMALL = {"k": 6, "embedding": 16, "iterations": 3, "keep_ratio": 0.25, "match_radius": 0.2}
 

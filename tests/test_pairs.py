@@ -8,7 +8,7 @@ import trimesh
 from autosynth import seeding
 from autosynth.errors import InputError
 from autosynth.geometry.render import Camera
-from autosynth.registration.pairs import (
+from autosynth.registration.pairs.make import (
     PairConfig,
     PairDataset,
     load_training_meshes,

@@ -11,11 +11,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from autosynth.errors import InputError
-from autosynth.registration import _features as F
 from autosynth.registration import get_method
-from autosynth.registration import ppf as P
-from autosynth.registration._cases import make_case, pose_errors, success
+from autosynth.registration.baselines import features as F
+from autosynth.registration.baselines import ppf as P
 from autosynth.seeding import rng
+from tests.support.cases import make_case, pose_errors, success
 
 
 def _unit(v):

@@ -10,7 +10,7 @@ import pytest
 from autosynth.errors import InputError
 from autosynth.registration import base as B
 from autosynth.registration import get_method
-from autosynth.registration._cases import make_case, pose_errors, success
+from tests.support.cases import make_case, pose_errors, success
 
 
 def _has_opencv_ppf() -> bool:

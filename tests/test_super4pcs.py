@@ -7,9 +7,9 @@ import pytest
 
 from autosynth.errors import InputError
 from autosynth.registration import get_method
-from autosynth.registration import super4pcs as S4
-from autosynth.registration._cases import make_case, pose_errors, success
+from autosynth.registration.baselines import super4pcs as S4
 from autosynth.seeding import rng
+from tests.support.cases import make_case, pose_errors, success
 
 
 def _brute_force_congruent(points, base, eps, angle_tol):

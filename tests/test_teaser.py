@@ -9,11 +9,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from autosynth.errors import InputError
-from autosynth.registration import _features as F
 from autosynth.registration import get_method
-from autosynth.registration import teaser as TE
-from autosynth.registration._cases import make_case, make_correspondences, pose_errors, success
+from autosynth.registration.baselines import features as F
+from autosynth.registration.baselines import teaser as TE
 from autosynth.seeding import rng
+from tests.support.cases import make_case, make_correspondences, pose_errors, success
 
 
 # ------------------------------------------------------------------ naive references

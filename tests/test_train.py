@@ -11,9 +11,9 @@ from scipy.spatial.transform import Rotation
 from autosynth import seeding
 from autosynth.config import load_preset
 from autosynth.errors import InputError
-from autosynth.registration import models
-from autosynth.registration.pairs import PairConfig, PairDataset, normalize_mesh
-from autosynth.registration.train import evaluate_pairs, pose_metrics, rotation_error_deg, train
+from autosynth.registration.learned import models
+from autosynth.registration.learned.train import evaluate_pairs, pose_metrics, rotation_error_deg, train
+from autosynth.registration.pairs.make import PairConfig, PairDataset, normalize_mesh
 
 
 def _meshes():

@@ -175,7 +175,7 @@ def run_pipeline(
 
     load_object(target)
     if opts.bop_root is not None:
-        from .eval.bop import check_bop_root
+        from .bop import check_bop_root
 
         check_bop_root(Path(opts.bop_root), opts.dataset or "", opts.split)
     designed = Path(opts.designed) if opts.designed else resolve_data_path(cfg["pipeline"]["designed"])
@@ -280,7 +280,7 @@ def _stage_data(cfg, opts, out, stages, sets, log) -> None:
 
 def _stage_train(cfg, opts, out, stages, sets, log) -> None:
     from . import seeding
-    from .registration.train import train
+    from .registration.learned.train import train
 
     for s in sets:
         data = opts.designed if s == "designed" else out / "data" / f"{s}.h5"

@@ -58,7 +58,7 @@ def register_cmd(
 
         check_writable(json_out)
     if model is not None:
-        from ..registration.models import load_model
+        from ..registration.learned.models import load_model
 
         reg = load_model(model, device=device, refine=refine or None)
     else:

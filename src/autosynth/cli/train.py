@@ -39,13 +39,13 @@ def train_cmd(
     metrics (R@10deg = fraction of held-out pairs under 10 degrees).
     """
     from ..errors import InputError
-    from ..registration.models import get_net
-    from ..registration.train import train
+    from ..registration.learned.models import get_net
+    from ..registration.learned.train import train
 
     if net not in ("bpnet", "idam"):
         get_net(net)  # raises InputError listing the valid names for unknown ones
     from ..paths import require_data_path, resolve_data_path
-    from ..registration.pairs import BOP_PREFIX
+    from ..registration.pairs.make import BOP_PREFIX
 
     cfg = load_config(preset, sets)
     if device is not None:

@@ -50,10 +50,10 @@ from pathlib import Path
 import numpy as np
 
 from .. import seeding
+from ..bop import MM, load_ply_mesh, read_models_info
 from ..errors import InputError
 from ..geometry.render import Camera, render_depth
 from ..io import dumps_json, provenance, write_text
-from .bop import MM, load_ply_mesh, read_models_info
 from .noise import NoiseModel
 
 #: LM / LM-O intrinsics (BOP camera.json), 640 x 480.

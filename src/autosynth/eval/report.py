@@ -38,10 +38,10 @@ from typing import Any
 
 import numpy as np
 
+from ..bop import BopDataset, GroundTruth, Instance
 from ..errors import InputError
 from ..io import check_writable, provenance, write_json, write_text
 from . import metrics as M
-from .bop import BopDataset, GroundTruth, Instance
 from .matching import Group, average_recall
 from .raycast import paste, union_box
 from .results_csv import Estimate, read_results_csv, results_file_name, write_results_csv

@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..bop import rotation_from_file
 from ..errors import InputError
 from ..io import atomic_path
-from .bop import rotation_from_file
 
 HEADER = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
 

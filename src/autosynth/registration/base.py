@@ -167,15 +167,15 @@ def get_method(spec: str, **kwargs: Any) -> Registrar:
 
 # Built-in methods, imported when first asked for.
 _BUILTIN = {
-    "icp": "autosynth.registration.classical",
-    "fgr": "autosynth.registration.classical",
-    "ransac": "autosynth.registration.classical",
-    "teaser": "autosynth.registration.teaser",
-    "super4pcs": "autosynth.registration.super4pcs",
-    "ppf": "autosynth.registration.ppf",
-    "ppf-opencv": "autosynth.registration.ppf_opencv",  # optional extra `opencv`
-    "bpnet": "autosynth.registration.bpnet",
-    "idam": "autosynth.registration.idam",
+    "icp": "autosynth.registration.baselines.classical",
+    "fgr": "autosynth.registration.baselines.classical",
+    "ransac": "autosynth.registration.baselines.classical",
+    "teaser": "autosynth.registration.baselines.teaser",
+    "super4pcs": "autosynth.registration.baselines.super4pcs",
+    "ppf": "autosynth.registration.baselines.ppf",
+    "ppf-opencv": "autosynth.registration.baselines.ppf_opencv",  # optional extra `opencv`
+    "bpnet": "autosynth.registration.learned.bpnet",
+    "idam": "autosynth.registration.learned.idam",
 }
 for _name, _module in _BUILTIN.items():
     register_lazy(_name, _module)

@@ -34,7 +34,7 @@ does not depend on its metric size.
 folder): `BopPairDataset`. Each annotated instance at least ``min_visib_fract`` visible
 (``scene_gt_info.json``; instances without that file are kept) with at least
 ``min_visible`` observed points is one item: target = the measured depth inside its
-visible mask back-projected with ``cam_K`` (`autosynth.eval.bop.BopDataset.instance`, the
+visible mask back-projected with ``cam_K`` (`autosynth.bop.BopDataset.instance`, the
 reader the evaluation uses), source = ``source_dense`` points sampled on the object model
 (mm -> metres, the model's own frame), pose = the GT ``T_cam_from_model`` in metres. Both
 clouds are resampled to ``source_points`` / ``target_points`` exactly as the Registrar
@@ -54,10 +54,10 @@ from typing import Any
 
 import numpy as np
 
-from .. import seeding
-from ..errors import InputError
-from ..geometry.render import Camera, backproject
-from ..geometry.render import render_depth as _render_scene
+from ... import seeding
+from ...errors import InputError
+from ...geometry.render import Camera, backproject
+from ...geometry.render import render_depth as _render_scene
 
 MESH_EXTENSIONS = (".off", ".obj", ".ply", ".stl")
 
@@ -169,7 +169,7 @@ def normalize_mesh(mesh, what: str = "mesh"):
         raise InputError(f"{what}: mesh has {len(v)} vertices and {len(f)} faces, need a surface")
     if not np.all(np.isfinite(v)):
         raise InputError(f"{what}: mesh has non-finite vertex coordinates")
-    from ..geometry.sampling import normalize_unit_sphere
+    from ...geometry.sampling import normalize_unit_sphere
 
     try:
         centre, r = normalize_unit_sphere(v)  # the same normalisation as synthetic shapes
@@ -189,7 +189,7 @@ def simplify_mesh(mesh, max_faces: int):
     """
     import trimesh
 
-    from .._o3d import o3d
+    from ..._o3d import o3d
 
     if max_faces <= 0 or len(mesh.faces) <= max_faces:
         return mesh
@@ -260,7 +260,7 @@ def load_training_meshes(data: str | os.PathLike, num_shapes: int, seed: int) ->
         return meshes
     suffix = p.suffix.lower()
     if suffix in (".h5", ".hdf5"):
-        from ..synth import build_mesh, read_dataset
+        from ...synth import build_mesh, read_dataset
 
         ds = read_dataset(p)
         specs = getattr(ds, "specs", None)
@@ -271,8 +271,8 @@ def load_training_meshes(data: str | os.PathLike, num_shapes: int, seed: int) ->
         return [normalize_mesh(build_mesh(s, union=union), what=f"{p} shape {i}")
                 for i, s in enumerate(list(specs)[: int(num_shapes)])]
     if suffix == ".json":
-        from ..policy import Policy
-        from ..synth import generate_meshes
+        from ...policy import Policy
+        from ...synth import generate_meshes
 
         policy = Policy.load(p)
         return [normalize_mesh(m, what=f"{p} shape {i}") for i, m in enumerate(generate_meshes(policy, int(num_shapes), int(seed)))]
@@ -306,7 +306,7 @@ def render_depth(mesh, K: np.ndarray, width: int, height: int, T_cam_from_obj: n
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """Open3D voxel-grid downsampling (voxel centroids), returned in sorted (x, y, z) order
     so the result does not depend on hash-map iteration order."""
-    from .._o3d import o3d
+    from ..._o3d import o3d
 
     pts = np.asarray(points, dtype=np.float64)
     if voxel <= 0 or len(pts) == 0:
@@ -484,7 +484,7 @@ def parse_bop_split(data: str | os.PathLike) -> BopSplit | None:
     taken as a BOP split when it unambiguously is one (`is_bop_split`: a split folder
     holds no mesh files, only depth and masks).
     """
-    from ..paths import resolve_data_path
+    from ...paths import resolve_data_path
 
     s = str(data)
     if not s.startswith(BOP_PREFIX):
@@ -510,7 +510,7 @@ def parse_bop_split(data: str | os.PathLike) -> BopSplit | None:
         for name in ("scene_gt.json", "scene_camera.json"):
             if not (sc / name).is_file():
                 raise InputError(f"{what}; scene folder lacks {name}", sc)
-    from ..eval.bop import check_bop_root
+    from ...bop import check_bop_root
 
     check_bop_root(p.parent.parent, p.parent.name, p.name)
     return BopSplit(p.parent.parent, p.parent.name, p.name)
@@ -537,7 +537,7 @@ def load_bop_items(split: BopSplit, cfg: PairConfig, seed: int, progress: bool =
     remain after `BopDataset.instance`'s depth-outlier cut; at most ``source_dense``
     observed points are kept (seeded subset).
     """
-    from ..eval.bop import BopDataset
+    from ...bop import BopDataset
 
     ds = BopDataset(split.root, split.dataset, split.split, model_points=cfg.source_dense,
                     max_observed=cfg.source_dense, seed=seed, targets="all")
@@ -577,7 +577,7 @@ class BopPairDataset(_PairStream):
         self.model_points = dict(model_points)
 
     def pair(self, i: int) -> Pair:
-        from .models import resample_pair
+        from ..learned.models import resample_pair
 
         it = self.items[int(i) % len(self.items)]
         src, tgt, radius = resample_pair(self.model_points[it.obj_id], it.observed, self.cfg.source_points,
@@ -593,7 +593,7 @@ def write_pairs(path: str | os.PathLike, pairs: Iterable[Pair], attrs: dict[str,
     ``scale`` (P,)) atomically, with ``attrs`` (JSON text) as provenance."""
     import h5py
 
-    from ..io import atomic_path, dumps_json, provenance
+    from ...io import atomic_path, dumps_json, provenance
 
     pairs = list(pairs)
     if not pairs:

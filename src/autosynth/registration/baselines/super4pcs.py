@@ -43,10 +43,10 @@ import dataclasses
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..errors import InputError
-from ..seeding import rng as make_rng
-from . import _features as F
-from .base import RegistrationResult, Timer, check_cloud, params_factory, register_method
+from ...errors import InputError
+from ...seeding import rng as make_rng
+from ..base import RegistrationResult, Timer, check_cloud, params_factory, register_method
+from . import features as F
 
 
 # ---------------------------------------------------------------------------- bases

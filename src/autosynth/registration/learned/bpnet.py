@@ -50,10 +50,10 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
+from ...errors import InputError
+from ..base import register_method
+from ..svd import weighted_procrustes
 from . import models
-from .base import register_method
-from .svd import weighted_procrustes
 
 DEFAULTS: dict[str, Any] = {
     "k": 20,
@@ -90,7 +90,7 @@ def knn_indices(x, k: int):
     The shared kernel of the surrogate (`autosynth.nn.dgcnn.knn`, kd-tree on CPU);
     ``k`` is capped at N.
     """
-    from ..nn.dgcnn import knn
+    from ...nn.dgcnn import knn
 
     return knn(x, min(int(k), x.shape[1]))
 
@@ -543,7 +543,7 @@ def pose_from_assignment(log_p, src, tgt, min_confidence: float, min_matches: in
     """
     import warnings
 
-    from .svd import DegenerateAlignmentWarning
+    from ..svd import DegenerateAlignmentWarning
 
     torch = _torch()
     B, N1, M1 = log_p.shape
@@ -575,7 +575,7 @@ def ransac_from_correspondences(src: np.ndarray, tgt: np.ndarray, weight: np.nda
     re-fitted to all inliers. Returns the 4x4 pose (``tgt ~= R src + t``) and the inlier
     count (0 when fewer than ``min_keep`` correspondences are usable: identity pose).
     """
-    from .._o3d import o3d
+    from ..._o3d import o3d
 
     keep = np.flatnonzero(np.asarray(weight) > 0)
     if len(keep) < max(3, int(min_keep)):

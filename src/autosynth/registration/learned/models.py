@@ -25,9 +25,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .. import seeding
-from ..errors import InputError
-from .base import RegistrationResult, Timer, check_cloud
+from ... import seeding
+from ...errors import InputError
+from ..base import RegistrationResult, Timer, check_cloud
 
 CHECKPOINT_FORMAT = "autosynth-registration-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -58,7 +58,7 @@ class NetSpec:
 
 
 _NETS: dict[str, NetSpec] = {}
-_NET_MODULES = {"bpnet": "autosynth.registration.bpnet", "idam": "autosynth.registration.idam"}
+_NET_MODULES = {"bpnet": "autosynth.registration.learned.bpnet", "idam": "autosynth.registration.learned.idam"}
 
 
 def register_net(spec: NetSpec) -> NetSpec:
@@ -156,7 +156,7 @@ def fpfh_features(x, radii=(0.1, 0.2)) -> Any:
     import torch
     from scipy.spatial import cKDTree
 
-    from .._o3d import o3d
+    from ..._o3d import o3d
 
     r_n, r_f = float(radii[0]), float(radii[1])
     pts = x.detach().cpu().double().numpy()
@@ -183,7 +183,7 @@ def save_checkpoint(path: str | os.PathLike, *, net: str, net_cfg: dict, pair_cf
     """Atomically write a checkpoint (see module docstring)."""
     import torch
 
-    from ..io import atomic_path, dumps_json, provenance
+    from ...io import atomic_path, dumps_json, provenance
 
     ckpt = {
         "format": CHECKPOINT_FORMAT,
@@ -275,7 +275,7 @@ def resample_pair(source: np.ndarray, target: np.ndarray, n_src: int, n_tgt: int
     ``n_src`` / ``n_tgt`` points are drawn with a generator fixed by ``seed`` (with
     replacement only when a cloud has too few points). Returns float32 arrays.
     """
-    from .pairs import subsample, voxel_downsample
+    from ..pairs.make import subsample, voxel_downsample
 
     centre = 0.5 * (source.min(0) + source.max(0))
     radius = float(np.linalg.norm(source - centre, axis=1).max())
@@ -290,7 +290,7 @@ def resample_pair(source: np.ndarray, target: np.ndarray, n_src: int, n_tgt: int
 
 def icp_refine(source: np.ndarray, target: np.ndarray, init: np.ndarray, max_dist: float, iterations: int = 30) -> np.ndarray:
     """Point-to-point ICP (Open3D) from ``init``; returns the refined 4x4 pose."""
-    from .._o3d import o3d
+    from ..._o3d import o3d
 
     reg = o3d.pipelines.registration
     s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(source, dtype=np.float64)))
@@ -346,7 +346,7 @@ class LearnedRegistrar:
             pose = np.eye(4)
         info: dict[str, Any] = {"confidence": float(conf[0]), "points": [self.n_src, self.n_tgt]}
         if self.refine and not failed:
-            from .pairs import voxel_downsample
+            from ..pairs.make import voxel_downsample
 
             with timer("refine"):
                 # on the input clouds (voxel-thinned to the network's density when denser), not
@@ -361,7 +361,7 @@ class LearnedRegistrar:
 
 def load_registrar(arg: str | os.PathLike | None, expect: str | None = None, device: str = "auto", **kw) -> LearnedRegistrar:
     """Registrar factory behind ``get_method("bpnet:RUN")``: a checkpoint file or run folder."""
-    from ..device import pick_device
+    from ...device import pick_device
 
     if arg is None:
         raise InputError(f"method {expect or 'learned'} needs a checkpoint: use {expect or 'NET'}:RUN_FOLDER or {expect or 'NET'}:FILE.pt")

@@ -13,7 +13,7 @@ import dataclasses
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
-from ..errors import InputError
+from ...errors import InputError
 
 
 def diameter(points: np.ndarray) -> float:
@@ -131,7 +131,7 @@ class Prepared:
 
 
 def to_pcd(points: np.ndarray, normals: np.ndarray | None = None):
-    from .._o3d import o3d
+    from ..._o3d import o3d
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
     if normals is not None:
@@ -158,7 +158,7 @@ def prepare(
     model), ``"camera"`` (towards ``viewpoint``, default the origin, for a depth view in
     the camera frame) or ``"none"``.
     """
-    from .._o3d import o3d
+    from ..._o3d import o3d
 
     pcd = to_pcd(points)
     if voxel > 0:
@@ -255,7 +255,7 @@ def icp_refine(
 
     ``target_pcd`` must carry normals for point-to-plane.
     """
-    from .._o3d import o3d
+    from ..._o3d import o3d
 
     reg = o3d.pipelines.registration
     est = reg.TransformationEstimationPointToPlane() if point_to_plane else reg.TransformationEstimationPointToPoint()

@@ -31,10 +31,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..errors import InputError
+from ...errors import InputError
+from ..base import register_method
+from ..svd import weighted_procrustes
 from . import models
-from .base import register_method
-from .svd import weighted_procrustes
 
 DEFAULTS: dict[str, Any] = {
     "features": "gnn",  # gnn | fpfh
@@ -202,7 +202,7 @@ def _build(cfg: dict):
                 with torch.no_grad():
                     import warnings
 
-                    from .svd import DegenerateAlignmentWarning
+                    from ..svd import DegenerateAlignmentWarning
 
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore", DegenerateAlignmentWarning)

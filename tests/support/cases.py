@@ -22,9 +22,9 @@ import functools
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..paths import shared_data_dir
-from ..seeding import rng as make_rng
-from . import _features as F
+from autosynth.paths import shared_data_dir
+from autosynth.registration.baselines import features as F
+from autosynth.seeding import rng as make_rng
 
 DEFAULT_MODEL = "bop_lmo/models/obj_000001.ply"  # LM-O ape: asymmetric, mm
 
@@ -34,7 +34,7 @@ def load_model_mesh(rel: str = DEFAULT_MODEL):
     """The BOP model ``rel`` (under the shared data folder) as a trimesh in metres."""
     import trimesh
 
-    from ..errors import InputError
+    from autosynth.errors import InputError
 
     path = shared_data_dir() / rel
     if not path.is_file():
@@ -67,7 +67,7 @@ def make_case(seed: int, kind: str = "full", source_points: int = 2000, target_p
     T = np.eye(4)
     T[:3, :3] = Rotation.random(random_state=int(g.integers(2**31))).as_matrix()
     if kind == "render":
-        from ..geometry.render import Camera, backproject, render_depth
+        from autosynth.geometry.render import Camera, backproject, render_depth
 
         T[:3, 3] = [g.uniform(-0.02, 0.02), g.uniform(-0.02, 0.02), g.uniform(0.35, 0.5)]
         cam = Camera.from_fov(240, 240, 30.0)

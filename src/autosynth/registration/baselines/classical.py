@@ -41,8 +41,8 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
-from .base import RegistrationResult, Timer, check_cloud, register_method
+from ...errors import InputError
+from ..base import RegistrationResult, Timer, check_cloud, register_method
 
 
 @dataclasses.dataclass
@@ -101,7 +101,7 @@ def cloud_diameter(points: np.ndarray) -> float:
 
 
 def _pcd(points: np.ndarray):
-    from .._o3d import o3d
+    from ..._o3d import o3d
 
     pc = o3d.geometry.PointCloud()
     pc.points = o3d.utility.Vector3dVector(points)
@@ -109,7 +109,7 @@ def _pcd(points: np.ndarray):
 
 
 def _features(pc, voxel: float, p: ClassicalParams):
-    from .._o3d import o3d
+    from ..._o3d import o3d
 
     down = pc.voxel_down_sample(voxel)
     down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius * voxel, max_nn=p.max_nn_normal))
@@ -119,7 +119,7 @@ def _features(pc, voxel: float, p: ClassicalParams):
 
 
 def _icp(src, tgt, init: np.ndarray, dist: float, iterations: int, plane: bool = False):
-    from .._o3d import o3d
+    from ..._o3d import o3d
 
     reg = o3d.pipelines.registration
     est = reg.TransformationEstimationPointToPlane() if plane else reg.TransformationEstimationPointToPoint()
@@ -151,7 +151,7 @@ class _Classical:
         p = self.params
         if not p.refine:
             return pose, None
-        from .._o3d import o3d
+        from ..._o3d import o3d
 
         with timer("refine"):
             plane = p.refine_method == "point_to_plane"
@@ -214,7 +214,7 @@ class FGR(_FeatureMatching):
     name = "fgr"
 
     def _match(self, sd, td, sf, tf, voxel):
-        from .._o3d import o3d
+        from ..._o3d import o3d
 
         p, reg = self.params, o3d.pipelines.registration
         # FGR's tuple test samples from Open3D's global generator: seed it, or the result
@@ -235,7 +235,7 @@ class RANSAC(_FeatureMatching):
         return int(self.params.ransac_n)
 
     def _match(self, sd, td, sf, tf, voxel):
-        from .._o3d import o3d
+        from ..._o3d import o3d
 
         p, reg = self.params, o3d.pipelines.registration
         dist = p.distance * voxel

@@ -53,11 +53,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import seeding
-from ..errors import InputError
-from ..geometry.render import Camera, backproject
-from ..io import read_json
-from .metrics import symmetry_transforms
+from . import seeding
+from .errors import InputError
+from .eval.metrics import symmetry_transforms
+from .geometry.render import Camera, backproject
+from .io import read_json
 
 MM = 1e-3  # BOP lengths are millimetres
 
@@ -117,7 +117,7 @@ class ObjectModel:
 
     @functools.cached_property
     def renderer(self):
-        from .raycast import ModelRenderer
+        from .eval.raycast import ModelRenderer
 
         return ModelRenderer(self.vertices, self.faces)
 
@@ -506,7 +506,7 @@ class BopDataset:
         pixel it covers is visible where its distance to the camera centre is at most
         `MASK_DELTA_MM` behind the measured distance, or where the depth is missing (0).
         """
-        from .metrics import depth_to_dist
+        from .eval.metrics import depth_to_dist
 
         cam, _ = self.camera(scene_id, im_id)
         depth = self.depth(scene_id, im_id)

@@ -1,6 +1,6 @@
 """OpenCV's point pair feature detector as a registration method (``ppf-opencv``).
 
-A reference next to the project's own `autosynth.registration.ppf`: OpenCV's
+A reference next to the project's own `autosynth.registration.baselines.ppf`: OpenCV's
 ``cv2.ppf_match_3d.PPF3DDetector`` (Drost et al. CVPR 2010, contrib module
 ``surface_matching``) votes and clusters poses, ``cv2.ppf_match_3d.ICP`` (Picky ICP
 with a coarse-to-fine pyramid) refines the best clusters. It needs the optional extra
@@ -37,9 +37,9 @@ import dataclasses
 
 import numpy as np
 
-from ..errors import InputError
-from . import _features as F
-from .base import RegistrationResult, Timer, check_cloud, params_factory, register_method
+from ...errors import InputError
+from ..base import RegistrationResult, Timer, check_cloud, params_factory, register_method
+from . import features as F
 
 EXTRA_HINT = ("ppf-opencv needs OpenCV's contrib module ppf_match_3d: install the optional extra "
               "with pip install 'autosynth[opencv]' (package opencv-contrib-python-headless)")
@@ -66,7 +66,7 @@ def bbox_diagonal(points: np.ndarray) -> float:
 class PPFOpenCV:
     """OpenCV PPF3DDetector + ICP. Lengths are fractions of the source (model) diameter.
 
-    Parameters (as `autosynth.registration.ppf.PPF` unless said):
+    Parameters (as `autosynth.registration.baselines.ppf.PPF` unless said):
         diameter: model diameter (metres); None = largest pairwise distance of the source.
         dist_ratio: sampling and distance step (x diameter), default 0.05.
         angle_bins: number of angle bins (30: 12 degrees).

@@ -39,12 +39,12 @@ from typing import Any
 
 import numpy as np
 
-from .. import seeding
-from ..device import peak_rss_mb
-from ..errors import InputError
-from ..eval.metrics import rotation_error_deg  # one definition, shared with the evaluation
+from ... import seeding
+from ...device import peak_rss_mb
+from ...errors import InputError
+from ...eval.metrics import rotation_error_deg  # one definition, shared with the evaluation
+from ..pairs.make import BopPairDataset, Pair, PairConfig, PairDataset, load_bop_items, load_training_meshes, parse_bop_split, read_pairs, write_pairs
 from . import models
-from .pairs import BopPairDataset, Pair, PairConfig, PairDataset, load_bop_items, load_training_meshes, parse_bop_split, read_pairs, write_pairs
 
 TRAIN_DEFAULTS: dict[str, Any] = {
     "num_shapes": 256,
@@ -148,7 +148,7 @@ def _batch_to_device(batch: dict, device: str):
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
-    from ..io import write_text
+    from ...io import write_text
 
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore")
@@ -173,7 +173,7 @@ def _read_init(init: str | os.PathLike, net: str, ncfg: dict) -> tuple[dict, dic
     ``net`` with exactly the network config ``ncfg``."""
     import json
 
-    from ..io import dumps_json, sha256_file
+    from ...io import dumps_json, sha256_file
 
     ck = models.read_checkpoint(init)  # a run folder means its best.pt; missing / unreadable files fail here
     path = Path(ck["path"])
@@ -212,8 +212,8 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     import torch
     import yaml
 
-    from ..device import pick_device, set_threads
-    from ..io import check_writable, dumps_json, provenance, write_json, write_text
+    from ...device import pick_device, set_threads
+    from ...io import check_writable, dumps_json, provenance, write_json, write_text
 
     spec = models.get_net(net)
     reg = dict(config.get("registration") or {})

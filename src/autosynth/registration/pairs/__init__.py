@@ -1,0 +1,1 @@
+"""Registration training pairs (see `make` for how a pair is made)."""
