@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from autosynth.eval.metrics import pose_errors
 from autosynth.io import provenance, write_json
 from autosynth.paths import REPO_ROOT
 from autosynth.registration.base import get_method
@@ -38,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(REPO_ROOT))  # the test helpers' case builder: tests/support/cases.py
 from bench_baselines import ROWS  # noqa: E402  (one list of methods for both benchmarks)
 
-from tests.support.cases import make_case, make_correspondences, pose_errors, success  # noqa: E402
+from tests.support.cases import make_case, make_correspondences, success  # noqa: E402
 
 GLOBAL = [r for r in ROWS if r[1] in ("ransac", "teaser", "super4pcs", "ppf", "ppf-opencv")]
 

@@ -49,7 +49,7 @@ def _rss_mb() -> float:
 def _meshes():
     import trimesh
 
-    from autosynth.registration.pairs.make import normalize_mesh
+    from autosynth.registration.pairs.meshes import normalize_mesh
 
     return [normalize_mesh(m) for m in (trimesh.creation.box(extents=(1.0, 0.6, 0.3)), trimesh.creation.cone(0.5, 1.0),
                                         trimesh.creation.torus(1.0, 0.3), trimesh.creation.icosphere(2))]
@@ -60,7 +60,8 @@ def bench_net(name: str, cfg: dict, steps: int, seed: int = 0) -> dict:
 
     from autosynth import seeding
     from autosynth.registration.learned import models
-    from autosynth.registration.pairs.make import PairConfig, PairDataset
+    from autosynth.registration.pairs.datasets import PairDataset
+    from autosynth.registration.pairs.make import PairConfig
 
     reg = cfg["registration"]
     pcfg = PairConfig.from_config(reg["pairs"])
@@ -207,7 +208,7 @@ def icp_pose(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, max_dist: float
 def accuracy(run: Path) -> dict:
     from autosynth.registration.learned import models
     from autosynth.registration.learned.train import evaluate_pairs, pose_metrics
-    from autosynth.registration.pairs.make import read_pairs
+    from autosynth.registration.pairs.cache import read_pairs
 
     m = json.loads((run / "metrics.json").read_text())
     pairs = read_pairs(run / "val_pairs.h5")

@@ -58,7 +58,9 @@ def surrogate_chamfer(clouds: np.ndarray, cfg: dict, seed: int) -> float:
 def real_object_pairs(cfg: dict, n: int, seed: int) -> list:
     """``n`` registration pairs from the real LM-O and TUD-L models (training pair protocol)."""
     from autosynth.paths import resolve_data_path
-    from autosynth.registration.pairs.make import PairConfig, PairDataset, load_mesh_file, mesh_files
+    from autosynth.registration.pairs.datasets import PairDataset
+    from autosynth.registration.pairs.make import PairConfig
+    from autosynth.registration.pairs.meshes import load_mesh_file, mesh_files
 
     meshes = []
     for models in cfg["pipeline"]["render"].values():
@@ -109,7 +111,7 @@ def main() -> None:
     from autosynth.paths import resolve_data_path
     from autosynth.policy import Policy
     from autosynth.registration.learned.train import train
-    from autosynth.registration.pairs.make import load_mesh_file, mesh_files
+    from autosynth.registration.pairs.meshes import load_mesh_file, mesh_files
     from autosynth.synth import generate_meshes, generate_points
 
     cfg = load_preset(args.preset)

@@ -17,7 +17,9 @@ from autosynth.eval.noise import NoiseModel
 from autosynth.io import sha256_file
 from autosynth.registration.learned import models
 from autosynth.registration.learned.train import train
-from autosynth.registration.pairs.make import BopPairDataset, PairConfig, is_bop_split, load_bop_items, parse_bop_split
+from autosynth.registration.pairs.bop_items import is_bop_split, load_bop_items, parse_bop_split
+from autosynth.registration.pairs.datasets import BopPairDataset
+from autosynth.registration.pairs.make import PairConfig
 
 SCENE_KW = dict(noise=NoiseModel.none(), camera=named_camera("tudl", 0.5),
                 options=SceneOptions(occluders=0, distance_m=(0.5, 0.7)))

@@ -10,8 +10,8 @@ from scipy import stats
 from scipy.spatial.transform import Rotation
 
 from autosynth import seeding
+from autosynth.geometry.rotations import random_rotation
 from autosynth.registration.learned import bpnet, models
-from autosynth.registration.pairs.make import random_rotation
 
 SMALL = {"k": 6, "widths": [8, 8, 16, 16], "embedding": 16, "heads": 2, "ff": 32, "sinkhorn_iters": 10,
          "match_radius": 0.2}
@@ -176,7 +176,7 @@ def test_smoke_training_with_full_rotations_lowers_the_loss(tmp_path):
 
     from autosynth.config import load_preset
     from autosynth.registration.learned.train import train
-    from autosynth.registration.pairs.make import normalize_mesh
+    from autosynth.registration.pairs.meshes import normalize_mesh
 
     cfg = load_preset("smoke", ["registration.pairs.max_rotation_deg=180", "registration.train.iterations=120",
                                 "registration.train.log_every=10", "registration.train.val_every=120",

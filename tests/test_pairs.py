@@ -7,19 +7,13 @@ import trimesh
 
 from autosynth import seeding
 from autosynth.errors import InputError
-from autosynth.geometry.render import Camera
-from autosynth.registration.pairs.make import (
-    PairConfig,
-    PairDataset,
-    load_training_meshes,
-    make_pair,
-    normalize_mesh,
-    random_rotation,
-    read_pairs,
-    render_depth,
-    voxel_downsample,
-    write_pairs,
-)
+from autosynth.geometry.render import Camera, render_depth
+from autosynth.geometry.rotations import random_rotation
+from autosynth.registration.pairs.cache import read_pairs, write_pairs
+from autosynth.registration.pairs.datasets import PairDataset
+from autosynth.registration.pairs.make import PairConfig, make_pair
+from autosynth.registration.pairs.meshes import load_training_meshes, normalize_mesh
+from autosynth.registration.sampling import voxel_downsample
 
 CFG = PairConfig(source_points=128, target_points=96, image_size=128, voxel=0.05, source_dense=1024)
 
@@ -38,10 +32,10 @@ def test_render_plane_and_box_at_known_distance():
     T = np.eye(4)
     T[2, 3] = 1.5
     plane = trimesh.creation.box(extents=(20.0, 20.0, 0.002))
-    depth = render_depth(plane, cam.K, 64, 64, T)
+    depth, _ = render_depth([plane], [T], cam)
     np.testing.assert_allclose(depth, 1.5 - 0.001, atol=1e-5)
     box = trimesh.creation.box(extents=(0.2, 0.2, 0.2))
-    depth = render_depth(box, cam.K, 64, 64, T)
+    depth, _ = render_depth([box], [T], cam)
     hit = depth > 0
     np.testing.assert_allclose(depth[hit], 1.4, atol=1e-5)
     assert 0 < hit.mean() < 0.5 and depth[0, 0] == 0

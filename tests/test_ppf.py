@@ -11,11 +11,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from autosynth.errors import InputError
+from autosynth.eval.metrics import pose_errors
+from autosynth.geometry.rotations import rotation_error_deg
 from autosynth.registration import get_method
 from autosynth.registration.baselines import features as F
 from autosynth.registration.baselines import ppf as P
 from autosynth.seeding import rng
-from tests.support.cases import make_case, pose_errors, success
+from tests.support.cases import make_case, success
 
 
 def _unit(v):
@@ -116,7 +118,7 @@ def test_cluster_poses_groups_nearby_poses():
     far[:3, 3] = [1.0, 0, 0]
     cl = P.cluster_poses(np.stack([base, near, far]), np.array([5.0, 4.0, 6.0]), 10.0, 0.1)
     assert [c[2] for c in cl] == [2, 1] and cl[0][0] == 9.0
-    assert F.rotation_angle_deg(cl[0][1][:3, :3]) == pytest.approx(5 * 4 / 9, abs=0.3)
+    assert float(rotation_error_deg(cl[0][1][:3, :3], np.eye(3))) == pytest.approx(5 * 4 / 9, abs=0.3)
 
 
 def test_clean_full_pair():

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from autosynth.errors import InputError
+from autosynth.eval.metrics import pose_errors
 from autosynth.registration import base as B
 from autosynth.registration import get_method
-from tests.support.cases import make_case, pose_errors, success
+from tests.support.cases import make_case, success
 
 
 def _has_opencv_ppf() -> bool:

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from autosynth.errors import InputError
+from autosynth.eval.metrics import pose_errors
 from autosynth.registration import get_method
 from autosynth.registration.baselines import super4pcs as S4
 from autosynth.seeding import rng
-from tests.support.cases import make_case, pose_errors, success
+from tests.support.cases import make_case, success
 
 
 def _brute_force_congruent(points, base, eps, angle_tol):

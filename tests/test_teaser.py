@@ -9,11 +9,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from autosynth.errors import InputError
+from autosynth.eval.metrics import pose_errors
+from autosynth.geometry.rotations import rotation_error_deg
 from autosynth.registration import get_method
 from autosynth.registration.baselines import features as F
 from autosynth.registration.baselines import teaser as TE
 from autosynth.seeding import rng
-from tests.support.cases import make_case, make_correspondences, pose_errors, success
+from tests.support.cases import make_case, make_correspondences, success
 
 
 # ------------------------------------------------------------------ naive references
@@ -106,7 +108,7 @@ def test_gnc_tls_rotation_matches_brute_force(n, n_out):
         res = TE.gnc_tls_rotation(a, b, bound)
         cost_bf, R_bf = _brute_force_tls_rotation(a, b, bound)
         assert res.cost == pytest.approx(cost_bf, rel=1e-6, abs=1e-9)
-        assert F.rotation_angle_deg(res.R.T @ R_bf) < 0.1
+        assert float(rotation_error_deg(res.R.T @ R_bf, np.eye(3))) < 0.1
         assert res.inliers[n_out:].all()
 
 
@@ -132,7 +134,7 @@ def test_outlier_sweep_documented_success_rate(outlier_ratio):
         a, b, T, d = make_correspondences(seed, 100, outlier_ratio, 0.005)
         R, t = T[:3, :3], T[:3, 3]
         sol = TE.solve_correspondences(a, b, 0.01 * d)
-        rot = F.rotation_angle_deg(sol.T[:3, :3].T @ R)
+        rot = float(rotation_error_deg(sol.T[:3, :3].T @ R, np.eye(3)))
         ok += rot < 2.0 and np.linalg.norm(sol.T[:3, 3] - t) < 0.01 * d
         true = set(range(int(round(outlier_ratio * 100)), 100))
         assert len(set(sol.inliers.tolist()) - true) <= 1  # at most one lucky outlier kept

@@ -11,9 +11,12 @@ from scipy.spatial.transform import Rotation
 from autosynth import seeding
 from autosynth.config import load_preset
 from autosynth.errors import InputError
+from autosynth.geometry.rotations import rotation_error_deg
 from autosynth.registration.learned import models
-from autosynth.registration.learned.train import evaluate_pairs, pose_metrics, rotation_error_deg, train
-from autosynth.registration.pairs.make import PairConfig, PairDataset, normalize_mesh
+from autosynth.registration.learned.train import evaluate_pairs, pose_metrics, train
+from autosynth.registration.pairs.datasets import PairDataset
+from autosynth.registration.pairs.make import PairConfig
+from autosynth.registration.pairs.meshes import normalize_mesh
 
 
 def _meshes():

@@ -27,6 +27,7 @@ import numpy as np
 from . import seeding
 from .errors import InputError
 from .geometry.meshio import CLOUD_EXTS, MESH_EXTS, load_object
+from .geometry.rotations import random_rotations
 from .geometry.sampling import sample_triangles
 from .paths import resolve_data_path
 
@@ -61,13 +62,6 @@ def load_target_points(path: str | os.PathLike, points: int, rng: np.random.Gene
     cloud = obj.points
     idx = rng.choice(len(cloud), size=points, replace=len(cloud) < points)
     return cloud[idx]
-
-
-def random_rotations(count: int, rng: np.random.Generator) -> np.ndarray:
-    """``count`` uniformly random rotation matrices (count, 3, 3) float64."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.random(count, random_state=rng).as_matrix().reshape(count, 3, 3)
 
 
 def make_target(path: str | os.PathLike, rotations: int = 100, points: int = 512, seed: int = 0) -> np.ndarray:

@@ -22,6 +22,7 @@ import functools
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from autosynth.eval.metrics import pose_errors
 from autosynth.paths import shared_data_dir
 from autosynth.registration.baselines import features as F
 from autosynth.seeding import rng as make_rng
@@ -94,12 +95,6 @@ def make_case(seed: int, kind: str = "full", source_points: int = 2000, target_p
         idx = g.choice(len(tgt), k, replace=False)
         tgt[idx] = g.uniform(lo, hi, size=(k, 3))
     return Case(np.asarray(src, dtype=np.float64), tgt, T, d)
-
-
-def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
-    """(rotation error in degrees, translation error in metres)."""
-    R = T_est[:3, :3].T @ T_true[:3, :3]
-    return F.rotation_angle_deg(R), float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]))
 
 
 def success(T_est: np.ndarray, case: Case, max_deg: float = 2.0, max_rel_t: float = 0.01) -> bool:

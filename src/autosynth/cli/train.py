@@ -45,7 +45,7 @@ def train_cmd(
     if net not in ("bpnet", "idam"):
         get_net(net)  # raises InputError listing the valid names for unknown ones
     from ..paths import require_data_path, resolve_data_path
-    from ..registration.pairs.make import BOP_PREFIX
+    from ..registration.pairs.bop_items import BOP_PREFIX
 
     cfg = load_config(preset, sets)
     if device is not None:

@@ -53,6 +53,7 @@ from .. import seeding
 from ..bop import MM, load_ply_mesh, read_models_info
 from ..errors import InputError
 from ..geometry.render import Camera, render_depth
+from ..geometry.rotations import random_rotation
 from ..io import dumps_json, provenance, write_text
 from .noise import NoiseModel
 
@@ -95,12 +96,6 @@ class SceneOptions:
     min_visib_fract: float = 0.1
 
 
-def _random_rotation(r: np.random.Generator) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.random(random_state=r).as_matrix()
-
-
 def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     """T_cam_from_world for a camera at ``eye`` looking at ``target`` (world z up)."""
     z = target - eye
@@ -136,7 +131,7 @@ def _place_objects(models: list[tuple[int, np.ndarray, float]], r: np.random.Gen
     poses = []
     spread = 0.6 * sum(d for _, _, d in models)
     for _, v, d in models:
-        R = _random_rotation(r)
+        R = random_rotation(r)
         rv = v @ R.T
         for _ in range(200):
             xy = r.uniform(-spread, spread, 2)
@@ -323,7 +318,7 @@ def _write_split(split_dir, split, available, info, meshes, num_scenes, images_p
             side = r.uniform(0.2, 0.5, 3) * float(np.mean(diam))
             box = trimesh.creation.box(extents=side)
             T = np.eye(4)
-            T[:3, :3] = _random_rotation(r)
+            T[:3, :3] = random_rotation(r)
             T[:3, 3] = [*(centre[:2] + r.uniform(-1, 1, 2) * float(np.mean(diam))), side.max() / 2]
             extra_meshes.append(box)
             extra_poses.append(T)

@@ -26,6 +26,8 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..geometry.rotations import rotation_error_deg
+
 #: BOP'19 correctness thresholds.
 VSD_TAUS = tuple(np.round(np.arange(0.05, 0.51, 0.05), 3))  # fraction of the diameter
 VSD_THRESHOLDS = tuple(np.round(np.arange(0.05, 0.51, 0.05), 3))  # error below this = correct
@@ -42,22 +44,6 @@ ADD_THRESHOLD_D = 0.1
 def _Rt(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     T = np.asarray(T, dtype=np.float64)
     return T[..., :3, :3], T[..., :3, 3]
-
-
-def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
-    """Geodesic angle between rotations, degrees. Accepts (3, 3) or batched (..., 3, 3).
-
-    Same value as BOP's ``arccos((tr(R_e R_g^T) - 1) / 2)``, computed as
-    ``atan2(sin, cos)`` of the relative rotation so that small angles stay accurate
-    (identical rotations give exactly 0).
-    """
-    R_est = np.asarray(R_est, dtype=np.float64)
-    R_gt = np.asarray(R_gt, dtype=np.float64)
-    D = R_est @ np.swapaxes(R_gt, -1, -2)
-    cos = 0.5 * (np.trace(D, axis1=-2, axis2=-1) - 1.0)
-    w = np.stack([D[..., 2, 1] - D[..., 1, 2], D[..., 0, 2] - D[..., 2, 0], D[..., 1, 0] - D[..., 0, 1]], axis=-1)
-    sin = 0.5 * np.linalg.norm(w, axis=-1)
-    return np.degrees(np.arctan2(sin, cos))
 
 
 def translation_error(t_est: np.ndarray, t_gt: np.ndarray) -> np.ndarray:

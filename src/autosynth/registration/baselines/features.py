@@ -107,12 +107,6 @@ def transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
-def rotation_angle_deg(R: np.ndarray) -> float:
-    """Angle in degrees of a 3x3 rotation."""
-    c = (np.trace(R[:3, :3]) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 @dataclasses.dataclass
 class Prepared:
     """A down-sampled cloud with normals (and FPFH when asked).

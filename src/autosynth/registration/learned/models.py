@@ -25,9 +25,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ... import seeding
 from ...errors import InputError
 from ..base import RegistrationResult, Timer, check_cloud
+from ..sampling import resample_pair, voxel_downsample
 
 CHECKPOINT_FORMAT = "autosynth-registration-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -267,27 +267,6 @@ def load_network(path: str | os.PathLike, expect: str | None = None, device: str
 
 
 # ---------------------------------------------------------------------- Registrar
-def resample_pair(source: np.ndarray, target: np.ndarray, n_src: int, n_tgt: int, voxel: float, seed: int = 0):
-    """Deterministic resampling of arbitrary clouds to the network's sizes.
-
-    Both clouds are voxel-downsampled with a voxel of ``voxel`` times the source radius
-    (distance of the farthest source point from the source's bounding-box centre), then
-    ``n_src`` / ``n_tgt`` points are drawn with a generator fixed by ``seed`` (with
-    replacement only when a cloud has too few points). Returns float32 arrays.
-    """
-    from ..pairs.make import subsample, voxel_downsample
-
-    centre = 0.5 * (source.min(0) + source.max(0))
-    radius = float(np.linalg.norm(source - centre, axis=1).max())
-    v = voxel * radius
-    s_d = voxel_downsample(source, v) if v > 0 else source
-    t_d = voxel_downsample(target, v) if v > 0 else target
-    s_d = s_d if len(s_d) >= min(n_src, len(source)) else source
-    t_d = t_d if len(t_d) >= min(n_tgt, len(target)) else target
-    rng = seeding.rng(seed, "resample")
-    return subsample(s_d, n_src, rng).astype(np.float32), subsample(t_d, n_tgt, rng).astype(np.float32), radius
-
-
 def icp_refine(source: np.ndarray, target: np.ndarray, init: np.ndarray, max_dist: float, iterations: int = 30) -> np.ndarray:
     """Point-to-point ICP (Open3D) from ``init``; returns the refined 4x4 pose."""
     from ..._o3d import o3d
@@ -346,8 +325,6 @@ class LearnedRegistrar:
             pose = np.eye(4)
         info: dict[str, Any] = {"confidence": float(conf[0]), "points": [self.n_src, self.n_tgt]}
         if self.refine and not failed:
-            from ..pairs.make import voxel_downsample
-
             with timer("refine"):
                 # on the input clouds (voxel-thinned to the network's density when denser), not
                 # on the network's subsample: the refinement is what sets the final accuracy

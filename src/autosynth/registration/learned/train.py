@@ -42,8 +42,12 @@ import numpy as np
 from ... import seeding
 from ...device import peak_rss_mb
 from ...errors import InputError
-from ...eval.metrics import rotation_error_deg  # one definition, shared with the evaluation
-from ..pairs.make import BopPairDataset, Pair, PairConfig, PairDataset, load_bop_items, load_training_meshes, parse_bop_split, read_pairs, write_pairs
+from ...geometry.rotations import rotation_error_deg  # one definition, shared with the evaluation
+from ..pairs.bop_items import load_bop_items, parse_bop_split
+from ..pairs.cache import read_pairs, write_pairs
+from ..pairs.datasets import BopPairDataset, PairDataset
+from ..pairs.make import Pair, PairConfig
+from ..pairs.meshes import load_training_meshes
 from . import models
 
 TRAIN_DEFAULTS: dict[str, Any] = {

@@ -1,0 +1,113 @@
+"""The package's import graph: no cycles, and evaluation uses registration, never the reverse.
+
+The graph is read from the source with `ast` (every ``import`` / ``from ... import``,
+at module level or inside functions, since a lazy import is still a dependency).
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+PKG = SRC / "autosynth"
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(SRC).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _modules() -> dict[str, Path]:
+    return {_module_name(p): p for p in sorted(PKG.rglob("*.py"))}
+
+
+def import_graph(modules: dict[str, Path] | None = None) -> dict[str, set[str]]:
+    """``{module: modules of this package it imports}`` (dotted names)."""
+    modules = _modules() if modules is None else modules
+    graph: dict[str, set[str]] = {}
+
+    def resolve(name: str) -> str | None:
+        # the longest prefix of ``name`` that is a module of the package
+        parts = name.split(".")
+        for i in range(len(parts), 0, -1):
+            cand = ".".join(parts[:i])
+            if cand in modules:
+                return cand
+        return None
+
+    for mod, path in modules.items():
+        is_pkg = path.name == "__init__.py"
+        here = mod.split(".") if is_pkg else mod.split(".")[:-1]
+        deps: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            targets: list[str] = []
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = here[: len(here) - (node.level - 1)]
+                    stem = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    stem = node.module or ""
+                targets = [stem] + [f"{stem}.{a.name}" for a in node.names]
+            for t in targets:
+                r = resolve(t)
+                if r is not None and r != mod:
+                    deps.add(r)
+        graph[mod] = deps
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle ``[a, b, ..., a]``, or None (iterative depth-first search)."""
+    WHITE, GREY, BLACK = 0, 1, 2
+    colour = dict.fromkeys(graph, WHITE)
+    for start in sorted(graph):
+        if colour[start] != WHITE:
+            continue
+        stack = [(start, iter(sorted(graph[start])))]
+        path = [start]
+        colour[start] = GREY
+        while stack:
+            node, it = stack[-1]
+            nxt = next(it, None)
+            if nxt is None:
+                colour[node] = BLACK
+                stack.pop()
+                path.pop()
+            elif colour.get(nxt, BLACK) == GREY:
+                return path[path.index(nxt):] + [nxt]
+            elif colour.get(nxt) == WHITE:
+                colour[nxt] = GREY
+                stack.append((nxt, iter(sorted(graph[nxt]))))
+                path.append(nxt)
+    return None
+
+
+def test_the_graph_is_read_correctly():
+    g = import_graph()
+    assert "autosynth.registration.base" in g["autosynth.registration"]  # from .base import ...
+    assert "autosynth.registration.learned.models" in g["autosynth.registration.learned.bpnet"]  # from . import models
+    assert "autosynth.errors" in g["autosynth.registration.learned.bpnet"]  # from ...errors import
+    assert "autosynth.registration.base" in g["autosynth.eval.report"]  # a lazy import inside a function
+
+
+def test_find_cycle_finds_a_planted_cycle():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_no_import_cycle():
+    cycle = find_cycle(import_graph())
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
+def test_registration_does_not_import_eval():
+    g = import_graph()
+    bad = sorted(f"{m} -> {d}" for m, deps in g.items() if m.startswith("autosynth.registration")
+                 for d in deps if d.startswith("autosynth.eval"))
+    assert not bad, "evaluation uses registration, not the reverse: " + "; ".join(bad)
