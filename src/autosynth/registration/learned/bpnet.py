@@ -49,6 +49,8 @@ import math
 from typing import Any
 
 import numpy as np
+import torch
+from torch import nn
 
 from ...errors import InputError
 from ..base import register_method
@@ -76,12 +78,6 @@ DEFAULTS: dict[str, Any] = {
 }
 FEATURES = ("xyz", "fpfh")
 POSES = ("svd", "ransac")
-
-
-def _torch():
-    import torch
-
-    return torch
 
 
 def knn_indices(x, k: int):
@@ -120,7 +116,6 @@ def sinkhorn_log(scores, dustbin, iters: int):
     Returns:
         (B, N+1, M+1) log-assignment; ``exp`` of a real row sums to ~1.
     """
-    torch = _torch()
     B, N, M = scores.shape
     bins_c = dustbin.expand(B, N, 1).to(scores)
     bins_r = dustbin.expand(B, 1, M + 1).to(scores)
@@ -162,7 +157,6 @@ def match_labels(src_gt, tgt, radius: float):
     they are closer than ``radius``; a row (column) with no match gets 1 in the dustbin
     column (row); the corner stays 0.
     """
-    torch = _torch()
     B, N, _ = src_gt.shape
     M = tgt.shape[1]
     d = torch.cdist(src_gt, tgt)  # (B, N, M)
@@ -206,66 +200,53 @@ def nll_loss(log_p, labels):
 
 def _marginals(N: int, M: int, like):
     """Row and column marginals of the dustbin OT, (N+1,) and (M+1,), summing to 1 each."""
-    torch = _torch()
     mu = torch.cat([like.new_full((N,), 1.0 / (N + M)), like.new_full((1,), M / (N + M))])
     nu = torch.cat([like.new_full((M,), 1.0 / (N + M)), like.new_full((1,), N / (N + M))])
     return mu, nu
 
 
-class _ScaledSinkhorn:
-    """Autograd function of `sinkhorn_scaled` (built lazily so that importing this module
-    does not import torch)."""
+class _ScaledSinkhorn(torch.autograd.Function):
+    """Autograd function of `sinkhorn_scaled`: forward iterations and their hand-written backward."""
 
-    fn = None
+    @staticmethod
+    def forward(ctx, Z, iters):
+        N1, M1 = Z.shape[1:]
+        N, M = N1 - 1, M1 - 1
+        r = Z.amax(dim=2, keepdim=True)
+        K = torch.exp(Z - r)
+        Kt = K.transpose(1, 2)
+        mu, nu = (m[:, None] for m in _marginals(N, M, Z))
+        v = Z.new_ones(Z.shape[0], M1, 1)
+        us, vs = [], [v]
+        for _ in range(iters):
+            u = mu / torch.bmm(K, v)
+            v = nu / torch.bmm(Kt, u)
+            us.append(u)
+            vs.append(v)
+        out = Z - r + torch.log(u) + torch.log(v).transpose(1, 2) + math.log(N + M)
+        ctx.save_for_backward(K, mu, nu, *us, *vs)
+        ctx.iters = iters
+        return out
 
-    @classmethod
-    def get(cls):
-        if cls.fn is None:
-            torch = _torch()
-
-            class Fn(torch.autograd.Function):
-                @staticmethod
-                def forward(ctx, Z, iters):
-                    N1, M1 = Z.shape[1:]
-                    N, M = N1 - 1, M1 - 1
-                    r = Z.amax(dim=2, keepdim=True)
-                    K = torch.exp(Z - r)
-                    Kt = K.transpose(1, 2)
-                    mu, nu = (m[:, None] for m in _marginals(N, M, Z))
-                    v = Z.new_ones(Z.shape[0], M1, 1)
-                    us, vs = [], [v]
-                    for _ in range(iters):
-                        u = mu / torch.bmm(K, v)
-                        v = nu / torch.bmm(Kt, u)
-                        us.append(u)
-                        vs.append(v)
-                    out = Z - r + torch.log(u) + torch.log(v).transpose(1, 2) + math.log(N + M)
-                    ctx.save_for_backward(K, mu, nu, *us, *vs)
-                    ctx.iters = iters
-                    return out
-
-                @staticmethod
-                def backward(ctx, G):
-                    K, mu, nu, *rest = ctx.saved_tensors
-                    T = ctx.iters
-                    us, vs = rest[:T], rest[T:]
-                    Kt = K.transpose(1, 2)
-                    ga, gb = [None] * T, [None] * T  # gradients of a_k = K v_{k-1}, b_k = K^T u_k
-                    g_u = G.sum(dim=2, keepdim=True) / us[-1]  # through log u_T
-                    g_v = G.sum(dim=1)[..., None] / vs[-1]  # through log v_T
-                    for k in range(T - 1, -1, -1):
-                        g_b = -g_v * vs[k + 1] * vs[k + 1] / nu  # v_k = nu / b_k
-                        g_u = g_u + torch.bmm(K, g_b)
-                        g_a = -g_u * us[k] * us[k] / mu  # u_k = mu / a_k
-                        g_v = torch.bmm(Kt, g_a)
-                        ga[k], gb[k] = g_a, g_b
-                        g_u = 0.0
-                    dK = (torch.bmm(torch.cat(ga, dim=2), torch.cat(vs[:-1], dim=2).transpose(1, 2))
-                          + torch.bmm(torch.cat(us, dim=2), torch.cat(gb, dim=2).transpose(1, 2)))
-                    return G + dK * K, None
-
-            cls.fn = Fn
-        return cls.fn
+    @staticmethod
+    def backward(ctx, G):
+        K, mu, nu, *rest = ctx.saved_tensors
+        T = ctx.iters
+        us, vs = rest[:T], rest[T:]
+        Kt = K.transpose(1, 2)
+        ga, gb = [None] * T, [None] * T  # gradients of a_k = K v_{k-1}, b_k = K^T u_k
+        g_u = G.sum(dim=2, keepdim=True) / us[-1]  # through log u_T
+        g_v = G.sum(dim=1)[..., None] / vs[-1]  # through log v_T
+        for k in range(T - 1, -1, -1):
+            g_b = -g_v * vs[k + 1] * vs[k + 1] / nu  # v_k = nu / b_k
+            g_u = g_u + torch.bmm(K, g_b)
+            g_a = -g_u * us[k] * us[k] / mu  # u_k = mu / a_k
+            g_v = torch.bmm(Kt, g_a)
+            ga[k], gb[k] = g_a, g_b
+            g_u = 0.0
+        dK = (torch.bmm(torch.cat(ga, dim=2), torch.cat(vs[:-1], dim=2).transpose(1, 2))
+              + torch.bmm(torch.cat(us, dim=2), torch.cat(gb, dim=2).transpose(1, 2)))
+        return G + dK * K, None
 
 
 def sinkhorn_scaled(scores, dustbin, iters: int):
@@ -283,12 +264,11 @@ def sinkhorn_scaled(scores, dustbin, iters: int):
 
     Args and returns as `sinkhorn_log`.
     """
-    torch = _torch()
     B, N, M = scores.shape
     bins_c = dustbin.expand(B, N, 1).to(scores)
     bins_r = dustbin.expand(B, 1, M + 1).to(scores)
     Z = torch.cat([torch.cat([scores, bins_c], dim=2), bins_r], dim=1)
-    out = _ScaledSinkhorn.get().apply(Z, int(iters))
+    out = _ScaledSinkhorn.apply(Z, int(iters))
     if not bool(torch.isfinite(out.detach()).all()):
         return sinkhorn_log(scores, dustbin, iters)
     return out
@@ -298,7 +278,7 @@ def _abs_max(z):
     """(B,) max |z| over each item's entries, differentiable like ``abs().amax()``
     (one-hot gradient at the arg-max) without ``amax``'s full-size tie mask."""
     flat = z.reshape(z.shape[0], -1)
-    with _torch().no_grad():
+    with torch.no_grad():
         idx = flat.abs().argmax(dim=1, keepdim=True)
     return flat.gather(1, idx).squeeze(1).abs()
 
@@ -310,7 +290,6 @@ def linear_moments(x, weight):
     second moments of the *input* (a (Ci, Ci) Gram matrix per item): one small matmul
     instead of passes over the (B, L, C) output.
     """
-    torch = _torch()
     L = x.shape[1]
     mx = x.mean(dim=1)  # (B, Ci)
     gram = torch.bmm(x.transpose(1, 2), x) / L  # (B, Ci, Ci)
@@ -333,7 +312,6 @@ def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None):
     computed from z. Running statistics are updated as BatchNorm1d does (momentum,
     unbiased variance); in eval mode they are used instead of the batch's.
     """
-    torch = _torch()
     B, C = zs.shape[0], zs.shape[-1]
     dims = tuple(range(1, zs.dim() - 1))
     inv_s = (1.0 / _abs_max(zs).clamp_min(1e-6))[:, None]  # (B, 1)
@@ -363,162 +341,171 @@ def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None):
     return out[0], out[1]
 
 
-def _build(cfg: dict):
-    torch = _torch()
-    nn = torch.nn
+class EdgeLayer(nn.Module):
+    """One shared edge (or point) MLP layer: ``Linear`` (no bias), Match Normalization,
+    one BatchNorm per role (source / target: see the module docstring) and ReLU.
 
-    class EdgeLayer(nn.Module):
-        def __init__(self, cin: int, cout: int):
-            super().__init__()
-            self.lin = nn.Linear(cin, cout, bias=False)
-            self.bn_src = nn.BatchNorm1d(cout)  # one BatchNorm per role: see the module docstring
-            self.bn_tgt = nn.BatchNorm1d(cout)
+    ``forward(xs (B, N, ..., Ci), xt (B, M, ..., Ci)) -> (ys (B, N, ..., C), yt (B, M, ..., C))``:
+    the same weights on both clouds, Match-Normalised together (`mn_bn_relu`); with
+    ``naive=True`` the reference composition (`match_norm`, then ``BatchNorm1d``, ReLU).
+    """
 
-        def forward(self, xs, xt, naive: bool = False):
-            if naive:
-                return self.normalise(self.lin(xs), self.lin(xt), True)
-            # statistics from the inputs' moments (a Ci x Ci Gram matrix) when that is
-            # cheaper than a pass over the (B, ..., C) output
-            B, C, Ci = xs.shape[0], self.lin.out_features, self.lin.in_features
-            zs, zt = self.lin(xs), self.lin(xt)
-            mom = None
-            if Ci <= C:
-                W = self.lin.weight
-                mom = (linear_moments(xs.reshape(B, -1, Ci), W), linear_moments(xt.reshape(B, -1, Ci), W))
-            return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training, moments=mom)
+    def __init__(self, cin: int, cout: int):
+        super().__init__()
+        self.lin = nn.Linear(cin, cout, bias=False)
+        self.bn_src = nn.BatchNorm1d(cout)  # one BatchNorm per role: see the module docstring
+        self.bn_tgt = nn.BatchNorm1d(cout)
 
-        def normalise(self, zs, zt, naive: bool):
-            if not naive:
-                return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training)
-            ys, yt = match_norm(zs, zt)
-            return self._bn_relu(self.bn_src, ys), self._bn_relu(self.bn_tgt, yt)
+    def forward(self, xs, xt, naive: bool = False):
+        if naive:
+            return self.normalise(self.lin(xs), self.lin(xt), True)
+        # statistics from the inputs' moments (a Ci x Ci Gram matrix) when that is
+        # cheaper than a pass over the (B, ..., C) output
+        B, C, Ci = xs.shape[0], self.lin.out_features, self.lin.in_features
+        zs, zt = self.lin(xs), self.lin(xt)
+        mom = None
+        if Ci <= C:
+            W = self.lin.weight
+            mom = (linear_moments(xs.reshape(B, -1, Ci), W), linear_moments(xt.reshape(B, -1, Ci), W))
+        return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training, moments=mom)
 
-        @staticmethod
-        def _bn_relu(bn, y):
-            shape = y.shape
-            return torch.relu(bn(y.reshape(-1, shape[-1])).reshape(shape))
+    def normalise(self, zs, zt, naive: bool):
+        """Match Normalization, BatchNorm and ReLU of pre-activations zs (B, N, ..., C), zt (B, M, ..., C)."""
+        if not naive:
+            return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training)
+        ys, yt = match_norm(zs, zt)
+        return self._bn_relu(self.bn_src, ys), self._bn_relu(self.bn_tgt, yt)
 
-    class DGCNN(nn.Module):
-        """Static-graph DGCNN embedding with Match Normalization; (B,N,3) -> (B,N,E).
+    @staticmethod
+    def _bn_relu(bn, y):
+        shape = y.shape
+        return torch.relu(bn(y.reshape(-1, shape[-1])).reshape(shape))
 
-        Edge features of point i and neighbour j are ``(p_j, p_i)`` with ``p`` the
-        coordinates (``features: xyz``, the paper's) or the points' FPFH plus the edge
-        length ``|x_j - x_i|`` (``features: fpfh``: every input is invariant to rotation,
-        so the whole network is). The kNN graph is always built on the coordinates.
-        """
 
-        def __init__(self, k: int, widths: list[int], emb: int, features: str = "xyz", fpfh_radius=(0.25, 0.5)):
-            super().__init__()
-            self.k = int(k)
-            self.features = features
-            self.fpfh_radius = tuple(float(r) for r in fpfh_radius)
-            cin = 6 if features == "xyz" else 2 * 33 + 1
-            chans = [cin] + [int(w) for w in widths]
-            self.edges = nn.ModuleList(EdgeLayer(a, b) for a, b in zip(chans[:-1], chans[1:]))
-            self.out = EdgeLayer(sum(chans[1:]), int(emb))
-            self.naive = False
+class MatchNormDGCNN(nn.Module):
+    """Static-graph DGCNN embedding with Match Normalization (BPNet's feature extractor).
 
-        def point_features(self, x):
-            return x if self.features == "xyz" else models.fpfh_features(x, self.fpfh_radius).to(x.dtype)
+    Edge features of point i and neighbour j are ``(p_j, p_i)`` with ``p`` the
+    coordinates (``features: xyz``, the paper's) or the points' FPFH plus the edge
+    length ``|x_j - x_i|`` (``features: fpfh``: every input is invariant to rotation,
+    so the whole network is). The kNN graph is always built on the coordinates.
+    (Not the surrogate's `autosynth.nn.dgcnn.DGCNN`, which rebuilds its graph per layer.)
+    """
 
-        def graph(self, x, f):
-            """(B, N, k, 2F[+1]) edge features, concatenated (the reference form)."""
-            idx = knn_indices(x, self.k)  # (B, N, k)
-            B, N, k = idx.shape
-            bi = torch.arange(B, device=x.device)[:, None, None]
-            F_ = f.shape[-1]
-            parts = [f[bi, idx], f[:, :, None].expand(B, N, k, F_)]
-            if self.features != "xyz":
-                parts.append((x[bi, idx] - x[:, :, None]).norm(dim=-1, keepdim=True))
-            return torch.cat(parts, dim=-1)
+    def __init__(self, k: int, widths: list[int], emb: int, features: str = "xyz", fpfh_radius=(0.25, 0.5)):
+        super().__init__()
+        self.k = int(k)
+        self.features = features
+        self.fpfh_radius = tuple(float(r) for r in fpfh_radius)
+        cin = 6 if features == "xyz" else 2 * 33 + 1
+        chans = [cin] + [int(w) for w in widths]
+        self.edges = nn.ModuleList(EdgeLayer(a, b) for a, b in zip(chans[:-1], chans[1:]))
+        self.out = EdgeLayer(sum(chans[1:]), int(emb))
+        self.naive = False
 
-        def first_layer(self, x, f):
-            """The first edge layer with the linear map distributed over the gather:
-            ``W [f_j; f_i; l_ij] = (W_a f)_j + (W_b f)_i + w_l l_ij`` (no (B,N,k,2F) tensor)."""
-            idx = knn_indices(x, self.k)
-            B, N, k = idx.shape
-            bi = torch.arange(B, device=x.device)[:, None, None]
-            F_ = f.shape[-1]
-            W = self.edges[0].lin.weight  # (C, 2F[+1])
-            z = (f @ W[:, :F_].T)[bi, idx] + (f @ W[:, F_:2 * F_].T)[:, :, None]
-            if self.features != "xyz":
-                z = z + (x[bi, idx] - x[:, :, None]).norm(dim=-1, keepdim=True) * W[:, 2 * F_]
-            return z
+    def point_features(self, x):
+        """Per-point input features of x (B, N, 3): x itself, or (B, N, 33) FPFH."""
+        return x if self.features == "xyz" else models.fpfh_features(x, self.fpfh_radius).to(x.dtype)
 
-        def forward(self, src, tgt):
-            fs0, ft0 = self.point_features(src), self.point_features(tgt)
-            ps, pt = [], []
-            if self.naive:
-                es, et = self.graph(src, fs0), self.graph(tgt, ft0)
-                for layer in self.edges:
-                    es, et = layer(es, et, naive=True)
-                    ps.append(es.amax(dim=2))
-                    pt.append(et.amax(dim=2))
-                return self.out(torch.cat(ps, dim=-1), torch.cat(pt, dim=-1), naive=True)
-            es, et = self.edges[0].normalise(self.first_layer(src, fs0), self.first_layer(tgt, ft0), False)
-            ps.append(es.max(dim=2).values)
+    def graph(self, x, f):
+        """(B, N, k, 2F[+1]) edge features, concatenated (the reference form)."""
+        idx = knn_indices(x, self.k)  # (B, N, k)
+        B, N, k = idx.shape
+        bi = torch.arange(B, device=x.device)[:, None, None]
+        F_ = f.shape[-1]
+        parts = [f[bi, idx], f[:, :, None].expand(B, N, k, F_)]
+        if self.features != "xyz":
+            parts.append((x[bi, idx] - x[:, :, None]).norm(dim=-1, keepdim=True))
+        return torch.cat(parts, dim=-1)
+
+    def first_layer(self, x, f):
+        """The first edge layer with the linear map distributed over the gather:
+        ``W [f_j; f_i; l_ij] = (W_a f)_j + (W_b f)_i + w_l l_ij`` (no (B,N,k,2F) tensor)."""
+        idx = knn_indices(x, self.k)
+        B, N, k = idx.shape
+        bi = torch.arange(B, device=x.device)[:, None, None]
+        F_ = f.shape[-1]
+        W = self.edges[0].lin.weight  # (C, 2F[+1])
+        z = (f @ W[:, :F_].T)[bi, idx] + (f @ W[:, F_:2 * F_].T)[:, :, None]
+        if self.features != "xyz":
+            z = z + (x[bi, idx] - x[:, :, None]).norm(dim=-1, keepdim=True) * W[:, 2 * F_]
+        return z
+
+    def forward(self, src, tgt):
+        """Embeddings of both clouds: src (B, N, 3), tgt (B, M, 3) -> (B, N, E), (B, M, E)."""
+        fs0, ft0 = self.point_features(src), self.point_features(tgt)
+        ps, pt = [], []
+        if self.naive:
+            es, et = self.graph(src, fs0), self.graph(tgt, ft0)
+            for layer in self.edges:
+                es, et = layer(es, et, naive=True)
+                ps.append(es.amax(dim=2))
+                pt.append(et.amax(dim=2))
+            return self.out(torch.cat(ps, dim=-1), torch.cat(pt, dim=-1), naive=True)
+        es, et = self.edges[0].normalise(self.first_layer(src, fs0), self.first_layer(tgt, ft0), False)
+        ps.append(es.max(dim=2).values)
+        pt.append(et.max(dim=2).values)
+        for layer in self.edges[1:]:
+            es, et = layer(es, et)
+            ps.append(es.max(dim=2).values)  # max's index backward instead of amax's tie mask
             pt.append(et.max(dim=2).values)
-            for layer in self.edges[1:]:
-                es, et = layer(es, et)
-                ps.append(es.max(dim=2).values)  # max's index backward instead of amax's tie mask
-                pt.append(et.max(dim=2).values)
-            return self.out(torch.cat(ps, dim=-1), torch.cat(pt, dim=-1))
+        return self.out(torch.cat(ps, dim=-1), torch.cat(pt, dim=-1))
 
-    class BPNet(nn.Module):
-        """BPNet: ``forward(src (B,N,3), tgt (B,M,3)) -> log-assignment (B,N+1,M+1)``.
 
-        Inputs are in the Match-Normalised frame (`models.normalise`). ``naive = True``
-        (`set_naive`) runs the reference form of every layer on the same weights:
-        concatenated edge features, separate Match Normalization and BatchNorm, the
-        default attention kernel and the log-domain Sinkhorn.
-        """
+class BPNet(nn.Module):
+    """BPNet on Match-Normalised clouds (`models.normalise`); built from a full config
+    (`DEFAULTS`, through `build`).
 
-        def __init__(self, cfg: dict):
-            super().__init__()
-            emb = int(cfg["embedding"])
-            if emb % int(cfg["heads"]):
-                raise InputError(f"registration.bpnet.embedding ({emb}) must be divisible by heads ({cfg['heads']})")
-            if cfg["features"] not in FEATURES:
-                raise InputError(f"registration.bpnet.features must be one of {', '.join(FEATURES)}, got {cfg['features']!r}")
-            if cfg["pose"] not in POSES:
-                raise InputError(f"registration.bpnet.pose must be one of {', '.join(POSES)}, got {cfg['pose']!r}")
-            self.cfg = dict(cfg)
-            self.emb = DGCNN(cfg["k"], cfg["widths"], emb, cfg["features"], cfg["fpfh_radius"])
-            heads, ff = int(cfg["heads"]), int(cfg["ff"])
-            enc = nn.TransformerEncoder(
-                nn.TransformerEncoderLayer(emb, heads, ff, dropout=0.0, batch_first=True, norm_first=True),
-                num_layers=1, norm=nn.LayerNorm(emb), enable_nested_tensor=False)
-            self.pointer = nn.Transformer(d_model=emb, nhead=heads, num_encoder_layers=1, num_decoder_layers=1,
-                                          dim_feedforward=ff, dropout=0.0, batch_first=True, norm_first=True,
-                                          custom_encoder=enc)
-            self.register_buffer("dustbin", torch.tensor(float(cfg["dustbin"])))
-            self.naive = False
+    ``naive = True`` (`set_naive`) runs the reference form of every layer on the same
+    weights: concatenated edge features, separate Match Normalization and BatchNorm, the
+    default attention kernel and the log-domain Sinkhorn.
+    """
 
-        def set_naive(self, naive: bool) -> None:
-            self.naive = bool(naive)
-            self.emb.naive = bool(naive)
+    def __init__(self, cfg: dict):
+        super().__init__()
+        emb = int(cfg["embedding"])
+        if emb % int(cfg["heads"]):
+            raise InputError(f"registration.bpnet.embedding ({emb}) must be divisible by heads ({cfg['heads']})")
+        if cfg["features"] not in FEATURES:
+            raise InputError(f"registration.bpnet.features must be one of {', '.join(FEATURES)}, got {cfg['features']!r}")
+        if cfg["pose"] not in POSES:
+            raise InputError(f"registration.bpnet.pose must be one of {', '.join(POSES)}, got {cfg['pose']!r}")
+        self.cfg = dict(cfg)
+        self.emb = MatchNormDGCNN(cfg["k"], cfg["widths"], emb, cfg["features"], cfg["fpfh_radius"])
+        heads, ff = int(cfg["heads"]), int(cfg["ff"])
+        enc = nn.TransformerEncoder(
+            nn.TransformerEncoderLayer(emb, heads, ff, dropout=0.0, batch_first=True, norm_first=True),
+            num_layers=1, norm=nn.LayerNorm(emb), enable_nested_tensor=False)
+        self.pointer = nn.Transformer(d_model=emb, nhead=heads, num_encoder_layers=1, num_decoder_layers=1,
+                                      dim_feedforward=ff, dropout=0.0, batch_first=True, norm_first=True,
+                                      custom_encoder=enc)
+        self.register_buffer("dustbin", torch.tensor(float(cfg["dustbin"])))
+        self.naive = False
 
-        def forward(self, src, tgt):
-            fs, ft = self.emb(src, tgt)
-            ft_p = self.pointer(fs, ft)  # target queries attend to the source
-            fs_p = self.pointer(ft, fs)
-            fs = torch.relu(fs + fs_p)
-            ft = torch.relu(ft + ft_p)
-            scores = fs @ ft.transpose(1, 2) / math.sqrt(fs.shape[-1])
-            sink = sinkhorn_log if self.naive else sinkhorn_scaled
-            return sink(scores / float(self.cfg["lam"]), self.dustbin, int(self.cfg["sinkhorn_iters"]))
+    def set_naive(self, naive: bool) -> None:
+        self.naive = bool(naive)
+        self.emb.naive = bool(naive)
 
-    return BPNet(cfg)
+    def forward(self, src, tgt):
+        """Log-assignment of src (B, N, 3) to tgt (B, M, 3): (B, N+1, M+1), last row and
+        column the dustbins; ``exp`` of a real row sums to ~1."""
+        fs, ft = self.emb(src, tgt)
+        ft_p = self.pointer(fs, ft)  # target queries attend to the source
+        fs_p = self.pointer(ft, fs)
+        fs = torch.relu(fs + fs_p)
+        ft = torch.relu(ft + ft_p)
+        scores = fs @ ft.transpose(1, 2) / math.sqrt(fs.shape[-1])
+        sink = sinkhorn_log if self.naive else sinkhorn_scaled
+        return sink(scores / float(self.cfg["lam"]), self.dustbin, int(self.cfg["sinkhorn_iters"]))
 
 
 def build(cfg: dict):
     """A fresh BPNet from a full config dict (see `DEFAULTS`)."""
-    return _build(models.net_config("bpnet", cfg))
+    return BPNet(models.net_config("bpnet", cfg))
 
 
 def loss(model, src, tgt, R, t, generator=None):
     """NLL of mutual-NN labels; normalised clouds (B,N,3)/(B,M,3), ground truth R (B,3,3), t (B,3)."""
-    torch = _torch()
     log_p = model(src, tgt)
     with torch.no_grad():
         src_gt = src @ R.transpose(1, 2).to(src) + t[:, None].to(src)
@@ -545,7 +532,6 @@ def pose_from_assignment(log_p, src, tgt, min_confidence: float, min_matches: in
 
     from ..svd import DegenerateAlignmentWarning
 
-    torch = _torch()
     B, N1, M1 = log_p.shape
     N, M = N1 - 1, M1 - 1
     p = log_p[:, :, :M].exp()  # (B, N+1, M)
@@ -603,7 +589,6 @@ def pose_ransac(log_p, src, tgt, min_confidence: float, distance: float, iterati
     registration methods turn matches into poses: one wrong match no longer moves the
     pose. Returns R (B,3,3), t (B,3), confidence (B,) = inlier fraction of the target.
     """
-    torch = _torch()
     B, N1, M1 = log_p.shape
     N, M = N1 - 1, M1 - 1
     p = log_p[:, :N, :M].exp()
