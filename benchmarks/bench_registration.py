@@ -200,9 +200,9 @@ def bench_surrogate(cfg: dict, steps: int, seed: int = 0) -> dict | None:
 
 
 def icp_pose(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, max_dist: float) -> np.ndarray:
-    from autosynth.registration.learned.models import icp_refine
+    from autosynth.registration.baselines.features import icp
 
-    return icp_refine(src, tgt, init, max_dist, iterations=50)
+    return icp(src, tgt, init, max_dist, iterations=50).pose
 
 
 def accuracy(run: Path) -> dict:

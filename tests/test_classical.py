@@ -9,7 +9,8 @@ from autosynth.bop import load_ply_mesh
 from autosynth.errors import InputError
 from autosynth.eval.metrics import pose_errors
 from autosynth.registration.base import RegistrationResult, available_methods, get_method
-from autosynth.registration.baselines.classical import ClassicalParams, cloud_diameter
+from autosynth.registration.baselines.classical import ClassicalParams
+from autosynth.registration.baselines.features import diameter
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +100,7 @@ def test_parameters_scale_with_the_object(duck):
     T4[:3, 3] *= 4
     res = get_method("ransac").register(src * 4, tgt * 4)
     assert pose_errors(res.pose, T4)[0] < 2.0
-    assert res.info["voxel"] == pytest.approx(0.03 * cloud_diameter(src * 4))
+    assert res.info["voxel"] == pytest.approx(0.03 * diameter(src * 4))
 
 
 def test_cloud_diameter_matches_brute_force():
@@ -107,11 +108,11 @@ def test_cloud_diameter_matches_brute_force():
     for n in (2, 5, 50, 300):
         p = r.normal(size=(n, 3))
         brute = max(np.linalg.norm(a - b) for a in p for b in p)
-        assert cloud_diameter(p) == pytest.approx(brute)
+        assert diameter(p) == pytest.approx(brute)
 
 
 def test_bad_parameters_and_inputs():
-    with pytest.raises(InputError, match="unknown parameter"):
+    with pytest.raises(InputError, match="unknown fgr parameter.*voxle; valid: .*voxel"):
         get_method("fgr", voxle=0.1)
     with pytest.raises(InputError, match="voxel"):
         get_method("ransac", voxel=-1)

@@ -187,7 +187,7 @@ def test_real_mesh_folder(data_dir):
 def test_config_validation():
     with pytest.raises(InputError):
         PairConfig.from_config({"source_points": 0})
-    with pytest.raises(InputError, match="unknown"):
+    with pytest.raises(InputError, match="unknown registration.pairs key.*sauce_points; valid: .*source_points"):
         PairConfig.from_config({"sauce_points": 10})
     with pytest.raises(InputError):
         PairConfig.from_config({"object_size": [0.3, 0.1]})

@@ -1,5 +1,8 @@
 """Reader for datasets in the official BOP format (LM, LM-O, TUD-L, or any other).
 
+Shared by the evaluation (`autosynth.eval`: test splits) and the registration training
+(`autosynth.registration.pairs.bop_items`: training splits), so it belongs to neither.
+
 Layout read (``ROOT/NAME``)::
 
     models/models_info.json, models/obj_XXXXXX.ply        (millimetres)

@@ -20,8 +20,7 @@ def random_rotations(count: int, rng: np.random.Generator, max_deg: float = 180.
 
     count = int(count)
     if max_deg >= 180.0:
-        q = rng.standard_normal((count, 4))
-        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        q = rng.standard_normal((count, 4))  # from_quat normalises, as Rotation.random does
         return Rotation.from_quat(q).as_matrix().reshape(count, 3, 3)
     axis = rng.standard_normal((count, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)

@@ -21,6 +21,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from ..errors import InputError
+from ..shapes import check_shape
 
 
 @dataclasses.dataclass
@@ -47,8 +48,18 @@ class RegistrationResult:
 
     def __post_init__(self) -> None:
         self.pose = np.asarray(self.pose, dtype=np.float64)
-        if self.pose.shape != (4, 4):
-            raise ValueError(f"pose must be (4, 4), got {self.pose.shape}")
+        check_shape(self.pose, "4 4", "pose")
+
+    @classmethod
+    def timed(cls, timer: Timer, *, pose: np.ndarray, score: float = 0.0, failed: bool = False,
+              info: dict[str, Any] | None = None) -> RegistrationResult:
+        """A result whose ``seconds`` and ``timings`` come from ``timer`` (the whole call so far)."""
+        return cls(pose=pose, score=score, seconds=timer.total(), timings=timer.timings, failed=failed, info=info or {})
+
+    @classmethod
+    def failure(cls, timer: Timer, info: dict[str, Any]) -> RegistrationResult:
+        """No pose found: identity, score 0, ``failed``; ``info`` says why."""
+        return cls.timed(timer, pose=np.eye(4), failed=True, info=info)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -73,11 +84,11 @@ class Registrar(Protocol):
 def check_cloud(points: Any, what: str, min_points: int = 3) -> np.ndarray:
     """Validate a point cloud argument: (N, 3), finite, at least ``min_points`` points.
 
-    Returns it as a C-contiguous float64 array. Raises `InputError` saying what is wrong.
+    Returns it as a C-contiguous float64 array. Raises `InputError` saying what is wrong
+    (`ShapeError` for a wrong shape).
     """
     arr = np.asarray(points)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise InputError(f"{what} must have shape (N, 3), got {arr.shape}")
+    check_shape(arr, "N 3", what)
     if not np.issubdtype(arr.dtype, np.number):
         raise InputError(f"{what} must be numeric, got dtype {arr.dtype}")
     if arr.shape[0] < min_points:
@@ -129,18 +140,26 @@ def register_method(name: str) -> Callable[[Callable[..., Registrar]], Callable[
     return deco
 
 
-def params_factory(cls: type, name: str, arg: str | None, kwargs: dict[str, Any]) -> Any:
-    """``cls(**kwargs)`` for a dataclass method that takes no ``:ARG``; unknown parameter
-    names are an `InputError` listing the valid ones (the ``name`` field is not a parameter)."""
-    import dataclasses
+def dataclass_from_kwargs(cls: type, kwargs: dict[str, Any], what: str, exclude: tuple[str, ...] = ()) -> Any:
+    """``cls(**kwargs)`` for a dataclass, refusing names that are not its fields.
 
-    if arg:
-        raise InputError(f"{name} takes no argument after ':', got {arg!r}")
-    fields = {f.name for f in dataclasses.fields(cls)} - {"name"}
+    An unknown name is an `InputError` "unknown {what}(s) NAMES; valid: FIELDS" (``what``
+    e.g. ``"ppf parameter"``, ``"registration.pairs key"``); the fields in ``exclude``
+    are not settable this way.
+    """
+    fields = {f.name for f in dataclasses.fields(cls)} - set(exclude)
     bad = sorted(set(kwargs) - fields)
     if bad:
-        raise InputError(f"unknown {name} parameter(s) {', '.join(bad)}; valid: {', '.join(sorted(fields))}")
+        raise InputError(f"unknown {what}(s) {', '.join(bad)}; valid: {', '.join(sorted(fields))}")
     return cls(**kwargs)
+
+
+def params_factory(cls: type, name: str, arg: str | None, kwargs: dict[str, Any]) -> Any:
+    """The registry factory of a dataclass method that takes no ``:ARG``: `dataclass_from_kwargs`
+    with the method's parameters (the ``name`` field is not a parameter)."""
+    if arg:
+        raise InputError(f"{name} takes no argument after ':', got {arg!r}")
+    return dataclass_from_kwargs(cls, kwargs, f"{name} parameter", exclude=("name",))
 
 
 def register_lazy(name: str, module: str) -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import seeding
+from ..shapes import check_shape
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -15,6 +16,7 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
 
     ``points`` (N, 3); ``voxel`` in the points' units (0 = keep all). Returns (M, 3) float64.
     """
+    check_shape(points, "N 3", "points")
     from .._o3d import o3d
 
     pts = np.asarray(points, dtype=np.float64)
@@ -38,8 +40,12 @@ def resample_pair(source: np.ndarray, target: np.ndarray, n_src: int, n_tgt: int
     Both clouds are voxel-downsampled with a voxel of ``voxel`` times the source radius
     (distance of the farthest source point from the source's bounding-box centre), then
     ``n_src`` / ``n_tgt`` points are drawn with a generator fixed by ``seed`` (with
-    replacement only when a cloud has too few points). Returns float32 arrays.
+    replacement only when a cloud has too few points).
+
+    Returns ``(source (n_src, 3) float32, target (n_tgt, 3) float32, radius)``.
     """
+    check_shape(source, "N 3", "source")
+    check_shape(target, "M 3", "target")
     centre = 0.5 * (source.min(0) + source.max(0))
     radius = float(np.linalg.norm(source - centre, axis=1).max())
     v = voxel * radius

@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..errors import InputError
+from ..shapes import check_shape
 
 
 class DegenerateAlignmentWarning(UserWarning):
@@ -32,13 +32,11 @@ class Alignment(NamedTuple):
     t: object
 
 
-def _check(src, tgt, weights, lib: str):
-    if src.ndim != 3 or src.shape[-1] != 3:
-        raise InputError(f"src must be (B, N, 3), got {tuple(src.shape)}")
-    if tuple(tgt.shape) != tuple(src.shape):
-        raise InputError(f"tgt must match src {tuple(src.shape)}, got {tuple(tgt.shape)}")
-    if weights is not None and tuple(weights.shape) != tuple(src.shape[:2]):
-        raise InputError(f"weights must be (B, N) = {tuple(src.shape[:2])}, got {tuple(weights.shape)}")
+def _check(src, tgt, weights) -> None:
+    dims = check_shape(src, "B N 3", "src")
+    check_shape(tgt, "B N 3", "tgt", dims)
+    if weights is not None:
+        check_shape(weights, "B N", "weights", dims)
 
 
 def weighted_procrustes(src, tgt, weights=None, eps: float = 1e-9, warn: bool = True) -> Alignment:
@@ -56,7 +54,7 @@ def weighted_procrustes(src, tgt, weights=None, eps: float = 1e-9, warn: bool = 
     """
     import torch
 
-    _check(src, tgt, weights, "torch")
+    _check(src, tgt, weights)
     B, N, _ = src.shape
     if weights is None:
         weights = torch.ones(B, N, dtype=src.dtype, device=src.device)
@@ -101,7 +99,7 @@ def weighted_procrustes_naive(src: np.ndarray, tgt: np.ndarray, weights: np.ndar
     """
     src = np.asarray(src, dtype=np.float64)
     tgt = np.asarray(tgt, dtype=np.float64)
-    _check(src, tgt, weights, "numpy")
+    _check(src, tgt, weights)
     B, N, _ = src.shape
     w_all = np.ones((B, N)) if weights is None else np.asarray(weights, dtype=np.float64)
     Rs, ts = np.zeros((B, 3, 3)), np.zeros((B, 3))
@@ -125,6 +123,10 @@ def rigid_from_correspondences(src: np.ndarray, tgt: np.ndarray, weights: np.nda
     """4x4 float64 ``T_target_from_source`` from (N, 3) correspondences (NumPy in, NumPy out)."""
     import torch
 
+    dims = check_shape(src, "N 3", "src")
+    check_shape(tgt, "N 3", "tgt", dims)
+    if weights is not None:
+        check_shape(weights, "N", "weights", dims)
     s = torch.as_tensor(np.asarray(src, dtype=np.float64))[None]
     t = torch.as_tensor(np.asarray(tgt, dtype=np.float64))[None]
     w = None if weights is None else torch.as_tensor(np.asarray(weights, dtype=np.float64))[None]

@@ -42,7 +42,8 @@ from typing import Any
 import numpy as np
 
 from ...errors import InputError
-from ..base import RegistrationResult, Timer, check_cloud, register_method
+from ..base import RegistrationResult, Timer, check_cloud, dataclass_from_kwargs, register_method
+from . import features as F
 
 
 @dataclasses.dataclass
@@ -69,11 +70,7 @@ class ClassicalParams:
 
     @classmethod
     def from_kwargs(cls, method: str, **kw: Any) -> ClassicalParams:
-        names = {f.name for f in dataclasses.fields(cls)}
-        bad = sorted(set(kw) - names)
-        if bad:
-            raise InputError(f"{method}: unknown parameter(s) {bad}; valid: {', '.join(sorted(names))}")
-        p = cls(**kw)
+        p = dataclass_from_kwargs(cls, kw, f"{method} parameter")
         for f in ("voxel", "normal_radius", "feature_radius", "distance", "icp_distance", "refine_distance"):
             v = getattr(p, f)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
@@ -86,28 +83,6 @@ class ClassicalParams:
         return p
 
 
-def cloud_diameter(points: np.ndarray) -> float:
-    """Largest pairwise distance of a cloud (N, 3), via its convex hull (exact)."""
-    from scipy.spatial import ConvexHull, QhullError
-    from scipy.spatial.distance import pdist
-
-    try:
-        hv = points[ConvexHull(points).vertices]
-    except (QhullError, ValueError):  # flat or degenerate cloud
-        hv = points
-    if len(hv) > 3000:
-        hv = hv[np.linspace(0, len(hv) - 1, 3000).astype(int)]
-    return float(pdist(hv).max()) if len(hv) > 1 else 0.0
-
-
-def _pcd(points: np.ndarray):
-    from ..._o3d import o3d
-
-    pc = o3d.geometry.PointCloud()
-    pc.points = o3d.utility.Vector3dVector(points)
-    return pc
-
-
 def _features(pc, voxel: float, p: ClassicalParams):
     from ..._o3d import o3d
 
@@ -116,14 +91,6 @@ def _features(pc, voxel: float, p: ClassicalParams):
     fpfh = o3d.pipelines.registration.compute_fpfh_feature(
         down, o3d.geometry.KDTreeSearchParamHybrid(radius=p.feature_radius * voxel, max_nn=p.max_nn_feature))
     return down, fpfh
-
-
-def _icp(src, tgt, init: np.ndarray, dist: float, iterations: int, plane: bool = False):
-    from ..._o3d import o3d
-
-    reg = o3d.pipelines.registration
-    est = reg.TransformationEstimationPointToPlane() if plane else reg.TransformationEstimationPointToPoint()
-    return reg.registration_icp(src, tgt, dist, init, est, reg.ICPConvergenceCriteria(max_iteration=int(iterations)))
 
 
 class _Classical:
@@ -140,12 +107,12 @@ class _Classical:
         source = check_cloud(source, "source")
         target = check_cloud(target, "target")
         timer = Timer()
-        d = cloud_diameter(source)
+        d = F.diameter(source)
         if d <= 0:
             raise InputError("source cloud has zero extent")
-        src, tgt = _pcd(source), _pcd(target)
+        src, tgt = F.to_pcd(source), F.to_pcd(target)
         pose, score, info, failed = self._solve(src, tgt, d, timer)
-        return RegistrationResult(pose, score, timer.total(), timer.timings, failed, info)
+        return RegistrationResult.timed(timer, pose=pose, score=score, failed=failed, info=info)
 
     def _refine(self, src, tgt, pose, voxel, timer):
         p = self.params
@@ -159,8 +126,8 @@ class _Classical:
                 tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
                     radius=p.normal_radius * voxel, max_nn=p.max_nn_normal))
                 tgt.orient_normals_towards_camera_location(np.zeros(3))
-            r = _icp(src, tgt, pose, p.refine_distance * voxel, p.icp_iterations, plane)
-        return np.asarray(r.transformation), r
+            r = F.icp(src, tgt, pose, p.refine_distance * voxel, p.icp_iterations, point_to_plane=plane)
+        return r.pose, r
 
     def _solve(self, src, tgt, d, timer):  # pragma: no cover - abstract
         raise NotImplementedError
@@ -177,9 +144,9 @@ class ICP(_Classical):
         init = np.eye(4)
         init[:3, 3] = np.asarray(tgt.get_center()) - np.asarray(src.get_center())
         with timer("icp"):
-            r = _icp(src, tgt, init, p.icp_distance * d, p.icp_iterations)
-        failed = len(r.correspondence_set) < 3
-        return np.asarray(r.transformation), float(r.fitness), {
+            r = F.icp(src, tgt, init, p.icp_distance * d, p.icp_iterations)
+        failed = r.correspondences < 3
+        return r.pose, r.fitness, {
             "fitness": float(r.fitness), "inlier_rmse": float(r.inlier_rmse), "diameter": d}, failed
 
 

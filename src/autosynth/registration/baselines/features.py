@@ -9,11 +9,13 @@ diameter) have naive twins in the tests.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
 from ...errors import InputError
+from ...shapes import check_shape
 
 
 def diameter(points: np.ndarray) -> float:
@@ -22,6 +24,7 @@ def diameter(points: np.ndarray) -> float:
     Exact: the farthest pair lies on the convex hull, so only hull vertices are compared
     (Qhull with joggle, so planar input works too).
     """
+    check_shape(points, "N 3", "points")
     p = np.asarray(points, dtype=np.float64)
     if len(p) < 2:
         return 0.0
@@ -40,6 +43,7 @@ def diameter(points: np.ndarray) -> float:
 def median_spacing(points: np.ndarray, sample: int = 500) -> float:
     """Median distance (metres) from a point of ``points`` (N, 3) to its nearest other point,
     over an evenly strided subset of at most ``sample`` query points."""
+    check_shape(points, "N 3", "points")
     p = np.asarray(points, dtype=np.float64)
     if len(p) < 2:
         return 0.0
@@ -54,6 +58,7 @@ def degeneracy(points: np.ndarray, rel_tol: float = 1e-3) -> str | None:
     ``points`` (N, 3) is below ``rel_tol`` times the first, ``"coincident"`` when all
     points are the same.
     """
+    check_shape(points, "N 3", "points")
     p = np.asarray(points, dtype=np.float64)
     s = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
     if s[0] <= 1e-12:
@@ -65,6 +70,16 @@ def degeneracy(points: np.ndarray, rel_tol: float = 1e-3) -> str | None:
     return None
 
 
+def degenerate_pair(source: np.ndarray, target: np.ndarray) -> str | None:
+    """Why a (source, target) pair has no unique pose (``"source cloud is planar"``, ...,
+    the first of the two that is degenerate, see `degeneracy`), or None."""
+    for what, pts in (("source", source), ("target", target)):
+        why = degeneracy(pts)
+        if why:
+            return f"{what} cloud is {why}"
+    return None
+
+
 def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """Rigid transform (4, 4) minimising ``sum_i w_i ||R src_i + t - dst_i||^2``.
 
@@ -72,6 +87,9 @@ def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) 
         src, dst: (N, 3) corresponding points; or batched (B, N, 3) (then returns (B, 4, 4)).
         weights: (N,) or (B, N) non-negative weights, default all ones.
     """
+    pattern = "N 3" if np.ndim(src) == 2 else "B N 3"
+    dims = check_shape(src, pattern, "src")
+    check_shape(dst, pattern, "dst", dims)
     a = np.asarray(src, dtype=np.float64)
     b = np.asarray(dst, dtype=np.float64)
     single = a.ndim == 2
@@ -91,6 +109,7 @@ def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) 
 
 def rotation_from_cross_covariance(H: np.ndarray) -> np.ndarray:
     """Proper rotation(s) R maximising ``trace(R H)`` for H = sum a_i b_i^T, (B, 3, 3) or (3, 3)."""
+    check_shape(H, "... 3 3", "H")
     H = np.asarray(H, dtype=np.float64)
     U, _, Vt = np.linalg.svd(H)
     d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
@@ -104,6 +123,8 @@ def rotation_from_cross_covariance(H: np.ndarray) -> np.ndarray:
 
 def transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to (N, 3) points."""
+    check_shape(points, "N 3", "points")
+    check_shape(T, "4 4", "T")
     return points @ T[:3, :3].T + T[:3, 3]
 
 
@@ -125,8 +146,12 @@ class Prepared:
 
 
 def to_pcd(points: np.ndarray, normals: np.ndarray | None = None):
+    """An Open3D ``PointCloud`` of ``points`` (N, 3) (and ``normals`` (N, 3)), float64."""
     from ..._o3d import o3d
 
+    dims = check_shape(points, "N 3", "points")
+    if normals is not None:
+        check_shape(normals, "N 3", "normals", dims)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
     if normals is not None:
         pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
@@ -152,6 +177,7 @@ def prepare(
     model), ``"camera"`` (towards ``viewpoint``, default the origin, for a depth view in
     the camera frame) or ``"none"``.
     """
+    check_shape(points, "N 3", "points")
     from ..._o3d import o3d
 
     pcd = to_pcd(points)
@@ -191,6 +217,7 @@ def thin(points: np.ndarray, radius: float) -> np.ndarray:
     ``radius``), so the result is deterministic; every dropped point has a kept one within
     ``radius``.
     """
+    check_shape(points, "N 3", "points")
     p = np.asarray(points, dtype=np.float64)
     if len(p) == 0 or radius <= 0:
         return np.arange(len(p))
@@ -211,6 +238,8 @@ def mutual_nearest(feat_a: np.ndarray, feat_b: np.ndarray) -> np.ndarray:
         feat_a: (Na, D), feat_b: (Nb, D) descriptors (Euclidean distance).
     Returns pairs sorted by ``i``.
     """
+    dims = check_shape(feat_a, "Na D", "feat_a")
+    check_shape(feat_b, "Nb D", "feat_b", dims)
     if len(feat_a) == 0 or len(feat_b) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     _, ab = cKDTree(feat_b).query(feat_a, k=1)
@@ -223,6 +252,8 @@ def mutual_nearest(feat_a: np.ndarray, feat_b: np.ndarray) -> np.ndarray:
 def source_nearest(feat_a: np.ndarray, feat_b: np.ndarray) -> np.ndarray:
     """Index pairs (Na, 2) ``(i, j)``: for every ``a_i`` its nearest ``b_j`` in feature space
     (the putative set of Open3D's RANSAC on feature matches without the mutual filter)."""
+    dims = check_shape(feat_a, "Na D", "feat_a")
+    check_shape(feat_b, "Nb D", "feat_b", dims)
     if len(feat_a) == 0 or len(feat_b) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     _, ab = cKDTree(feat_b).query(feat_a, k=1)
@@ -231,37 +262,56 @@ def source_nearest(feat_a: np.ndarray, feat_b: np.ndarray) -> np.ndarray:
 
 def target_nearest(feat_a: np.ndarray, feat_b: np.ndarray) -> np.ndarray:
     """Index pairs (Nb, 2) ``(i, j)``: for every ``b_j`` its nearest ``a_i`` in feature space."""
+    dims = check_shape(feat_a, "Na D", "feat_a")
+    check_shape(feat_b, "Nb D", "feat_b", dims)
     if len(feat_a) == 0 or len(feat_b) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     _, ba = cKDTree(feat_a).query(feat_b, k=1)
     return np.stack([ba, np.arange(len(feat_b))], axis=1).astype(np.int64)
 
 
-def icp_refine(
-    source: np.ndarray,
-    target_pcd,
+class IcpResult(NamedTuple):
+    """What `icp` returns: ``pose`` (4, 4) float64 ``T_target_from_source``, ``fitness``
+    (fraction of source points with a correspondence, [0, 1]), ``inlier_rmse`` (metres)
+    and ``correspondences`` (their count)."""
+
+    pose: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    correspondences: int
+
+
+def icp(
+    source,
+    target,
     init: np.ndarray,
     max_distance: float,
-    point_to_plane: bool = True,
     iterations: int = 30,
-) -> tuple[np.ndarray, float, float]:
-    """Open3D ICP from ``init``; returns (pose 4x4, fitness in [0, 1], inlier RMSE metres).
+    point_to_plane: bool = False,
+) -> IcpResult:
+    """Open3D ICP of ``source`` onto ``target`` from the pose ``init`` (4, 4).
 
-    ``target_pcd`` must carry normals for point-to-plane.
+    ``source`` and ``target`` are (N, 3) / (M, 3) arrays (metres) or Open3D point clouds;
+    point-to-plane needs a ``target`` cloud that carries normals. ``max_distance`` is the
+    correspondence distance (metres), ``iterations`` the ICP iteration limit.
     """
     from ..._o3d import o3d
 
     reg = o3d.pipelines.registration
+    src = source if isinstance(source, o3d.geometry.PointCloud) else (check_shape(source, "N 3", "source") and to_pcd(source))
+    tgt = target if isinstance(target, o3d.geometry.PointCloud) else (check_shape(target, "M 3", "target") and to_pcd(target))
     est = reg.TransformationEstimationPointToPlane() if point_to_plane else reg.TransformationEstimationPointToPoint()
-    res = reg.registration_icp(
-        to_pcd(source), target_pcd, float(max_distance), np.asarray(init, dtype=np.float64), est,
-        reg.ICPConvergenceCriteria(max_iteration=int(iterations)),
-    )
-    return np.asarray(res.transformation).copy(), float(res.fitness), float(res.inlier_rmse)
+    res = reg.registration_icp(src, tgt, float(max_distance), np.asarray(init, dtype=np.float64), est,
+                               reg.ICPConvergenceCriteria(max_iteration=int(iterations)))
+    return IcpResult(np.array(res.transformation, dtype=np.float64), float(res.fitness), float(res.inlier_rmse),
+                     len(res.correspondence_set))
 
 
 def explained_fraction(T: np.ndarray, source: np.ndarray, target: np.ndarray, tol: float) -> float:
     """Fraction of ``target`` points (M, 3) with a point of ``T @ source`` within ``tol`` metres."""
+    check_shape(T, "4 4", "T")
+    dims = check_shape(source, "N 3", "source")
+    check_shape(target, "M 3", "target", dims)
     if len(target) == 0:
         return 0.0
     d, _ = cKDTree(transform(source, T)).query(target, k=1, distance_upper_bound=tol)

@@ -44,6 +44,7 @@ from scipy.spatial import cKDTree
 
 from ...errors import InputError
 from ...seeding import rng as make_rng
+from ...shapes import check_shape
 from ..base import RegistrationResult, Timer, check_cloud, params_factory, register_method
 from . import features as F
 
@@ -60,12 +61,17 @@ def pair_features(p1: np.ndarray, n1: np.ndarray, p2: np.ndarray, n2: np.ndarray
     Args: points and unit normals, each (N, 3); ``d = p2 - p1``. Distances in metres,
     angles in radians in [0, pi].
     """
+    dims = check_shape(p1, "N 3", "p1")
+    check_shape(n1, "N 3", "n1", dims)
+    check_shape(p2, "N 3", "p2", dims)
+    check_shape(n2, "N 3", "n2", dims)
     d = p2 - p1
     return np.stack([np.linalg.norm(d, axis=-1), _angle(n1, d), _angle(n2, d), _angle(n1, n2)], axis=-1)
 
 
 def align_to_x(p: np.ndarray, n: np.ndarray) -> np.ndarray:
     """Transforms (N, 4, 4) moving point ``p`` to the origin and rotating normal ``n`` onto +x."""
+    check_shape(n, "N 3", "n", check_shape(p, "N 3", "p"))
     n = n / np.linalg.norm(n, axis=-1, keepdims=True)
     x = np.array([1.0, 0.0, 0.0])
     axis = np.cross(n, x)
@@ -89,6 +95,9 @@ def align_to_x(p: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 def alpha_angles(p1: np.ndarray, n1: np.ndarray, p2: np.ndarray) -> np.ndarray:
     """Angle (N,) of ``p2`` about +x, in (-pi, pi], after ``align_to_x(p1, n1)``: atan2(z, y)."""
+    dims = check_shape(p1, "N 3", "p1")
+    check_shape(n1, "N 3", "n1", dims)
+    check_shape(p2, "N 3", "p2", dims)
     T = align_to_x(p1, n1)
     q = np.einsum("nij,nj->ni", T[:, :3, :3], p2) + T[:, :3, 3]
     return np.arctan2(q[:, 2], q[:, 1])
@@ -96,6 +105,7 @@ def alpha_angles(p1: np.ndarray, n1: np.ndarray, p2: np.ndarray) -> np.ndarray:
 
 def rot_x(alpha: np.ndarray) -> np.ndarray:
     """Rotations (N, 4, 4) by ``alpha`` (N,) radians about +x."""
+    check_shape(alpha, "N", "alpha")
     c, s = np.cos(alpha), np.sin(alpha)
     T = np.tile(np.eye(4), (len(alpha), 1, 1))
     T[:, 1, 1], T[:, 1, 2], T[:, 2, 1], T[:, 2, 2] = c, -s, s, c
@@ -104,6 +114,11 @@ def rot_x(alpha: np.ndarray) -> np.ndarray:
 
 def pose_from_pair(m: np.ndarray, nm: np.ndarray, s: np.ndarray, ns: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     """Poses (N, 4, 4) ``T_s^-1 R_x(alpha) T_m`` mapping model reference points onto scene ones."""
+    dims = check_shape(m, "N 3", "m")
+    check_shape(nm, "N 3", "nm", dims)
+    check_shape(s, "N 3", "s", dims)
+    check_shape(ns, "N 3", "ns", dims)
+    check_shape(alpha, "N", "alpha", dims)
     Tm = align_to_x(m, nm)
     Ts = align_to_x(s, ns)
     Ts_inv = np.tile(np.eye(4), (len(s), 1, 1))
@@ -137,6 +152,7 @@ class ModelTable:
 
 def quantise(feat: np.ndarray, dist_step: float, angle_step: float) -> np.ndarray:
     """Integer keys (N,) of features (N, 4)."""
+    check_shape(feat, "N 4", "feat")
     na = int(np.ceil(np.pi / angle_step)) + 1
     q = np.empty(feat.shape, dtype=np.int64)
     q[:, 0] = np.floor(feat[:, 0] / dist_step)
@@ -146,6 +162,7 @@ def quantise(feat: np.ndarray, dist_step: float, angle_step: float) -> np.ndarra
 
 def build_model(points: np.ndarray, normals: np.ndarray, dist_step: float, angle_step: float) -> ModelTable:
     """Hash every ordered pair (i != j) of the model (M, 3) with normals (M, 3)."""
+    check_shape(normals, "M 3", "normals", check_shape(points, "M 3", "points"))
     m = len(points)
     Ta = align_to_x(points, normals)  # one alignment per reference point
     keys_l, ref_l, alpha_l = [], [], []
@@ -175,6 +192,9 @@ def vote(table: ModelTable, scene: np.ndarray, scene_normals: np.ndarray, refs: 
     pair with the same quantised feature votes for ``(m_r, alpha_s - alpha_m)``.
     Returns poses (R', 4, 4) and votes (R',) for the reference points with any match.
     """
+    dims = check_shape(scene, "N 3", "scene")
+    check_shape(scene_normals, "N 3", "scene_normals", dims)
+    check_shape(refs, "R", "refs")
     tree = cKDTree(scene)
     nbrs = tree.query_ball_point(scene[refs], r=max_dist)
     m = len(table.points)
@@ -241,6 +261,7 @@ def cluster_poses(poses: np.ndarray, votes: np.ndarray, max_angle_deg: float, ma
     Poses are visited by decreasing votes; each joins the first cluster whose seed pose
     is within ``max_angle_deg`` and ``max_trans`` metres, or starts a new one.
     """
+    check_shape(votes, "P", "votes", check_shape(poses, "P 4 4", "poses"))
     order = np.argsort(-votes, kind="stable")
     seeds: list[int] = []
     members: list[list[int]] = []
@@ -331,11 +352,9 @@ class PPF:
         timer = Timer()
         src = check_cloud(source, "ppf source", min_points=3)
         tgt = check_cloud(target, "ppf target", min_points=3)
-        for what, pts in (("source", src), ("target", tgt)):
-            why = F.degeneracy(pts)
-            if why:
-                return RegistrationResult(np.eye(4), 0.0, timer.total(), timer.timings, True,
-                                          {"reason": f"{what} cloud is {why}"})
+        why = F.degenerate_pair(src, tgt)
+        if why:
+            return RegistrationResult.failure(timer, {"reason": why})
         d = self.diameter or F.diameter(src)
         step = self.dist_ratio * d
         astep = 2 * np.pi / int(self.angle_bins)
@@ -358,7 +377,7 @@ class PPF:
                 "references": int(len(refs)), "target_normals": orient}
         if len(poses) == 0:
             info["reason"] = "no model pair matched any scene pair"
-            return RegistrationResult(np.eye(4), 0.0, timer.total(), timer.timings, True, info)
+            return RegistrationResult.failure(timer, info)
         with timer("cluster"):
             clusters = cluster_poses(poses, votes, self.cluster_angle_deg, self.cluster_ratio * d)
         info.update(clusters=len(clusters), best_votes=clusters[0][0])
@@ -368,7 +387,7 @@ class PPF:
             tgt_pcd = F.prepare(tgt, 0.5 * step, self.normal_ratio * step, orient=orient).pcd if self.icp else None
             for score, T, size in clusters[: int(self.refine_top)]:
                 if self.icp:
-                    T, _, _ = F.icp_refine(src, tgt_pcd, T, tol, point_to_plane=True)
+                    T = F.icp(src, tgt_pcd, T, tol, point_to_plane=True).pose
                 explained = F.explained_fraction(T, src, scn.points, tol)
                 if best is None or explained > best[0]:
                     best = (explained, T, score, size)
@@ -377,7 +396,7 @@ class PPF:
         failed = explained < self.min_score
         if failed:
             info["reason"] = f"refined pose explains {explained:.3f} of the target, min_score {self.min_score}"
-        return RegistrationResult(T, explained, timer.total(), timer.timings, failed, info)
+        return RegistrationResult.timed(timer, pose=T, score=explained, failed=failed, info=info)
 
 
 @register_method("ppf")

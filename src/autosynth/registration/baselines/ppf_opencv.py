@@ -38,6 +38,7 @@ import dataclasses
 import numpy as np
 
 from ...errors import InputError
+from ...shapes import check_shape
 from ..base import RegistrationResult, Timer, check_cloud, params_factory, register_method
 from . import features as F
 
@@ -59,6 +60,7 @@ def load_cv2():
 
 def bbox_diagonal(points: np.ndarray) -> float:
     """Diagonal of the axis-aligned bounding box of ``points`` (N, 3): OpenCV's "diameter"."""
+    check_shape(points, "N 3", "points")
     return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
 
 
@@ -141,11 +143,9 @@ class PPFOpenCV:
         timer = Timer()
         src = check_cloud(source, "ppf-opencv source", min_points=3)
         tgt = check_cloud(target, "ppf-opencv target", min_points=3)
-        for what, pts in (("source", src), ("target", tgt)):
-            why = F.degeneracy(pts)
-            if why:
-                return RegistrationResult(np.eye(4), 0.0, timer.total(), timer.timings, True,
-                                          {"reason": f"{what} cloud is {why}"})
+        why = F.degenerate_pair(src, tgt)
+        if why:
+            return RegistrationResult.failure(timer, {"reason": why})
         d = self.diameter or F.diameter(src)
         step = self.dist_ratio * d
         orient = self._orient(tgt, d)
@@ -170,7 +170,7 @@ class PPFOpenCV:
         info = {"diameter": d, "target_normals": orient, "clusters": len(results)}
         if not results:
             info["reason"] = "OpenCV's detector returned no pose"
-            return RegistrationResult(np.eye(4), 0.0, timer.total(), timer.timings, True, info)
+            return RegistrationResult.failure(timer, info)
         top = list(results[: int(self.refine_top)])
         info["best_votes"] = float(top[0].numVotes)
         if self.icp:
@@ -197,7 +197,7 @@ class PPFOpenCV:
         failed = explained < self.min_score
         if failed:
             info["reason"] = f"refined pose explains {explained:.3f} of the target, min_score {self.min_score}"
-        return RegistrationResult(T, explained, timer.total(), timer.timings, failed, info)
+        return RegistrationResult.timed(timer, pose=T, score=explained, failed=failed, info=info)
 
 
 @register_method("ppf-opencv")

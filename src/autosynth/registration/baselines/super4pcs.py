@@ -45,6 +45,7 @@ from scipy.spatial import cKDTree
 
 from ...errors import InputError
 from ...seeding import rng as make_rng
+from ...shapes import check_shape
 from ..base import RegistrationResult, Timer, check_cloud, params_factory, register_method
 from . import features as F
 
@@ -64,6 +65,7 @@ class Base:
 
 def line_invariants(b: np.ndarray) -> tuple[float, float, float]:
     """Closest points of lines b0b1 and b2b3 (b (4, 3)): returns (r1, r2, gap distance)."""
+    check_shape(b, "4 3", "b")
     u, v = b[1] - b[0], b[3] - b[2]
     w = b[0] - b[2]
     A = np.array([[u @ u, -(u @ v)], [u @ v, -(v @ v)]])
@@ -77,6 +79,7 @@ def line_invariants(b: np.ndarray) -> tuple[float, float, float]:
 
 def make_base(b: np.ndarray) -> Base:
     """`Base` of four points, diagonals (b0, b1) and (b2, b3)."""
+    check_shape(b, "4 3", "b")
     b = np.asarray(b, dtype=np.float64)
     r1, r2, _ = line_invariants(b)
     u, v = b[1] - b[0], b[3] - b[2]
@@ -93,6 +96,7 @@ def select_base(points: np.ndarray, max_dist: float, eps: float, rng: np.random.
     diagonals (invariants in [0.1, 0.9]) with the smallest off-plane gap (< ``eps``) and
     the widest spread. Returns None when no such point exists (e.g. collinear input).
     """
+    check_shape(points, "N 3", "points")
     n = len(points)
     if n < 4:
         return None
@@ -140,6 +144,7 @@ def pairs_at_distance(points: np.ndarray, dist: float, eps: float, method: str =
     distance range meets the shell are compared, as Super4PCS's sphere rasterisation) or
     ``"auto"`` (grid from 2000 points on, where it was faster). Both give the same array.
     """
+    check_shape(points, "N 3", "points")
     if method not in ("auto", "brute", "grid"):
         raise ValueError(f"method must be auto, brute or grid, got {method!r}")
     if method == "grid" or (method == "auto" and len(points) >= 2000):
@@ -167,6 +172,7 @@ def pairs_in_shell(points: np.ndarray, dist: float, eps: float, cell: float | No
     work is the pairs in that thickened shell instead of all N^2; the output itself is
     still quadratic in N for a fixed relative ``eps``. Returns (K, 2) int64 sorted by (i, j).
     """
+    check_shape(points, "N 3", "points")
     p = np.asarray(points, dtype=np.float64)
     n = len(p)
     if n < 2:
@@ -240,6 +246,7 @@ def congruent_sets(points: np.ndarray, base: Base, eps: float, angle_tol: float,
     (plus a sort); ``pair_search`` is `pairs_at_distance`'s ``method``.
     Rows are sorted lexicographically.
     """
+    check_shape(points, "N 3", "points")
     pts = np.asarray(points, dtype=np.float64)
     P1 = pairs_at_distance(pts, base.d1, eps, pair_search)
     P2 = pairs_at_distance(pts, base.d2, eps, pair_search)
@@ -358,11 +365,9 @@ class Super4PCS:
         timer = Timer()
         src = check_cloud(source, "super4pcs source", min_points=4)
         tgt = check_cloud(target, "super4pcs target", min_points=4)
-        for what, pts in (("source", src), ("target", tgt)):
-            why = F.degeneracy(pts)
-            if why:
-                return RegistrationResult(np.eye(4), 0.0, timer.total(), timer.timings, True,
-                                          {"reason": f"{what} cloud is {why}"})
+        why = F.degenerate_pair(src, tgt)
+        if why:
+            return RegistrationResult.failure(timer, {"reason": why})
         g = make_rng(self.seed, "super4pcs")
         d = self.diameter or F.diameter(src)
         delta = self.delta_ratio * d
@@ -404,19 +409,19 @@ class Super4PCS:
         info = {"diameter": d, "bases": n_bases, "candidates": int(n_cand), "lcp": float(max(best_lcp, 0.0))}
         if best_lcp < self.min_lcp:
             info["reason"] = f"best LCP {max(best_lcp, 0.0):.3f} below min_lcp {self.min_lcp}"
-            return RegistrationResult(best_T, max(best_lcp, 0.0), timer.total(), timer.timings, True, info)
+            return RegistrationResult.timed(timer, pose=best_T, score=max(best_lcp, 0.0), failed=True, info=info)
         T = best_T
         if self.icp:
             with timer("refine"):
                 tgt_pcd = F.prepare(tgt, 0.0, max(2.0 * lcp_tol, 0.04 * d), orient="none").pcd
-                T, fit_icp, rmse = F.icp_refine(src, tgt_pcd, T, lcp_tol, point_to_plane=True)
+                T, fit_icp, rmse, _ = F.icp(src, tgt_pcd, T, lcp_tol, point_to_plane=True)
             info.update(icp_fitness=fit_icp, icp_rmse=rmse)
         final, _ = self._best_lcp(T[None], V, tree, lcp_tol)
         info["final_lcp"] = final
         failed = final < self.min_lcp
         if failed:
             info["reason"] = f"LCP after refinement {final:.3f} below min_lcp {self.min_lcp}"
-        return RegistrationResult(T, final, timer.total(), timer.timings, failed, info)
+        return RegistrationResult.timed(timer, pose=T, score=final, failed=failed, info=info)
 
     @staticmethod
     def _lcp(T: np.ndarray, V: np.ndarray, tree: cKDTree, tol: float) -> np.ndarray:

@@ -52,6 +52,7 @@ import numpy as np
 
 from ...errors import InputError
 from ...seeding import rng as make_rng
+from ...shapes import check_shape
 from ..base import RegistrationResult, Timer, check_cloud, params_factory, register_method
 from . import features as F
 
@@ -63,6 +64,7 @@ def consistency_edges(src: np.ndarray, dst: np.ndarray, noise_bound: float) -> n
     ``(i, j)`` (i < j) is an edge when ``| ||dst_j - dst_i|| - ||src_j - src_i|| | <= 2 noise_bound``.
     Args: src, dst (N, 3) metres; noise_bound ``beta`` metres.
     """
+    check_shape(dst, "N 3", "dst", check_shape(src, "N 3", "src"))
     n = len(src)
     out = []
     for s in range(0, n, 256):  # rows in chunks: memory O(256 N)
@@ -215,6 +217,8 @@ class GncResult:
 
 def tls_cost(R: np.ndarray, a: np.ndarray, b: np.ndarray, bound: float) -> float:
     """Truncated least squares ``sum_i min(||b_i - R a_i||^2, bound^2)``."""
+    check_shape(R, "3 3", "R")
+    check_shape(b, "M 3", "b", check_shape(a, "M 3", "a"))
     r2 = np.sum((b - a @ R.T) ** 2, axis=1)
     return float(np.minimum(r2, bound**2).sum())
 
@@ -237,6 +241,7 @@ def gnc_tls_rotation(
     (Black-Rangarajan duality): w = 1 if r^2 <= mu/(mu+1) c^2, 0 if r^2 >= (mu+1)/mu c^2,
     else ``c sqrt(mu (mu + 1)) / r - mu``. Starts at ``mu = 1 / (2 max r^2 / c^2 - 1)``.
     """
+    check_shape(b, "M 3", "b", check_shape(a, "M 3", "a"))
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     c2 = max(float(bound) ** 2, 1e-18)
@@ -276,6 +281,7 @@ def adaptive_voting(values: np.ndarray, bound: float) -> tuple[float, np.ndarray
     best piece is the global optimum (TEASER++'s adaptive voting, made exact by clipping).
     Args: values (N,); bound > 0. Returns (x, inliers (N,) bool).
     """
+    check_shape(values, "N", "values")
     v = np.asarray(values, dtype=np.float64)
     if len(v) == 0:
         raise ValueError("adaptive_voting needs at least one value")
@@ -377,6 +383,7 @@ def solve_correspondences(
     solution is in its ``candidates`` (for a verification against the clouds, as
     `Teaser.register` does). ``max_cliques=1`` is plain TEASER++.
     """
+    check_shape(dst, "N 3", "dst", check_shape(src, "N 3", "src"))
     src = np.asarray(src, dtype=np.float64)
     dst = np.asarray(dst, dtype=np.float64)
     n = len(src)
@@ -478,11 +485,9 @@ class Teaser:
         timer = Timer()
         src = check_cloud(source, "teaser source", min_points=3)
         tgt = check_cloud(target, "teaser target", min_points=3)
-        for what, pts in (("source", src), ("target", tgt)):
-            why = F.degeneracy(pts)
-            if why:
-                return RegistrationResult(np.eye(4), 0.0, timer.total(), timer.timings, True,
-                                          {"reason": f"{what} cloud is {why}"})
+        why = F.degenerate_pair(src, tgt)
+        if why:
+            return RegistrationResult.failure(timer, {"reason": why})
         with timer("features"):
             d = self.diameter or F.diameter(src)
             # never finer than the data: FPFH of a sparse cloud is noise
@@ -498,7 +503,7 @@ class Teaser:
         info = {"diameter": d, "voxel": vox, "noise_bound": beta, "correspondences": int(len(pairs))}
         if len(pairs) < self.min_inliers:
             info["reason"] = f"only {len(pairs)} mutual FPFH correspondences"
-            return RegistrationResult(np.eye(4), 0.0, timer.total(), timer.timings, True, info)
+            return RegistrationResult.failure(timer, info)
         with timer("solve"):
             sol = solve_correspondences(
                 ps.points[pairs[:, 0]], pt.points[pairs[:, 1]], beta,
@@ -513,15 +518,14 @@ class Teaser:
             info.update(clique=int(len(sol.clique)), inliers=int(len(sol.inliers)), clique_searches=sol.searches)
             info["reason"] = (f"maximum clique of {len(sol.clique)} correspondences "
                               f"({len(sol.inliers)} final inliers), {self.min_inliers} needed")
-            return RegistrationResult(sol.T, len(sol.clique) / max(1, len(pairs)), timer.total(), timer.timings,
-                                      True, info)
+            return RegistrationResult.timed(timer, pose=sol.T, score=len(sol.clique) / max(1, len(pairs)), failed=True, info=info)
         best = None
         for c in cands:
             T = c.T
             fit = rmse = None
             if self.icp:
                 with timer("refine"):
-                    T, fit, rmse = F.icp_refine(src, pt.pcd, T, self.icp_ratio * d)
+                    T, fit, rmse, _ = F.icp(src, pt.pcd, T, self.icp_ratio * d, point_to_plane=True)
             with timer("verify"):
                 explained = F.explained_fraction(T, src, pt.points, tol)
             if best is None or explained > best[0] + 1e-12:
@@ -536,7 +540,7 @@ class Teaser:
         if failed:
             info["reason"] = f"pose explains {explained:.3f} of the target, min_score {self.min_score}"
         score = len(c.clique) / max(1, len(pairs))
-        return RegistrationResult(T, score, timer.total(), timer.timings, failed, info)
+        return RegistrationResult.timed(timer, pose=T, score=score, failed=failed, info=info)
 
 
 @register_method("teaser")

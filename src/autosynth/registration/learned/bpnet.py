@@ -53,6 +53,7 @@ import torch
 from torch import nn
 
 from ...errors import InputError
+from ...shapes import check_shape
 from ..base import register_method
 from ..svd import weighted_procrustes
 from . import models
@@ -86,6 +87,7 @@ def knn_indices(x, k: int):
     The shared kernel of the surrogate (`autosynth.nn.dgcnn.knn`, kd-tree on CPU);
     ``k`` is capped at N.
     """
+    check_shape(x, "B N 3", "x")
     from ...nn.dgcnn import knn
 
     return knn(x, min(int(k), x.shape[1]))
@@ -97,6 +99,7 @@ def match_norm(fs, ft, eps: float = 1e-6):
     Both are divided by the source's largest absolute value (per batch item); each is
     then centred per channel over all its other axes (points, neighbours).
     """
+    check_shape(ft, "... C", "ft", check_shape(fs, "... C", "fs"))
     B = fs.shape[0]
     s = fs.reshape(B, -1).abs().amax(dim=1).clamp_min(eps)
     shape = (B,) + (1,) * (fs.dim() - 1)
@@ -116,6 +119,7 @@ def sinkhorn_log(scores, dustbin, iters: int):
     Returns:
         (B, N+1, M+1) log-assignment; ``exp`` of a real row sums to ~1.
     """
+    check_shape(scores, "B N M", "scores")
     B, N, M = scores.shape
     bins_c = dustbin.expand(B, N, 1).to(scores)
     bins_r = dustbin.expand(B, 1, M + 1).to(scores)
@@ -133,6 +137,7 @@ def sinkhorn_log(scores, dustbin, iters: int):
 
 def sinkhorn_naive(scores: np.ndarray, dustbin: float, iters: int) -> np.ndarray:
     """Reference: the same OT in the probability domain with explicit loops (NumPy float64)."""
+    check_shape(scores, "B N M", "scores")
     B, N, M = scores.shape
     out = np.zeros((B, N + 1, M + 1))
     mu = np.r_[np.ones(N), M] / (N + M)
@@ -157,6 +162,8 @@ def match_labels(src_gt, tgt, radius: float):
     they are closer than ``radius``; a row (column) with no match gets 1 in the dustbin
     column (row); the corner stays 0.
     """
+    dims = check_shape(src_gt, "B N 3", "src_gt")
+    check_shape(tgt, "B M 3", "tgt", dims)
     B, N, _ = src_gt.shape
     M = tgt.shape[1]
     d = torch.cdist(src_gt, tgt)  # (B, N, M)
@@ -175,6 +182,8 @@ def match_labels(src_gt, tgt, radius: float):
 
 def match_labels_naive(src_gt: np.ndarray, tgt: np.ndarray, radius: float) -> np.ndarray:
     """Reference loop implementation of `match_labels` (NumPy)."""
+    dims = check_shape(src_gt, "B N 3", "src_gt")
+    check_shape(tgt, "B M 3", "tgt", dims)
     B, N, _ = src_gt.shape
     M = tgt.shape[1]
     lab = np.zeros((B, N + 1, M + 1))
@@ -195,6 +204,7 @@ def match_labels_naive(src_gt: np.ndarray, tgt: np.ndarray, radius: float) -> np
 
 def nll_loss(log_p, labels):
     """Mean over the batch of ``-sum(labels * log P) / sum(labels)``."""
+    check_shape(labels, "B N1 M1", "labels", check_shape(log_p, "B N1 M1", "log_p"))
     return (-(log_p * labels).sum(dim=(1, 2)) / labels.sum(dim=(1, 2)).clamp_min(1.0)).mean()
 
 
@@ -264,6 +274,7 @@ def sinkhorn_scaled(scores, dustbin, iters: int):
 
     Args and returns as `sinkhorn_log`.
     """
+    check_shape(scores, "B N M", "scores")
     B, N, M = scores.shape
     bins_c = dustbin.expand(B, N, 1).to(scores)
     bins_r = dustbin.expand(B, 1, M + 1).to(scores)
@@ -290,6 +301,8 @@ def linear_moments(x, weight):
     second moments of the *input* (a (Ci, Ci) Gram matrix per item): one small matmul
     instead of passes over the (B, L, C) output.
     """
+    dims = check_shape(x, "B L Ci", "x")
+    check_shape(weight, "C Ci", "weight", dims)
     L = x.shape[1]
     mx = x.mean(dim=1)  # (B, Ci)
     gram = torch.bmm(x.transpose(1, 2), x) / L  # (B, Ci, Ci)
@@ -515,6 +528,13 @@ def loss(model, src, tgt, R, t, generator=None):
     return value, {"loss": float(value.detach()), "labels": inliers}
 
 
+def _check_assignment(log_p, src, tgt) -> None:
+    """log_p (B, N+1, M+1) against src (B, N, 3) and tgt (B, M, 3)."""
+    dims = check_shape(src, "B N 3", "src")
+    check_shape(tgt, "B M 3", "tgt", dims)
+    check_shape(log_p, f"B {dims['N'] + 1} {tgt.shape[1] + 1}", "log_p", dims)
+
+
 def pose_from_assignment(log_p, src, tgt, min_confidence: float, min_matches: int = 3, fallback_fraction: float = 0.1):
     """Rigid pose from a log-assignment (B,N+1,M+1).
 
@@ -528,6 +548,7 @@ def pose_from_assignment(log_p, src, tgt, min_confidence: float, min_matches: in
 
     Returns R (B,3,3), t (B,3), confidence (B,) = fraction of target points kept.
     """
+    _check_assignment(log_p, src, tgt)
     import warnings
 
     from ..svd import DegenerateAlignmentWarning
@@ -561,6 +582,9 @@ def ransac_from_correspondences(src: np.ndarray, tgt: np.ndarray, weight: np.nda
     re-fitted to all inliers. Returns the 4x4 pose (``tgt ~= R src + t``) and the inlier
     count (0 when fewer than ``min_keep`` correspondences are usable: identity pose).
     """
+    dims = check_shape(src, "P 3", "src")
+    check_shape(tgt, "P 3", "tgt", dims)
+    check_shape(weight, "P", "weight", dims)
     from ..._o3d import o3d
 
     keep = np.flatnonzero(np.asarray(weight) > 0)
@@ -589,6 +613,7 @@ def pose_ransac(log_p, src, tgt, min_confidence: float, distance: float, iterati
     registration methods turn matches into poses: one wrong match no longer moves the
     pose. Returns R (B,3,3), t (B,3), confidence (B,) = inlier fraction of the target.
     """
+    _check_assignment(log_p, src, tgt)
     B, N1, M1 = log_p.shape
     N, M = N1 - 1, M1 - 1
     p = log_p[:, :N, :M].exp()

@@ -40,6 +40,7 @@ import numpy as np
 from ...errors import InputError
 from ...geometry.render import Camera, backproject, render_depth
 from ...geometry.rotations import random_rotation
+from ..base import dataclass_from_kwargs
 from ..sampling import subsample, voxel_downsample
 
 
@@ -103,17 +104,13 @@ class PairConfig:
     def from_config(cls, section: dict[str, Any] | None) -> PairConfig:
         """Build from the ``registration.pairs`` dict (unknown keys are an error)."""
         section = dict(section or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(section) - names)
-        if unknown:
-            raise InputError(f"registration.pairs: unknown keys {unknown}; valid: {sorted(names)}")
         for k in ("object_size", "image_fill"):
             if k in section:
                 v = section[k]
                 if not (isinstance(v, (list, tuple)) and len(v) == 2):
                     raise InputError(f"registration.pairs.{k} must be [min, max], got {v!r}")
                 section[k] = (float(v[0]), float(v[1]))
-        return cls(**section)
+        return dataclass_from_kwargs(cls, section, "registration.pairs key")
 
     def camera(self) -> Camera:
         return Camera.from_fov(self.image_size, self.image_size, self.fov_deg)

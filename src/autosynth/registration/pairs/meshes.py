@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import InputError
-
-MESH_EXTENSIONS = (".off", ".obj", ".ply", ".stl")
+from ...geometry.meshio import MESH_EXTS, load_object
 
 
 def normalize_mesh(mesh, what: str = "mesh"):
@@ -58,23 +57,21 @@ def simplify_mesh(mesh, max_faces: int):
 
 def load_mesh_file(path: str | os.PathLike, max_faces: int = 20000):
     """Load one mesh file (OFF/OBJ/PLY/STL) as a single normalised `trimesh.Trimesh`
-    (decimated to at most ``max_faces`` faces, 0 = keep all)."""
-    import trimesh
+    (decimated to at most ``max_faces`` faces, 0 = keep all).
 
-    p = Path(path)
-    if not p.is_file():
-        raise InputError("mesh file not found", p)
-    try:
-        mesh = trimesh.load(p, force="mesh", process=False)
-    except Exception as e:  # trimesh raises many types on malformed files
-        raise InputError(f"cannot read mesh: {type(e).__name__}: {e}", p) from None
-    return simplify_mesh(normalize_mesh(mesh, what=str(p)), max_faces)
+    Read by the one validated loader, `autosynth.geometry.meshio.load_object`; a file that
+    holds a point cloud and no faces is an `InputError`.
+    """
+    obj = load_object(path, normalize=False)
+    if obj.mesh is None:
+        raise InputError("holds a point cloud without faces, not a triangle mesh", obj.path)
+    return simplify_mesh(normalize_mesh(obj.mesh, what=str(obj.path)), max_faces)
 
 
 def mesh_files(folder: str | os.PathLike) -> list[Path]:
     """Every *.off/*.obj/*.ply/*.stl below ``folder``, sorted (deterministic order)."""
     d = Path(folder)
-    return sorted(p for p in d.rglob("*") if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
+    return sorted(p for p in d.rglob("*") if p.is_file() and p.suffix.lower() in MESH_EXTS)
 
 
 def load_training_meshes(data: str | os.PathLike, num_shapes: int, seed: int) -> list:
@@ -94,7 +91,7 @@ def load_training_meshes(data: str | os.PathLike, num_shapes: int, seed: int) ->
     if p.is_dir():
         files = mesh_files(p)
         if not files:
-            raise InputError(f"no mesh files ({', '.join(MESH_EXTENSIONS)}) below this folder, and it is not a BOP "
+            raise InputError(f"no mesh files ({', '.join(MESH_EXTS)}) below this folder, and it is not a BOP "
                              "split (NNNNNN/scene_gt.json scene folders beside ../models/models_info.json; "
                              "bop:ROOT/DATASET/SPLIT says why not)", p)
         if len(files) > num_shapes:
@@ -132,6 +129,6 @@ def load_training_meshes(data: str | os.PathLike, num_shapes: int, seed: int) ->
 
         policy = Policy.load(p)
         return [normalize_mesh(m, what=f"{p} shape {i}") for i, m in enumerate(generate_meshes(policy, int(num_shapes), int(seed)))]
-    if suffix in MESH_EXTENSIONS:
+    if suffix in MESH_EXTS:
         return [load_mesh_file(p)]
     raise InputError(f"unsupported training data {p.suffix!r}: expected D.h5, a mesh folder or POLICY.json", p)
