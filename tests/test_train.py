@@ -135,3 +135,24 @@ def test_training_beats_untrained_on_a_tiny_overfit_set(net, lr, steps):
     assert before["R@10deg"] == 0.0 and before["rot_median_deg"] > 90
     assert after["rot_median_deg"] < 30 and after["rot_median_deg"] < before["rot_median_deg"] - 60
     assert after["R@20deg"] >= 0.5
+
+
+@pytest.mark.parametrize("net", ["bpnet", "idam"])
+def test_initial_weights_come_from_the_run_seed_not_the_global_rng(net):
+    spec = models.get_net(net)
+    cfg = models.net_config(net, {})
+
+    def weights(seed, global_seed):
+        torch.manual_seed(global_seed)  # whatever the global RNG holds must not matter
+        model = spec.build(cfg)
+        state = torch.get_rng_state()
+        model = models.init_weights(model, seed)
+        assert torch.equal(torch.get_rng_state(), state)  # init drew nothing from the global RNG
+        return model.state_dict()
+
+    a, b, c = weights(5, 1), weights(5, 2), weights(6, 1)
+    params = [k for k, v in a.items() if v.is_floating_point() and "running" not in k]
+    assert all(torch.equal(a[k], b[k]) for k in params)
+    moved = [k for k in params if not torch.equal(a[k], c[k])]
+    # every weight matrix depends on the seed (norm weights and zero biases do not)
+    assert {k for k in params if a[k].dim() > 1} <= set(moved)

@@ -129,24 +129,57 @@ def count_parameters(model: nn.Module) -> int:
 def init_parameters(model: nn.Module, generator: torch.Generator) -> nn.Module:
     """Re-initialise every parameter of ``model`` from ``generator`` (no global RNG).
 
-    Weights: Kaiming-uniform with a = sqrt(5) (PyTorch's default for Linear/Conv);
-    biases: U(-1/sqrt(fan_in), 1/sqrt(fan_in)); batch norms: weight 1, bias 0, running
-    statistics reset. Parameters are drawn on the CPU in module order, so the result does
-    not depend on the device the model later moves to.
+    The surrogate and the registration networks share it. Weights of linear maps:
+    Kaiming-uniform with a = sqrt(5) (PyTorch's default for Linear/Conv); their biases:
+    U(-1/sqrt(fan_in), 1/sqrt(fan_in)); attention (`torch.nn.MultiheadAttention`):
+    Xavier-uniform input projection, zero biases; every matrix of a `torch.nn.Transformer`
+    then Xavier-uniform (what its constructor does); batch and layer norms: weight 1,
+    bias 0, running statistics reset. Parameters are drawn on the CPU in module order, so
+    the result does not depend on the device the model later moves to. A parameter none
+    of these rules covers is a `TypeError` (a new layer type needs a rule here).
     """
     from .dgcnn import EdgeConv, PointLinear
+
+    done: set[int] = set()
+
+    def draw(param: torch.Tensor, init, **kw) -> None:
+        w = torch.empty(param.shape, dtype=param.dtype)
+        init(w, generator=generator, **kw)
+        param.copy_(w)
+        done.add(id(param))
+
+    def zero(param: torch.Tensor | None) -> None:
+        if isinstance(param, torch.Tensor):
+            param.zero_()
+            done.add(id(param))
 
     with torch.no_grad():
         for m in model.modules():
             if isinstance(m, (nn.Linear, EdgeConv, PointLinear)):
-                w = torch.empty(m.weight.shape, dtype=m.weight.dtype)
-                nn.init.kaiming_uniform_(w, a=5 ** 0.5, generator=generator)
-                m.weight.copy_(w)
+                draw(m.weight, nn.init.kaiming_uniform_, a=5 ** 0.5)
                 bias = getattr(m, "bias", None)
                 if isinstance(bias, torch.Tensor):
-                    bound = 1.0 / max(1, w.shape[1]) ** 0.5
-                    b = torch.empty(bias.shape, dtype=bias.dtype).uniform_(-bound, bound, generator=generator)
-                    bias.copy_(b)
-            elif isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    bound = 1.0 / max(1, m.weight.shape[1]) ** 0.5
+                    draw(bias, nn.init.uniform_, a=-bound, b=bound)
+            elif isinstance(m, (nn.modules.batchnorm._BatchNorm, nn.LayerNorm)):
                 m.reset_parameters()
+                done.update(id(q) for q in m.parameters(recurse=False))
+        for m in model.modules():  # after the Linear rule, which also met their output projections
+            if isinstance(m, nn.MultiheadAttention):
+                for w in (m.in_proj_weight, m.q_proj_weight, m.k_proj_weight, m.v_proj_weight):
+                    if isinstance(w, torch.Tensor):
+                        draw(w, nn.init.xavier_uniform_)
+                zero(m.in_proj_bias)
+                zero(m.out_proj.bias)
+                for b in (m.bias_k, m.bias_v):
+                    if isinstance(b, torch.Tensor):
+                        draw(b, nn.init.xavier_normal_)
+        for m in model.modules():
+            if isinstance(m, nn.Transformer):
+                for q in m.parameters():
+                    if q.dim() > 1:
+                        draw(q, nn.init.xavier_uniform_)
+    missed = [name for name, q in model.named_parameters() if id(q) not in done]
+    if missed:
+        raise TypeError(f"init_parameters has no rule for {', '.join(missed[:5])}")
     return model

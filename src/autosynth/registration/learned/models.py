@@ -25,8 +25,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from ... import seeding
 from ...errors import InputError
+from ...shapes import check_shape
 from ..base import RegistrationResult, Timer, check_cloud
+from ..baselines.features import icp
 from ..sampling import resample_pair, voxel_downsample
 
 CHECKPOINT_FORMAT = "autosynth-registration-checkpoint"
@@ -103,6 +106,8 @@ class Normalised(NamedTuple):
 
 def normalise(src, tgt, eps: float = 1e-9) -> Normalised:
     """Centre each cloud on its centroid, divide both by the source's max |coordinate|."""
+    dims = check_shape(src, "B N 3", "src")
+    check_shape(tgt, "B M 3", "tgt", dims)
     cs = src.mean(dim=1)
     ct = tgt.mean(dim=1)
     xs = src - cs[:, None]
@@ -122,6 +127,8 @@ def denormalise_pose(R, t_n, n: Normalised):
 
 def to_matrix(R, t) -> np.ndarray:
     """(B,3,3), (B,3) tensors -> (B,4,4) float64 NumPy."""
+    dims = check_shape(R, "B 3 3", "R")
+    check_shape(t, "B 3", "t", dims)
     R = R.detach().double().cpu().numpy()
     t = t.detach().double().cpu().numpy()
     T = np.tile(np.eye(4), (len(R), 1, 1))
@@ -131,6 +138,8 @@ def to_matrix(R, t) -> np.ndarray:
 
 def predict_poses(spec: NetSpec, model, src, tgt) -> tuple[np.ndarray, np.ndarray]:
     """Batched poses (B,4,4) float64 in input units and confidences (B,) for metric clouds."""
+    dims = check_shape(src, "B N 3", "src")
+    check_shape(tgt, "B M 3", "tgt", dims)
     import torch
 
     with torch.no_grad():
@@ -153,6 +162,7 @@ def fpfh_features(x, radii=(0.1, 0.2)) -> Any:
 
     ``radii`` = (normal radius, feature radius) in the units of x.
     """
+    check_shape(x, "B N 3", "x")
     import torch
     from scipy.spatial import cKDTree
 
@@ -175,6 +185,15 @@ def fpfh_features(x, radii=(0.1, 0.2)) -> Any:
         f = o3d.pipelines.registration.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=r_f, max_nn=100))
         out[b] = np.asarray(f.data).T
     return torch.from_numpy(out).to(x.device)
+
+
+def init_weights(model, seed: int):
+    """``model`` with seeded initial weights: `autosynth.nn.surrogate.init_parameters` from
+    the generator ``seeding.torch_generator(seed, "init")`` (no global RNG), so the same
+    run seed gives the same initial network on any device."""
+    from ...nn.surrogate import init_parameters
+
+    return init_parameters(model, seeding.torch_generator(seed, "init"))
 
 
 # --------------------------------------------------------------------- checkpoints
@@ -267,19 +286,6 @@ def load_network(path: str | os.PathLike, expect: str | None = None, device: str
 
 
 # ---------------------------------------------------------------------- Registrar
-def icp_refine(source: np.ndarray, target: np.ndarray, init: np.ndarray, max_dist: float, iterations: int = 30) -> np.ndarray:
-    """Point-to-point ICP (Open3D) from ``init``; returns the refined 4x4 pose."""
-    from ..._o3d import o3d
-
-    reg = o3d.pipelines.registration
-    s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(source, dtype=np.float64)))
-    t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(target, dtype=np.float64)))
-    res = reg.registration_icp(s, t, float(max_dist), np.asarray(init, dtype=np.float64),
-                               reg.TransformationEstimationPointToPoint(),
-                               reg.ICPConvergenceCriteria(max_iteration=int(iterations)))
-    return np.asarray(res.transformation, dtype=np.float64)
-
-
 class LearnedRegistrar:
     """`Registrar` over a trained network: ``register(source, target)`` for any point counts.
 
@@ -331,9 +337,8 @@ class LearnedRegistrar:
                 v = self.voxel * radius
                 s_f = voxel_downsample(src, 0.5 * v) if v > 0 and len(src) > 4 * self.n_src else src
                 t_f = voxel_downsample(tgt, 0.5 * v) if v > 0 and len(tgt) > 4 * self.n_tgt else tgt
-                pose = icp_refine(s_f, t_f, pose, self.icp_distance * radius)
-        return RegistrationResult(pose=pose, score=float(conf[0]), seconds=timer.total(), timings=timer.timings,
-                                  failed=failed or float(conf[0]) <= 0.0, info=info)
+                pose = icp(s_f, t_f, pose, self.icp_distance * radius).pose
+        return RegistrationResult.timed(timer, pose=pose, score=float(conf[0]), failed=failed or float(conf[0]) <= 0.0, info=info)
 
 
 def load_registrar(arg: str | os.PathLike | None, expect: str | None = None, device: str = "auto", **kw) -> LearnedRegistrar:

@@ -43,6 +43,7 @@ from ... import seeding
 from ...device import peak_rss_mb
 from ...errors import InputError
 from ...geometry.rotations import rotation_error_deg  # one definition, shared with the evaluation
+from ...shapes import check_shape
 from ..pairs.bop_items import load_bop_items, parse_bop_split
 from ..pairs.cache import read_pairs, write_pairs
 from ..pairs.datasets import BopPairDataset, PairDataset
@@ -88,6 +89,9 @@ def pose_metrics(pred: np.ndarray, gt: np.ndarray, scale: np.ndarray) -> dict[st
     below the threshold, BPNet's "mAP"), ``rot_median_deg``, ``rot_mean_deg``,
     ``trans_median_m``, ``trans_median_rel`` (translation error / object diameter), ``n``.
     """
+    dims = check_shape(pred, "P 4 4", "pred")
+    check_shape(gt, "P 4 4", "gt", dims)
+    check_shape(scale, "P", "scale", dims)
     re = rotation_error_deg(pred[:, :3, :3], gt[:, :3, :3])
     re = np.where(np.isfinite(re), re, 180.0)
     te = np.linalg.norm(pred[:, :3, 3] - gt[:, :3, 3], axis=1)
@@ -265,8 +269,7 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         val_ds = PairDataset(val_meshes, pcfg, seed, split="val")
         sizes = {"train_shapes": len(train_meshes), "val_shapes": len(val_meshes) if val_meshes is not train_meshes else 0}
 
-    torch.manual_seed(seeding.derive_int(seed, "init"))  # initial weights only; no other use of the global RNG
-    model = spec.build(ncfg)
+    model = models.init_weights(spec.build(ncfg), seed)
     if init_ck is not None:
         try:
             model.load_state_dict(init_ck["model"], strict=True)
@@ -333,6 +336,7 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     loader = torch.utils.data.DataLoader(
         train_ds, batch_size=B, sampler=range(step * B, iterations * B), num_workers=int(tcfg["workers"]),
         persistent_workers=False, prefetch_factor=2 if int(tcfg["workers"]) else None,
+        generator=seeding.torch_generator(seed, "loader"),  # its workers' base seed: not from the global RNG
     )
     model.train()
     losses: list[float] = []
