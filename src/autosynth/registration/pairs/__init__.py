@@ -1,1 +1,3 @@
-"""Registration training pairs (see `make` for how a pair is made)."""
+"""Registration training pairs, one module per job: `make` (one pair's geometry:
+`PairConfig`, `Pair`, `make_pair`), `meshes` (the training meshes), `datasets` (torch
+datasets), `bop_items` (instances of a BOP split as pairs) and `cache` (HDF5 file)."""
