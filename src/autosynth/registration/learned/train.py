@@ -39,12 +39,17 @@ from typing import Any
 
 import numpy as np
 
-from .. import seeding
-from ..device import peak_rss_mb
-from ..errors import InputError
-from ..eval.metrics import rotation_error_deg  # one definition, shared with the evaluation
+from ... import seeding
+from ...device import peak_rss_mb
+from ...errors import InputError
+from ...geometry.rotations import rotation_error_deg  # one definition, shared with the evaluation
+from ...shapes import check_shape
+from ..pairs.bop_items import load_bop_items, parse_bop_split
+from ..pairs.cache import read_pairs, write_pairs
+from ..pairs.datasets import BopPairDataset, PairDataset
+from ..pairs.make import Pair, PairConfig
+from ..pairs.meshes import load_training_meshes
 from . import models
-from .pairs import BopPairDataset, Pair, PairConfig, PairDataset, load_bop_items, load_training_meshes, parse_bop_split, read_pairs, write_pairs
 
 TRAIN_DEFAULTS: dict[str, Any] = {
     "num_shapes": 256,
@@ -84,6 +89,9 @@ def pose_metrics(pred: np.ndarray, gt: np.ndarray, scale: np.ndarray) -> dict[st
     below the threshold, BPNet's "mAP"), ``rot_median_deg``, ``rot_mean_deg``,
     ``trans_median_m``, ``trans_median_rel`` (translation error / object diameter), ``n``.
     """
+    dims = check_shape(pred, "P 4 4", "pred")
+    check_shape(gt, "P 4 4", "gt", dims)
+    check_shape(scale, "P", "scale", dims)
     re = rotation_error_deg(pred[:, :3, :3], gt[:, :3, :3])
     re = np.where(np.isfinite(re), re, 180.0)
     te = np.linalg.norm(pred[:, :3, 3] - gt[:, :3, 3], axis=1)
@@ -148,7 +156,7 @@ def _batch_to_device(batch: dict, device: str):
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
-    from ..io import write_text
+    from ...io import write_text
 
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore")
@@ -173,7 +181,7 @@ def _read_init(init: str | os.PathLike, net: str, ncfg: dict) -> tuple[dict, dic
     ``net`` with exactly the network config ``ncfg``."""
     import json
 
-    from ..io import dumps_json, sha256_file
+    from ...io import dumps_json, sha256_file
 
     ck = models.read_checkpoint(init)  # a run folder means its best.pt; missing / unreadable files fail here
     path = Path(ck["path"])
@@ -212,8 +220,8 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     import torch
     import yaml
 
-    from ..device import pick_device, set_threads
-    from ..io import check_writable, dumps_json, provenance, write_json, write_text
+    from ...device import pick_device, set_threads
+    from ...io import check_writable, dumps_json, provenance, write_json, write_text
 
     spec = models.get_net(net)
     reg = dict(config.get("registration") or {})
@@ -261,8 +269,7 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         val_ds = PairDataset(val_meshes, pcfg, seed, split="val")
         sizes = {"train_shapes": len(train_meshes), "val_shapes": len(val_meshes) if val_meshes is not train_meshes else 0}
 
-    torch.manual_seed(seeding.derive_int(seed, "init"))  # initial weights only; no other use of the global RNG
-    model = spec.build(ncfg)
+    model = models.init_weights(spec.build(ncfg), seed)
     if init_ck is not None:
         try:
             model.load_state_dict(init_ck["model"], strict=True)
@@ -329,6 +336,7 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     loader = torch.utils.data.DataLoader(
         train_ds, batch_size=B, sampler=range(step * B, iterations * B), num_workers=int(tcfg["workers"]),
         persistent_workers=False, prefetch_factor=2 if int(tcfg["workers"]) else None,
+        generator=seeding.torch_generator(seed, "loader"),  # its workers' base seed: not from the global RNG
     )
     model.train()
     losses: list[float] = []

@@ -1,0 +1,198 @@
+"""One registration training pair: full model cloud, rendered partial view, ground-truth pose.
+
+A pair is made from one mesh (a synthetic shape, a ModelNet-style mesh, a real object
+model, normalised by `meshes.normalize_mesh`) the way BPNet makes its training data:
+
+* the mesh is centred (bounding-box centre) and scaled to the unit sphere, then scaled
+  to an object size drawn from ``object_size`` (diameter in metres, default 0.05-0.3 m,
+  the range of BOP objects);
+* **source** = points sampled uniformly on the whole surface (area-weighted, trimesh),
+  voxel-downsampled (Open3D) and subsampled to ``source_points``, in the object frame;
+* the object is placed in front of a pinhole camera with a random orientation
+  (uniform on SO(3) up to ``max_rotation_deg``) at a distance where its projected
+  diameter covers ``image_fill`` of the image width, plus a random lateral offset that
+  keeps it in view;
+* **target** = the depth map ray-cast by Open3D (`autosynth.geometry.render`),
+  back-projected to camera-frame points (what a depth camera sees: the visible side
+  only), optional Gaussian sensor noise (``noise_std`` metres, isotropic), voxel
+  downsampling, subsampling to ``target_points``, and optional outliers (a fraction
+  ``outlier_ratio`` of the target points replaced by uniform points in the target's
+  bounding box enlarged by 20%);
+* **pose** = ``T_target_from_source`` = ``T_cam_from_obj`` (4x4 float64, metres).
+
+Intrinsics: a square ``image_size`` x ``image_size`` image (default 320 x 320 as in
+the reference pipeline) with horizontal field of view ``fov_deg`` (default 50 deg:
+fx = fy = 160 / tan(25 deg) = 343.1 px, cx = cy = 159.5 for 320 px).
+
+Everything random comes from one `numpy.random.Generator`; `datasets.PairDataset`
+derives it from ``(seed, split, index)``, so pair ``i`` is the same in any DataLoader worker.
+Voxel sizes are fractions of the object radius, so the point density on the object
+does not depend on its metric size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from ...errors import InputError
+from ...geometry.render import Camera, backproject, render_depth
+from ...geometry.rotations import random_rotation
+from ..base import dataclass_from_kwargs
+from ..sampling import subsample, voxel_downsample
+
+
+@dataclasses.dataclass(frozen=True)
+class PairConfig:
+    """Sizes and ranges of pair generation (the ``registration.pairs`` preset section).
+
+    Attributes:
+        source_points: points in the source (model) cloud.
+        target_points: points in the target (observed) cloud.
+        image_size: width = height of the rendered depth image, pixels.
+        fov_deg: horizontal field of view of the camera, degrees.
+        object_size: (min, max) object diameter in metres, drawn uniformly.
+        image_fill: (min, max) fraction of the image width covered by the object diameter.
+        max_rotation_deg: bound on the rotation angle of the object in the camera frame
+            (180 = uniform on SO(3)).
+        voxel: voxel size for downsampling, as a fraction of the object radius (0 = off).
+        source_dense: surface samples drawn before downsampling the source (>= source_points).
+        noise_std: standard deviation of Gaussian sensor noise on target points, metres.
+        outlier_ratio: fraction of target points replaced by uniform outliers.
+        min_visible: fewest back-projected pixels accepted; otherwise the pose is redrawn
+            (BOP pairs: instances with fewer observed points are skipped).
+        min_visib_fract: BOP pairs only: instances less visible than this
+            (``visib_fract`` of ``scene_gt_info.json``) are skipped.
+    """
+
+    source_points: int = 1024
+    target_points: int = 768
+    image_size: int = 320
+    fov_deg: float = 50.0
+    object_size: tuple[float, float] = (0.05, 0.3)
+    image_fill: tuple[float, float] = (0.3, 0.6)
+    max_rotation_deg: float = 180.0
+    voxel: float = 0.035
+    source_dense: int = 8192
+    noise_std: float = 0.0
+    outlier_ratio: float = 0.0
+    min_visible: int = 64
+    min_visib_fract: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("source_points", "target_points", "image_size", "source_dense", "min_visible"):
+            if int(getattr(self, name)) <= 0:
+                raise InputError(f"registration.pairs.{name} must be positive, got {getattr(self, name)}")
+        if self.source_points < 8 or self.target_points < 8:
+            raise InputError("registration.pairs.source_points and target_points must be >= 8")
+        for name in ("object_size", "image_fill"):
+            lo, hi = getattr(self, name)
+            if not (0 < lo <= hi):
+                raise InputError(f"registration.pairs.{name} must be 0 < min <= max, got {[lo, hi]}")
+        if not (0 < self.fov_deg < 170):
+            raise InputError(f"registration.pairs.fov_deg must be in (0, 170), got {self.fov_deg}")
+        if not (0 <= self.outlier_ratio < 1) or self.noise_std < 0 or self.voxel < 0:
+            raise InputError("registration.pairs: need 0 <= outlier_ratio < 1, noise_std >= 0, voxel >= 0")
+        if not (0 <= self.min_visib_fract <= 1):
+            raise InputError(f"registration.pairs.min_visib_fract must be in [0, 1], got {self.min_visib_fract}")
+        if not (0 <= self.max_rotation_deg <= 180):
+            raise InputError(f"registration.pairs.max_rotation_deg must be in [0, 180], got {self.max_rotation_deg}")
+
+    @classmethod
+    def from_config(cls, section: dict[str, Any] | None) -> PairConfig:
+        """Build from the ``registration.pairs`` dict (unknown keys are an error)."""
+        section = dict(section or {})
+        for k in ("object_size", "image_fill"):
+            if k in section:
+                v = section[k]
+                if not (isinstance(v, (list, tuple)) and len(v) == 2):
+                    raise InputError(f"registration.pairs.{k} must be [min, max], got {v!r}")
+                section[k] = (float(v[0]), float(v[1]))
+        return dataclass_from_kwargs(cls, section, "registration.pairs key")
+
+    def camera(self) -> Camera:
+        return Camera.from_fov(self.image_size, self.image_size, self.fov_deg)
+
+
+@dataclasses.dataclass
+class Pair:
+    """One registration example.
+
+    Attributes:
+        source: (N, 3) float32 model points in the object frame, metres.
+        target: (M, 3) float32 observed points in the camera frame, metres.
+        pose: (4, 4) float64 ``T_target_from_source`` (= ``T_cam_from_obj``).
+        info: scalars: ``scale`` (object radius, m), ``visible`` (back-projected pixels),
+            ``mesh_index``.
+    """
+
+    source: np.ndarray
+    target: np.ndarray
+    pose: np.ndarray
+    info: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+def sample_source(mesh, n: int, dense: int, voxel: float, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) float64 points uniform on the whole surface of ``mesh``."""
+    import trimesh
+
+    pts, _ = trimesh.sample.sample_surface(mesh, max(int(dense), n), seed=rng)
+    pts = np.asarray(pts, dtype=np.float64)
+    down = voxel_downsample(pts, voxel)
+    return subsample(down if len(down) >= n else pts, n, rng)
+
+
+def make_pair(mesh, rng: np.random.Generator, cfg: PairConfig, max_tries: int = 20, mesh_index: int = -1) -> Pair:
+    """One pair (full source, rendered partial target, pose) from a unit-sphere mesh.
+
+    Args:
+        mesh: `trimesh.Trimesh`, centred and inside the unit sphere (`normalize_mesh`).
+        rng: the only source of randomness.
+        cfg: sizes and ranges.
+    Raises:
+        InputError when no pose in ``max_tries`` shows ``cfg.min_visible`` pixels.
+    """
+    import trimesh
+
+    size = rng.uniform(*cfg.object_size)  # diameter, m
+    r = 0.5 * size
+    scaled = trimesh.Trimesh(vertices=np.asarray(mesh.vertices) * r, faces=mesh.faces, process=False)
+    cam = cfg.camera()
+    f = cam.K[0, 0]
+    half = 0.5 * cfg.image_size
+    for _ in range(max_tries):
+        R = random_rotation(rng, cfg.max_rotation_deg)
+        fill = rng.uniform(*cfg.image_fill)
+        z = f * size / (fill * cfg.image_size)  # projected diameter = fill * width
+        # lateral offset that keeps the bounding sphere inside the image
+        slack = max(half - 0.5 * fill * cfg.image_size, 0.0) * z / f
+        xy = rng.uniform(-slack, slack, size=2)
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = [xy[0], xy[1], z]
+        depth, _ = render_depth([scaled], [T], cam)
+        pts = backproject(depth, cam)
+        if len(pts) >= cfg.min_visible:
+            break
+    else:
+        raise InputError(f"mesh {mesh_index}: fewer than {cfg.min_visible} visible pixels in {max_tries} random views")
+    visible = len(pts)
+    if cfg.noise_std > 0:
+        pts = pts + rng.normal(0.0, cfg.noise_std, size=pts.shape)
+    down = voxel_downsample(pts, cfg.voxel * r)
+    target = subsample(down if len(down) >= min(cfg.target_points, cfg.min_visible) else pts, cfg.target_points, rng)
+    n_out = int(round(cfg.outlier_ratio * cfg.target_points))
+    if n_out:
+        lo, hi = target.min(0), target.max(0)
+        pad = 0.1 * (hi - lo) + 1e-6
+        idx = rng.choice(cfg.target_points, size=n_out, replace=False)
+        target[idx] = rng.uniform(lo - pad, hi + pad, size=(n_out, 3))
+    source = sample_source(scaled, cfg.source_points, cfg.source_dense, cfg.voxel * r, rng)
+    return Pair(
+        source=source.astype(np.float32),
+        target=target.astype(np.float32),
+        pose=T,
+        info={"scale": float(r), "visible": int(visible), "mesh_index": int(mesh_index)},
+    )
