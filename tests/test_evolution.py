@@ -156,14 +156,33 @@ def test_same_seed_same_run_and_seeds_differ():
     assert a != c
 
 
+def _noisy_serial(strat, noise=0.5):
+    """Serial loop whose fitness has seeded Gaussian noise, drawn per trial number (the
+    way a trial's seed is): a re-evaluation of the same labels gets a fresh value, and a
+    resumed run evaluates trial t with the same noise as the uninterrupted run."""
+    recs = []
+    while not strat.finished():
+        job = strat.ask()
+        assert job is not None, "serial loop must never stall"
+        fit = f(job.labels) + noise * float(seeding.rng(99, "noise", job.trial).standard_normal())
+        strat.tell(job.trial, fit)
+        recs.append(record(job, fit))
+    return recs
+
+
 @pytest.mark.parametrize("reevaluate", [False, True])
 def test_serial_replay_continues_exactly(reevaluate):
-    noisy = lambda lab: f(lab) + 0.0  # noqa: E731
-    full = drive_serial(Evolution(None, 5, 30, seed=4, reevaluate=reevaluate), noisy)
-    for cut in (1, 5, 6, 13, len(full) - 1):
+    full = _noisy_serial(Evolution(None, 5, 30, seed=4, reevaluate=reevaluate))
+    # the noise is real: it changes the run (tournaments decided on noisy values)
+    assert full != _noisy_serial(Evolution(None, 5, 30, seed=4, reevaluate=reevaluate), noise=0.0)
+    if reevaluate:  # and a re-evaluation differs from the member's first evaluation
+        first = {r["trial"]: r["fitness"] for r in full if r["kind"] != "reeval"}
+        again = [(r["member"], r["fitness"]) for r in full if r["kind"] == "reeval"]
+        assert again and all(first[m] != v for m, v in again)
+    for cut in range(1, len(full)):  # every cut, mid-tournament ones included
         ev = Evolution(None, 5, 30, seed=4, reevaluate=reevaluate)
         ev.replay(full[:cut])
-        rest = drive_serial(ev, noisy)
+        rest = _noisy_serial(ev)
         assert full[:cut] + rest == full, f"cut at {cut}"
 
 

@@ -99,12 +99,22 @@ def test_deterministic_per_seed_and_index_and_across_workers():
         assert torch.equal(a[k], b[k])
     c = PairDataset(_meshes(), CFG, seed=12, length=6)[3]
     assert not torch.equal(a["target"], c["target"])
-    serial = [ds[i] for i in range(4)]
-    loader = torch.utils.data.DataLoader(ds, batch_size=2, sampler=range(4), num_workers=1)
-    batches = list(loader)
-    for j in range(4):
-        assert torch.equal(batches[j // 2]["source"][j % 2], serial[j]["source"])
-        assert torch.equal(batches[j // 2]["pose"][j % 2], serial[j]["pose"])
+    # the same 6 pairs made in this process (0 workers) and by 2 worker processes: with
+    # batch_size 2 each worker makes every other batch, so worker 1 makes pairs 2, 3 of its
+    # own and any state that depends on the process or worker id shows up as a difference
+    def batches(workers):
+        loader = torch.utils.data.DataLoader(ds, batch_size=2, sampler=range(6), num_workers=workers)
+        return list(loader)
+
+    serial, parallel = batches(0), batches(2)
+    assert len(serial) == len(parallel) == 3
+    for j, (s, p) in enumerate(zip(serial, parallel)):
+        assert s.keys() == p.keys() == a.keys()
+        for k in s:
+            assert s[k].dtype == p[k].dtype and s[k].shape == p[k].shape, (j, k)
+            assert s[k].numpy().tobytes() == p[k].numpy().tobytes(), f"batch {j} {k}: 0 vs 2 workers differ"
+            for r in range(2):  # and both equal the pair made directly
+                assert torch.equal(s[k][r], ds[2 * j + r][k])
 
 
 def test_noise_and_outliers():
