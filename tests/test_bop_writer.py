@@ -62,6 +62,17 @@ def test_depth_and_masks_match_the_poses(bop_scenes):
         np.testing.assert_allclose(depth_m[visib], alone[visib], atol=0.06e-3)
 
 
+def test_object_rotations_are_uniform_on_so3():
+    import so3_law
+
+    from autosynth.eval.bop_writer import _random_rotation
+
+    r = seeding.rng(0, "so3-test")
+    so3_law.assert_haar(np.stack([_random_rotation(r) for _ in range(2000)]))
+    with pytest.raises(AssertionError, match="uniform-SO"):
+        so3_law.assert_haar(so3_law.uniform_in_angle(2000, r))
+
+
 def test_noise_model_grows_with_distance_and_drops_edges():
     r = seeding.rng(0)
     depth = np.full((100, 100), 0.5)
@@ -69,7 +80,15 @@ def test_noise_model_grows_with_distance_and_drops_edges():
     n = NoiseModel(depth_std_mm=2.0, edge_dropout=1.0)
     out = n.apply(depth, r)
     near, far = out[:, 5:45] - 0.5, out[:, 55:95] - 2.0
-    assert abs(near.std() - 2e-3 * 0.25) < 2e-4 and abs(far.std() - 2e-3 * 4.0) < 1e-3
+    # sigma(z) = 2 mm x z^2: 0.5 mm at 0.5 m, 8 mm at 2 m. The noise has mean 0, so the sum
+    # of squares over n = 4000 pixels is sigma^2 chi2(n); its two-sided 1e-6 interval is
+    # sigma x [0.946, 1.056], so a noise 10% off fails (the old bound accepted 0.3-0.7 mm)
+    from scipy import stats
+
+    for err, sigma in ((near, 2e-3 * 0.25), (far, 2e-3 * 4.0)):
+        lo, hi = stats.chi2.ppf([0.5e-6, 1 - 0.5e-6], err.size)
+        ss = float((err.astype(np.float64) ** 2).sum()) / sigma ** 2
+        assert lo < ss < hi, f"noise std {np.sqrt(ss / err.size) * sigma:.4g}, expected {sigma}"
     assert (out[:, 49:51] == 0).all() and (out[:, 5:45] > 0).all()
     assert (NoiseModel.none().apply(depth, r) == depth.astype(np.float32)).all()
 

@@ -71,6 +71,19 @@ def test_point_cloud_target_is_a_rotated_subset(tmp_path):
         np.testing.assert_allclose(np.sort(np.linalg.norm(copy, axis=1)), norms, atol=1e-5)
 
 
+def test_target_rotations_are_uniform_on_so3():
+    import so3_law
+
+    from autosynth import seeding
+    from autosynth.target import random_rotations
+
+    Rs = random_rotations(4000, seeding.rng(0, "so3-test"))
+    assert Rs.shape == (4000, 3, 3)
+    so3_law.assert_haar(Rs)
+    with pytest.raises(AssertionError, match="uniform-SO"):
+        so3_law.assert_haar(so3_law.uniform_in_angle(4000, seeding.rng(1, "so3-test")))
+
+
 def _write(tmp_path, name, text):
     p = tmp_path / name
     p.write_text(text)

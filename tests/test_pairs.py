@@ -118,27 +118,65 @@ def test_deterministic_per_seed_and_index_and_across_workers():
 
 
 def test_noise_and_outliers():
-    mesh = _meshes()[0]
-    cfg = PairConfig(source_points=64, target_points=200, image_size=128, voxel=0.0, source_dense=256,
-                     noise_std=0.001, outlier_ratio=0.25)
-    pair = make_pair(mesh, seeding.rng(5), cfg)
-    dist = trimesh.proximity.closest_point(_posed(mesh, pair), pair.target.astype(np.float64))[1]
-    size = 2 * pair.info["scale"]
-    far = dist > 0.02 * size
-    # about a quarter are outliers (a few random ones may land near the surface)
-    assert 0.12 <= far.mean() <= 0.26
-    near = dist[~far]
-    assert 0.0002 < np.median(near) < 0.004  # noisy but close
+    """Sensor noise and outliers at the rates configured, to what 2000 points can tell.
+
+    A box (flat faces: a noisy point's distance to the surface is the normal component of
+    its noise, N(0, sigma^2)) at a fixed size and fill, so the camera sees > 2000 pixels
+    and the target is drawn without repeats. Noise: sum(d^2) / sigma^2 follows a
+    chi-square law with n degrees of freedom; its two-sided 1e-6 interval at n = 2000 is
+    sigma x [0.92, 1.08], so a noise of 0.8 or 1.2 sigma fails. Outliers: exactly
+    round(0.25 x 2000) = 500 points are replaced by uniform points in the target's box
+    (+20%); the inliers stay within 10 sigma of the surface, so at most 500 points are
+    farther than that, and an outlier lands that close with a probability p measured
+    here by Monte Carlo in the same box: the count is Binomial(500, 1 - p), checked at
+    5 standard deviations. A ratio of 0.2 (400) or 0.3 (600) fails.
+    """
+    from scipy import stats
+
+    mesh = normalize_mesh(trimesh.creation.box(extents=(1.0, 0.6, 0.3)))
+    sigma, n = 1e-4, 2000
+    base = dict(source_points=64, target_points=n, image_size=256, voxel=0.0, source_dense=256,
+                object_size=(0.1, 0.1), image_fill=(0.6, 0.6), noise_std=sigma)
+
+    def distances(pair):
+        posed = _posed(mesh, pair)
+        return posed, trimesh.proximity.closest_point(posed, pair.target.astype(np.float64))[1]
+
+    pair = make_pair(mesh, seeding.rng(5, 0), PairConfig(**base, outlier_ratio=0.0))
+    assert pair.info["visible"] > n  # no repeated points
+    _, d = distances(pair)
+    lo, hi = stats.chi2.ppf([0.5e-6, 1 - 0.5e-6], n)
+    assert lo < (d ** 2).sum() / sigma ** 2 < hi, f"noise std {np.sqrt((d ** 2).mean()):.3g}, configured {sigma}"
+
+    pair = make_pair(mesh, seeding.rng(5, 1), PairConfig(**base, outlier_ratio=0.25))
+    posed, d = distances(pair)
+    near = 10 * sigma
+    far = int((d > near).sum())
+    n_out = 500
+    box = seeding.rng(0, "mc").uniform(pair.target.min(0), pair.target.max(0), size=(10000, 3))
+    p = float((trimesh.proximity.closest_point(posed, box)[1] <= near).mean())
+    assert 0 < p < 0.2
+    sd = np.sqrt(n_out * p * (1 - p) + n_out ** 2 * p * (1 - p) / len(box))  # binomial + Monte Carlo
+    assert far <= n_out, f"{far} points off the surface, only {n_out} outliers configured"
+    assert abs(far - n_out * (1 - p)) < 5 * sd, (far, n_out * (1 - p), sd)
 
 
 def test_rotation_bound_and_uniform():
+    import so3_law
+    from scipy import stats
+
     rng = seeding.rng(0)
-    for _ in range(50):
-        R = random_rotation(rng, 30.0)
-        angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
-        assert angle <= 30.0 + 1e-6
-    angles = [np.degrees(np.arccos(np.clip((np.trace(random_rotation(rng)) - 1) / 2, -1, 1))) for _ in range(400)]
-    assert np.mean(np.array(angles) > 90) > 0.5  # uniform SO(3): P(angle > 90) = 0.82
+    # bounded (max_deg < 180): a uniform axis and an angle uniform on [0, max_deg]
+    small = np.stack([random_rotation(rng, 30.0) for _ in range(1000)])
+    a = np.degrees(so3_law.angles(small))
+    assert a.max() <= 30.0 + 1e-6
+    assert stats.kstest(a, stats.uniform(0, 30).cdf).pvalue > 1e-3
+    assert min(so3_law.axis_ks_pvalues(small)) > 1e-3
+    # full (max_deg = 180): the Haar measure, angle density (1 - cos a) / pi
+    so3_law.assert_haar(np.stack([random_rotation(rng) for _ in range(2000)]))
+    # the check rejects a sampler uniform in angle (which passed the old P(angle > 90) > 0.5)
+    with pytest.raises(AssertionError, match="uniform-SO"):
+        so3_law.assert_haar(so3_law.uniform_in_angle(2000, rng))
 
 
 def test_voxel_downsample_is_sorted_and_deterministic():
