@@ -3,8 +3,10 @@
 import csv
 import json
 
+import numpy as np
 import pytest
 from conftest import DATA, run_cli
+from PIL import Image
 
 from autosynth.eval.report import SUMMARY_KEYS
 
@@ -43,8 +45,8 @@ def test_evaluate_writes_the_report(rendered, tmp_path):
     assert s[f"file:{gt}"]["label"] == "file-gt"
     for m in s.values():
         assert {"n", *SUMMARY_KEYS} <= set(m)
-        assert all(0.0 <= m[k] <= 1.0 for k in SUMMARY_KEYS)
-    assert s[f"file:{gt}"]["AR"] == pytest.approx(1.0)
+    # the ground truth itself: every recall is exactly 1 (VSD included: same rendering)
+    assert {k: s[f"file:{gt}"][k] for k in SUMMARY_KEYS} == pytest.approx(dict.fromkeys(SUMMARY_KEYS, 1.0), abs=1e-12)
     assert s["icp"]["n"] == s[f"file:{gt}"]["n"] > 0
     assert s["icp"]["provenance"]["eval_config"]["icp"]["icp_iterations"] == 20
     meta = json.loads((out / "report.json").read_text())
@@ -64,6 +66,70 @@ def test_evaluate_writes_the_report(rendered, tmp_path):
     s2 = json.loads((tmp_path / "rep2" / "summary.json").read_text())[f"file:{out}/results/icp_lmo-test.csv"]
     for k in SUMMARY_KEYS:
         assert s2[k] == pytest.approx(s["icp"][k], abs=1e-6), k
+
+
+def _shifted_csv(root, path, dx_mm):
+    """The ground truth with every translation moved by ``dx_mm`` along the camera x axis."""
+    rows = ["scene_id,im_id,obj_id,score,R,t,time"]
+    gt = json.loads((root / "lmo/test/000001/scene_gt.json").read_text())
+    for im, lst in gt.items():
+        for g in lst:
+            t = np.array(g["cam_t_m2c"], dtype=float) + [dx_mm, 0.0, 0.0]
+            rows.append(f"1,{im},{g['obj_id']},1,{' '.join(map(str, g['cam_R_m2c']))},{' '.join(repr(float(x)) for x in t)},0.1")
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+@pytest.mark.slow
+def test_known_pose_errors_give_the_recalls_worked_out_by_hand(rendered, tmp_path):
+    """Estimates = GT rotation, GT translation + 15 mm along camera x. By hand, per
+    instance of an object of diameter d (mm) at GT pose (R, t):
+    rotation error 0 (R@5/10/20 = 1); translation error 1.5 cm (t@1cm = 0, t@2cm = t@5cm = 1);
+    every model point moves by 15 mm, so ADD = MSSD = 15 mm (the objects here have no
+    symmetry): ADD@0.1d = [15 < 0.1 d], MSSD recall = mean over f = 0.05 .. 0.5 of
+    [15 < f d]; a point at depth z projects fx * 15 / z pixels away, so MSPD = fx * 15 /
+    min z over the model's vertices, recall = mean over k = 5 .. 50 of [MSPD < k w / 640].
+    A 1 m shift puts the object out of sight: every recall but rotation is 0, VSD too."""
+    import trimesh
+
+    near, far = _shifted_csv(rendered, tmp_path / "near.csv", 15.0), _shifted_csv(rendered, tmp_path / "far.csv", 1000.0)
+    out = tmp_path / "rep"
+    r = run_cli("evaluate", "--preset", "smoke", "--method", f"file:{near}", "--method", f"file:{far}",
+                "--bop-root", str(rendered), "--dataset", "lmo", "--split", "test", "--out", str(out), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    lmo = rendered / "lmo"
+    info = json.loads((lmo / "models/models_info.json").read_text())
+    gts = json.loads((lmo / "test/000001/scene_gt.json").read_text())
+    cams = json.loads((lmo / "test/000001/scene_camera.json").read_text())
+    with open(out / "instances.csv") as fh:  # which instances are scored (the BOP targets)
+        scored = [(int(x["im_id"]), int(x["gt_id"])) for x in csv.DictReader(fh) if x["method"] == s[f"file:{near}"]["label"]]
+    assert scored
+    add, mssd, mspd = [], [], []
+    for im, gt_id in scored:
+        g = gts[str(im)][gt_id]
+        d = float(info[str(g["obj_id"])]["diameter"])
+        assert not {"symmetries_discrete", "symmetries_continuous"} & set(info[str(g["obj_id"])])
+        add.append(15.0 < 0.1 * d)
+        mssd.append(np.mean([15.0 < f * d for f in np.arange(0.05, 0.51, 0.05)]))
+        v = trimesh.load(lmo / "models" / f"obj_{g['obj_id']:06d}.ply", process=False).vertices
+        z = (v @ np.array(g["cam_R_m2c"]).reshape(3, 3).T + g["cam_t_m2c"])[:, 2]
+        fx = cams[str(im)]["cam_K"][0]
+        width = Image.open(lmo / "test/000001/depth" / f"{im:06d}.png").size[0]
+        px = fx * 15.0 / z.min()
+        ks = np.arange(5.0, 51.0, 5.0) * width / 640
+        assert np.abs(px / ks - 1).min() > 1e-3, "too close to a threshold to decide by hand"
+        mspd.append(np.mean(px < ks))
+    m = s[f"file:{near}"]
+    assert m["n"] == len(scored)
+    want = {"R@5deg": 1.0, "R@10deg": 1.0, "R@20deg": 1.0, "t@1cm": 0.0, "t@2cm": 1.0, "t@5cm": 1.0,
+            "ADD@0.1d": np.mean(add), "AR_MSSD": np.mean(mssd), "AR_MSPD": np.mean(mspd)}
+    assert {k: m[k] for k in want} == pytest.approx(want, abs=1e-12)
+    assert 0.0 < m["AR_VSD"] < 1.0  # 15 mm is the VSD visibility tolerance: partly correct
+    assert m["AR"] == pytest.approx((m["AR_VSD"] + m["AR_MSSD"] + m["AR_MSPD"]) / 3, abs=1e-12)
+    m = s[f"file:{far}"]
+    want = dict.fromkeys(SUMMARY_KEYS, 0.0) | {"R@5deg": 1.0, "R@10deg": 1.0, "R@20deg": 1.0}
+    assert m["n"] == len(scored) and {k: m[k] for k in SUMMARY_KEYS} == pytest.approx(want, abs=1e-12)
 
 
 @pytest.mark.parametrize("case", ["no_root", "bad_csv", "unknown_method", "bad_set", "bad_dataset"])

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import pickle
 
 import numpy as np
 import pytest
@@ -173,7 +172,8 @@ def test_trial_rejects_bad_input(data_dir, tmp_path):
 
 def test_trial_is_picklable_and_runs_in_a_worker_process(data_dir):
     cfg = load_preset("smoke")  # threads 0: automatic, 1 inside a worker process
-    assert pickle.loads(pickle.dumps(run_trial)) is run_trial
+    # a spawned worker receives the task (function, policy, target, config, seed) pickled:
+    # an unpicklable function or config fails here, and the worker's fitness must be ours
     ctx = mp.get_context("spawn")
     with ctx.Pool(1) as pool:
         r = pool.apply(run_trial, (POLICY, None, cfg, 4))
