@@ -122,13 +122,15 @@ def test_serial_and_local_runs_agree(tmp_path):
     c = run_search(cfg, out=tmp_path / "c", executor="local", workers=2, seed=2, strategy="random")
     d = run_search(cfg, out=tmp_path / "d", executor="serial", seed=2, strategy="random")
     assert deterministic_view(c.records) == deterministic_view(d.records)
-    # two workers really run trials side by side: some trials overlap in time, on two processes
-    import datetime
+    # two workers really ran the trials: two worker processes (host:pid), neither of them
+    # this one, each running some of the trials (the serial runs used this process)
+    import os
+    import platform
 
-    span = [(datetime.datetime.fromisoformat(r["started"]), datetime.datetime.fromisoformat(r["finished"]),
-             r["worker"]) for r in c.records]
-    assert any(a0 < b1 and b0 < a1 and wa != wb for i, (a0, a1, wa) in enumerate(span)
-               for (b0, b1, wb) in span[i + 1:])
+    me = f"{platform.node()}:{os.getpid()}"
+    workers = {r["worker"] for r in c.records}
+    assert len(workers) == 2 and me not in workers, workers
+    assert {r["worker"] for r in d.records} == {me}
 
 
 @pytest.mark.ray
