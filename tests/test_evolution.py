@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -287,6 +289,70 @@ def test_label_moves_match_the_policy_module():
         assert lab == Policy.random(b).labels
         assert space.mutate(lab, a) == Policy(lab).mutate(b).labels
     assert space.full_range() == Policy.full_range().labels
+
+
+GOLDEN = Path(__file__).parent / "golden" / "evolution_journal.json"
+
+
+def _golden_runs():
+    """Three seeded runs on the closed-form toy fitness: Algorithm 1 serially; regularized
+    evolution with re-evaluation (seeded noise) and 3 jobs in flight finishing in a seeded
+    random order; a multi-fidelity run (rungs, promotions)."""
+    def noisy(lab, trial):
+        return f(lab) + 0.5 * float(seeding.rng(7, "golden-noise", trial).standard_normal())
+
+    def serial(strat, fitness):
+        recs = []
+        while not strat.finished():
+            job = strat.ask()
+            fit = fitness(job)
+            strat.tell(job.trial, fit)
+            recs.append(record(job, fit))
+        return recs
+
+    def in_flight(strat, fitness, workers, order_seed):
+        g, inflight, recs = np.random.default_rng(order_seed), [], []
+        while not strat.finished():
+            while len(inflight) < workers and (job := strat.ask()) is not None:
+                inflight.append(job)
+            job = inflight.pop(int(g.integers(len(inflight))))
+            fit = fitness(job)
+            strat.tell(job.trial, fit)
+            recs.append(record(job, fit))
+        return recs
+
+    return {
+        "serial_loser": serial(Evolution(None, population=6, trials=40, seed=3), lambda j: f(j.labels)),
+        "async_oldest_reevaluate": in_flight(Evolution(None, population=5, trials=30, seed=8, removal="oldest",
+                                                       reevaluate=True), lambda j: noisy(j.labels, j.trial), 3, 1),
+        "serial_rungs": serial(Evolution(None, population=4, trials=16, seed=5, rungs=[2, 6, 18], eta=2),
+                               lambda j: f(j.labels) + 8.0 / math.sqrt(j.iterations)),
+    }
+
+
+def test_evolution_matches_the_golden_journal():
+    """Guards against a silent change of the search's behaviour: the jobs asked (trial,
+    kind, labels, parent, removed, tournament, member, rung) and the values told in three
+    seeded runs must equal tests/golden/evolution_journal.json record for record.
+
+    A deliberate change of the algorithm or of its random streams changes this file:
+    regenerate it with ``AUTOSYNTH_REGEN_GOLDEN=1 pytest tests/test_evolution.py -k golden``
+    and commit it with the change, saying why the journal moved.
+    """
+    import json
+
+    runs = json.loads(json.dumps(_golden_runs()))  # tuples -> lists, as in the file
+    if os.environ.get("AUTOSYNTH_REGEN_GOLDEN") == "1":
+        GOLDEN.parent.mkdir(exist_ok=True)
+        body = ",\n".join(f"  {json.dumps(k)}: [\n" + ",\n".join("    " + json.dumps(r) for r in v) + "\n  ]"
+                          for k, v in runs.items())
+        GOLDEN.write_text("{\n" + body + "\n}\n")
+    want = json.loads(GOLDEN.read_text())
+    assert want.keys() == runs.keys()
+    for name, recs in runs.items():
+        assert len(recs) == len(want[name]), name
+        for got, exp in zip(recs, want[name]):
+            assert got == exp, f"{name}: trial {exp['trial']} differs from the golden journal"
 
 
 @pytest.mark.parametrize("removal", ["loser", "oldest"])
