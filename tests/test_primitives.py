@@ -16,8 +16,34 @@ from autosynth.geometry.transforms import Transform, transform_plane
 from autosynth.seeding import rng
 
 ALL = available_primitives()
-#: max deviation of the inscribed tessellation from the analytic surface (measured ~2.3e-3)
-TESS_TOL = {"sphere": 4e-3, "cone": 2e-3, "cylinder": 2e-3, "torus": 3e-3}
+#: bound on |distance to the mesh - distance to the analytic surface| (the Hausdorff
+#: distance of the two), as the module docstring states it; test_sdf_sign_agrees_with_mesh
+#: checks it at random points, test_tessellation_error_is_what_the_docstring_says that
+#: it is tight
+TESS_TOL = {"sphere": 2.3e-3, "cone": 6.1e-4, "cylinder": 6.1e-4, "torus": 1.9e-3}
+
+
+def test_tessellation_error_is_what_the_docstring_says():
+    """The module docstring's bounds are the ones the tests use, and they are tight: the
+    largest |sdf| over a dense barycentric grid of every mesh face (how far the mesh is
+    from the analytic surface) is at most the bound and at least 0.8 of it (sphere,
+    cylinder, torus: 0.98; cone: 0.84, its bound is set by the base rim, where the
+    analytic circle lies outside the mesh's polygon)."""
+    import re
+
+    import autosynth.geometry.primitives as prim
+
+    text = " ".join(prim.__doc__.split())
+    doc = {name: float(v) for v, name in re.findall(r"(\d\.\de-\d) \((\w+)[:)]", text)}
+    assert doc == TESS_TOL, f"the module docstring states {doc}"
+    k = 24
+    ij = np.array([(i, j) for i in range(k + 1) for j in range(k + 1 - i)]) / k
+    bary = np.c_[ij, 1 - ij.sum(1)]
+    for name, bound in TESS_TOL.items():
+        p = get_primitive(name)
+        pts = np.einsum("bk,fkd->fbd", bary, p.mesh.triangles).reshape(-1, 3)
+        dev = float(np.abs(p.sdf(pts)).max())
+        assert 0.8 * bound <= dev <= bound, f"{name}: the mesh deviates {dev:.3e}, documented {bound:.1e}"
 
 
 def test_nine_paper_primitives_registered():

@@ -8,7 +8,9 @@ Every primitive has
 * an exact signed distance function ``sdf(u) -> (n,)``, negative inside, zero on the
   surface, positive outside (the paper's implicit F), in the same unit frame. For the
   curved primitives (sphere, cylinder, cone, torus) the SDF is the analytic surface, of
-  which the mesh is an inscribed tessellation (max deviation below 1e-3).
+  which the mesh is an inscribed tessellation; the distance of a point to the mesh and to
+  the analytic surface differ by at most (unit frame) 2.3e-3 (sphere), 1.9e-3 (torus),
+  6.1e-4 (cylinder), 6.1e-4 (cone: its base rim, a circle of 64 sections).
 
 The built-in shapes (units of the unit frame):
 
