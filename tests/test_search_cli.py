@@ -83,6 +83,8 @@ def test_kill9_serial_resume_gives_the_uninterrupted_journal(tmp_path):
     out = tmp_path / "killed"
     seen = kill_resume_cycles(out, search_args, seed=0, cycles=6)
     assert sum(0 < len(s) < 14 for s in seen) >= 3, "kills must land mid-run"
+    lens = [len(s) for s in seen]  # every kill came after progress: the journal grew each cycle
+    assert all(b > a for a, b in zip([0, *lens], lens)), lens
     final = read_journal(out / "journal.jsonl").records
     assert len(final) == 14
     assert deterministic_view(final, sort=False) == deterministic_view(want, sort=False)
@@ -97,6 +99,9 @@ def test_kill9_local_two_workers_loses_and_duplicates_nothing(tmp_path):
     args = lambda out, *e: search_args(out, *e, executor="local", workers=2, trials=16)  # noqa: E731
     out = tmp_path / "run"
     seen = kill_resume_cycles(out, args, seed=1, cycles=5)
+    # kills landed mid-run: after progress (the journal grew each cycle), before the end
+    lens = [len(s) for s in seen]
+    assert sum(0 < n < 16 for n in lens) >= 3 and all(b > a for a, b in zip([0, *lens], lens)), lens
     final = read_journal(out / "journal.jsonl").records
     assert sorted(r["trial"] for r in final) == list(range(16))
     assert sum(r["kind"] != "reeval" for r in final) == 16
