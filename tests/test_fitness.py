@@ -182,6 +182,54 @@ def test_trial_is_picklable_and_runs_in_a_worker_process(data_dir):
     assert r["fitness"] == local["fitness"]
 
 
+@pytest.mark.slow
+def test_fitness_ranks_the_target_itself_above_unrelated_shapes(data_dir):
+    """What the search relies on: a surrogate trained on D_syn reconstructs D_tgt better
+    the closer D_syn is to the target. Trained (the trial's own training and scoring
+    functions, smoke network) on 16 rotated copies of the target object itself, on a unit
+    sphere and on a flat square plate (both also randomly rotated, unit-sphere sized like
+    the target), the fitness on D_tgt (other rotations and samples) must be lowest for the
+    target object, by a margin (measured: 39 vs 54 plate, 81 sphere at seed 0; 40 vs 59,
+    67 at seed 1). The order of sphere and plate is not known in advance: not checked."""
+    import torch
+    from scipy.spatial.transform import Rotation
+
+    from autosynth import seeding
+    from autosynth.fitness import SCALE, evaluate_chamfer, train_surrogate
+    from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec, init_parameters
+
+    cfg = _smoke()
+    spec = SurrogateSpec.from_config(cfg["surrogate"])
+    P, n = spec.points, 16
+    d_tgt = make_target(BUNNY_SMALL, 8, P, 0)
+    g = seeding.rng(0, "fitness-order")
+
+    def rotated(make):
+        return np.stack([make() @ R.T for R in Rotation.random(n, random_state=g).as_matrix()]).astype(np.float32)
+
+    def sphere():
+        x = g.standard_normal((P, 3))
+        return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+    def plate():
+        x = np.c_[g.uniform(-1, 1, (P, 2)), np.zeros(P)]
+        return x / np.linalg.norm(x, axis=1).max()
+
+    d_syn = {"target": np.array(make_target(BUNNY_SMALL, n, P, 1)), "sphere": rotated(sphere), "plate": rotated(plate)}
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        fit = {}
+        for name, data in d_syn.items():
+            model = SurrogateAE(spec)
+            init_parameters(model, seeding.torch_generator(0, "init"))  # the same start for all three
+            train_surrogate(model, data, iterations=120, batch_size=4, lr=0.005, seed=0, log_every=120)
+            fit[name] = float(evaluate_chamfer(model, d_tgt).mean() * SCALE)
+    finally:
+        torch.set_num_threads(old)
+    assert fit["target"] < 0.8 * min(fit["sphere"], fit["plate"]), fit
+
+
 # ----------------------------------------------------------------------------- CLI
 def _policy_file(tmp_path, labels=(2, 2, 2, 1, 1, 1, 2, 2, 2, 1, 0)):
     from autosynth.policy import OPS
