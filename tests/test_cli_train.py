@@ -57,6 +57,20 @@ def test_train_writes_run_folder(run):
         assert (run / name).is_file()
     m = json.loads((run / "metrics.json").read_text())
     assert m["net"] == "bpnet" and m["steps"] == 3 and m["seed"] == 1
+    # what 3 steps must leave: 3 finite losses logged, 3 Adam updates of every parameter
+    import csv
+
+    import torch
+
+    with open(run / "log.csv") as fh:
+        losses = [(int(r["step"]), float(r["loss"])) for r in csv.DictReader(fh) if r["loss"]]
+    assert [s for s, _ in losses] == [1, 2, 3] and all(np.isfinite(v) and v > 0 for _, v in losses), losses
+    last = torch.load(run / "last.pt", weights_only=False)
+    assert last["step"] == 3
+    n_params = len(last["model"])
+    state = last["optimizer"]["state"]
+    assert state and all(int(s["step"]) == 3 for s in state.values()), "Adam did not step 3 times"
+    assert all(torch.isfinite(v).all() for v in last["model"].values() if v.is_floating_point()), n_params
 
 
 def _main(*argv):
@@ -75,8 +89,17 @@ def test_register_with_run_folder_and_checkpoint_file(run, clouds, tmp_path, cap
     r1 = run_cli("register", "--model", str(run), "--source", str(a), "--target", str(b), "--json", str(tmp_path / "r.json"))
     assert r1.returncode == 0, r1.stderr
     T = _pose(r1.stdout)
+    assert np.isfinite(T).all()
     np.testing.assert_allclose(T[3], [0, 0, 0, 1])
     np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5)
+    assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0, abs=1e-5)  # a rotation, not a reflection
+    # the checkpoint reloads to the same network: the Python API on the same clouds gives
+    # the pose the command printed (and wrote to --json)
+    from autosynth.registration.models import load_registrar
+
+    reg = load_registrar(str(run), device="cpu")
+    api = reg.register(np.asarray(trimesh.load(a).vertices), np.asarray(trimesh.load(b).vertices)).pose
+    np.testing.assert_allclose(api, json.loads((tmp_path / "r.json").read_text())["pose"], atol=1e-9)
     assert _main("register", "--model", str(run / "best.pt"), "--source", str(a), "--target", str(b)) == 0
     np.testing.assert_allclose(_pose(capsys.readouterr().out), T, atol=1e-7)
     res = json.loads((tmp_path / "r.json").read_text())
