@@ -175,6 +175,53 @@ def test_bad_input():
         get_method("ppf", steps=3)
 
 
+def _scores_by_hand(ds, instances_csv, label):
+    """Summary numbers of one method recomputed from its estimated poses (instances.csv)
+    and the ground truth, models and cameras of the BOP folder ``ds``, with the metric
+    definitions written out here (objects without symmetries): rotation angle of
+    R_e R_g^T, translation distance, ADD = mean and MSSD = max over the model vertices of
+    |T_e x - T_g x|, MSPD = max of the projected distance; recall = fraction of instances
+    below each threshold (BOP'19: averaged over 0.05 .. 0.5 d, 5 .. 50 px x width / 640)."""
+    import csv
+    import json
+
+    import trimesh
+    from PIL import Image
+
+    info = json.loads((ds / "models" / "models_info.json").read_text())
+    with open(instances_csv) as fh:
+        rows = [r for r in csv.DictReader(fh) if r["method"] == label]
+    errs = []
+    for r in rows:
+        sc = ds / "test" / f"{int(r['scene_id']):06d}"
+        im, obj = int(r["im_id"]), int(r["obj_id"])
+        g = json.loads((sc / "scene_gt.json").read_text())[str(im)][int(r["gt_id"])]
+        assert g["obj_id"] == obj and not {"symmetries_discrete", "symmetries_continuous"} & set(info[str(obj)])
+        d = float(info[str(obj)]["diameter"])
+        if r["found"] != "True":
+            errs.append((np.inf,) * 6 + (d, 1.0))
+            continue
+        K = np.array(json.loads((sc / "scene_camera.json").read_text())[str(im)]["cam_K"]).reshape(3, 3)
+        width = Image.open(sc / "depth" / f"{im:06d}.png").size[0]
+        Rg, tg = np.array(g["cam_R_m2c"]).reshape(3, 3), np.array(g["cam_t_m2c"], dtype=float)
+        Re, te = np.array(r["R_est"].split(), dtype=float).reshape(3, 3), np.array(r["t_est_mm"].split(), dtype=float)
+        v = np.asarray(trimesh.load(ds / "models" / f"obj_{obj:06d}.ply", process=False).vertices)
+        xe, xg = v @ Re.T + te, v @ Rg.T + tg
+        dist = np.linalg.norm(xe - xg, axis=1)
+        pe, pg = xe @ K.T, xg @ K.T
+        proj = np.linalg.norm(pe[:, :2] / pe[:, 2:] - pg[:, :2] / pg[:, 2:], axis=1)
+        rot = np.degrees(np.arccos(np.clip((np.trace(Re @ Rg.T) - 1) / 2, -1, 1)))
+        errs.append((rot, np.linalg.norm(te - tg) / 10, dist.mean() / d, dist.max(), proj.max(), 0, d, width / 640))
+    e = np.array(errs, dtype=float)
+    rot, t_cm, add_d, mssd, mspd, d, scale = e[:, 0], e[:, 1], e[:, 2], e[:, 3], e[:, 4], e[:, 6], e[:, 7]
+    out = {f"R@{k}deg": float(np.mean(rot < k)) for k in (5, 10, 20)}
+    out |= {f"t@{k}cm": float(np.mean(t_cm < k)) for k in (1, 2, 5)}
+    out["ADD@0.1d"] = float(np.mean(add_d < 0.1))
+    out["AR_MSSD"] = float(np.mean(mssd[:, None] < np.arange(0.05, 0.51, 0.05)[None] * d[:, None]))
+    out["AR_MSPD"] = float(np.mean(mspd[:, None] < np.arange(5.0, 51.0, 5.0)[None] * scale[:, None]))
+    return out
+
+
 @pytest.mark.slow
 def test_evaluate_cli_runs_the_global_methods(tmp_path):
     """`autosynth evaluate --method teaser --method super4pcs --method ppf` on a rendered scene."""
@@ -193,7 +240,11 @@ def test_evaluate_cli_runs_the_global_methods(tmp_path):
     assert r.returncode == 0, r.stderr
     s = json.loads((out / "summary.json").read_text())
     assert set(s) == {"teaser", "super4pcs", "ppf"}  # summary.json: {spec: entry}
-    assert all(m["n"] == 2 and 0.0 <= m["AR"] <= 1.0 for m in s.values())
+    assert all(m["n"] == 2 for m in s.values())
+    for m in s.values():
+        want = _scores_by_hand(root / "lmo", out / "instances.csv", m["label"])
+        assert {k: m[k] for k in want} == pytest.approx(want, abs=1e-9), m["label"]
+        assert m["AR"] == pytest.approx((m["AR_VSD"] + m["AR_MSSD"] + m["AR_MSPD"]) / 3, abs=1e-12)
     assert s["ppf"]["provenance"]["eval_config"]["ppf"]["refine_top"] == 2
     r = run_cli("evaluate", "--preset", "smoke", "--method", "ppf", "--bop-root", str(root), "--dataset", "lmo",
                 "--out", str(tmp_path / "bad"), "--no-progress", "--set", "eval.ppf.angle_bins=2")
