@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import pickle
 
 import numpy as np
 import pytest
@@ -69,6 +68,19 @@ def test_point_cloud_target_is_a_rotated_subset(tmp_path):
     norms /= norms[-1]
     for copy in t:  # a rotation keeps every distance to the centre
         np.testing.assert_allclose(np.sort(np.linalg.norm(copy, axis=1)), norms, atol=1e-5)
+
+
+def test_target_rotations_are_uniform_on_so3():
+    import so3_law
+
+    from autosynth import seeding
+    from autosynth.target import random_rotations
+
+    Rs = random_rotations(4000, seeding.rng(0, "so3-test"))
+    assert Rs.shape == (4000, 3, 3)
+    so3_law.assert_haar(Rs)
+    with pytest.raises(AssertionError, match="uniform-SO"):
+        so3_law.assert_haar(so3_law.uniform_in_angle(4000, seeding.rng(1, "so3-test")))
 
 
 def _write(tmp_path, name, text):
@@ -160,13 +172,62 @@ def test_trial_rejects_bad_input(data_dir, tmp_path):
 
 def test_trial_is_picklable_and_runs_in_a_worker_process(data_dir):
     cfg = load_preset("smoke")  # threads 0: automatic, 1 inside a worker process
-    assert pickle.loads(pickle.dumps(run_trial)) is run_trial
+    # a spawned worker receives the task (function, policy, target, config, seed) pickled:
+    # an unpicklable function or config fails here, and the worker's fitness must be ours
     ctx = mp.get_context("spawn")
     with ctx.Pool(1) as pool:
         r = pool.apply(run_trial, (POLICY, None, cfg, 4))
     assert r["threads"] == 1
     local = run_trial(POLICY, None, _smoke(), 4)  # same thread count, same process kind of work
     assert r["fitness"] == local["fitness"]
+
+
+@pytest.mark.slow
+def test_fitness_ranks_the_target_itself_above_unrelated_shapes(data_dir):
+    """What the search relies on: a surrogate trained on D_syn reconstructs D_tgt better
+    the closer D_syn is to the target. Trained (the trial's own training and scoring
+    functions, smoke network) on 16 rotated copies of the target object itself, on a unit
+    sphere and on a flat square plate (both also randomly rotated, unit-sphere sized like
+    the target), the fitness on D_tgt (other rotations and samples) must be lowest for the
+    target object, by a margin (measured: 39 vs 54 plate, 81 sphere at seed 0; 40 vs 59,
+    67 at seed 1). The order of sphere and plate is not known in advance: not checked."""
+    import torch
+    from scipy.spatial.transform import Rotation
+
+    from autosynth import seeding
+    from autosynth.fitness import SCALE, evaluate_chamfer, train_surrogate
+    from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec, init_parameters
+
+    cfg = _smoke()
+    spec = SurrogateSpec.from_config(cfg["surrogate"])
+    P, n = spec.points, 16
+    d_tgt = make_target(BUNNY_SMALL, 8, P, 0)
+    g = seeding.rng(0, "fitness-order")
+
+    def rotated(make):
+        return np.stack([make() @ R.T for R in Rotation.random(n, random_state=g).as_matrix()]).astype(np.float32)
+
+    def sphere():
+        x = g.standard_normal((P, 3))
+        return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+    def plate():
+        x = np.c_[g.uniform(-1, 1, (P, 2)), np.zeros(P)]
+        return x / np.linalg.norm(x, axis=1).max()
+
+    d_syn = {"target": np.array(make_target(BUNNY_SMALL, n, P, 1)), "sphere": rotated(sphere), "plate": rotated(plate)}
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        fit = {}
+        for name, data in d_syn.items():
+            model = SurrogateAE(spec)
+            init_parameters(model, seeding.torch_generator(0, "init"))  # the same start for all three
+            train_surrogate(model, data, iterations=120, batch_size=4, lr=0.005, seed=0, log_every=120)
+            fit[name] = float(evaluate_chamfer(model, d_tgt).mean() * SCALE)
+    finally:
+        torch.set_num_threads(old)
+    assert fit["target"] < 0.8 * min(fit["sphere"], fit["plate"]), fit
 
 
 # ----------------------------------------------------------------------------- CLI
