@@ -47,14 +47,14 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from . import seeding
-from .errors import InputError
-from .geometry.compose import UNIONS, truncate_mesh
-from .geometry.compose import union as union_meshes
-from .geometry.primitives import get_primitive
-from .geometry.sampling import normalize_unit_sphere
-from .geometry.transforms import Transform, transform_plane
-from .policy import Policy, SearchSpace, as_policy
+from .. import seeding
+from ..errors import InputError
+from ..geometry.compose import UNIONS, truncate_mesh
+from ..geometry.compose import union as union_meshes
+from ..geometry.primitives import get_primitive
+from ..geometry.sampling import normalize_unit_sphere
+from ..geometry.transforms import Transform, transform_plane
+from ..policy import Policy, SearchSpace, as_policy
 
 SPEC_VERSION = 1
 DATASET_FORMAT = "autosynth.dsyn/1"
@@ -416,7 +416,7 @@ def _pool(workers: int, space: SearchSpace | None) -> ProcessPoolExecutor:
     import multiprocessing as mp
     import pickle
 
-    from .geometry.primitives import install_primitives, user_primitive_entries
+    from ..geometry.primitives import install_primitives, user_primitive_entries
 
     methods = mp.get_all_start_methods()
     if "forkserver" in methods:
@@ -584,7 +584,7 @@ def write_dataset(path: str | os.PathLike, points: np.ndarray, normals: np.ndarr
     """
     import h5py
 
-    from .io import atomic_path, dumps_json, provenance
+    from ..io import atomic_path, dumps_json, provenance
 
     pts = _check_cloud_array(points, "points", path)
     if normals is not None:
@@ -602,7 +602,7 @@ def write_dataset(path: str | os.PathLike, points: np.ndarray, normals: np.ndarr
             if specs is not None:
                 f.create_dataset("specs", data=np.array(specs, dtype=object), dtype=h5py.string_dtype("utf-8"))
             f.attrs["format"] = DATASET_FORMAT
-            from . import __version__
+            from .. import __version__
 
             f.attrs["autosynth_version"] = __version__
             f.attrs["provenance"] = dumps_json(provenance(**{k: attrs[k] for k in ("policy", "seed", "union") if k in attrs}), None)
