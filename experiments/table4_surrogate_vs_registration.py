@@ -104,7 +104,7 @@ def main() -> None:
     from autosynth import seeding
     from autosynth.config import load_preset
     from autosynth.eval.bop_writer import scene_kwargs, write_scenes
-    from autosynth.eval.report import evaluate
+    from autosynth.eval.evaluate import evaluate
     from autosynth.io import read_json
     from autosynth.paths import resolve_data_path
     from autosynth.policy import Policy

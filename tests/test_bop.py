@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from autosynth.errors import InputError
 from autosynth.eval.bop import BopDataset
-from autosynth.eval.report import SUMMARY_KEYS, evaluate
+from autosynth.eval.evaluate import SUMMARY_KEYS, evaluate
 from autosynth.eval.results_csv import Estimate, read_results_csv, write_results_csv
 
 

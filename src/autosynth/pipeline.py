@@ -342,7 +342,7 @@ def method_specs(cfg, out: Path, sets: list[str]) -> dict[str, str]:
 
 
 def _stage_evaluate(cfg, opts, out, stages, sets, log) -> None:
-    from .eval.report import evaluate
+    from .eval.evaluate import evaluate
 
     specs = method_specs(cfg, out, sets)
     for root, name in _bop_datasets(cfg, opts, out):
@@ -364,7 +364,7 @@ def _stage_evaluate(cfg, opts, out, stages, sets, log) -> None:
 
 
 def _stage_report(cfg, opts, out, stages, sets, log) -> None:
-    from .pipeline_report import write_report
+    from .pipeline_summary import write_report
 
     write_report(cfg, opts, out, sets, method_specs(cfg, out, sets), _bop_datasets(cfg, opts, out))
     stages.mark("report")

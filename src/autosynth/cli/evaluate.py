@@ -35,7 +35,7 @@ def evaluate_cmd(
     renders them from the ground-truth poses and the models instead (BOP's z-buffer test,
     15 mm). results/METHOD_DATASET-SPLIT.csv is the file the BOP server accepts.
     """
-    from ..eval.report import evaluate
+    from ..eval.evaluate import evaluate
 
     cfg = load_config(preset, sets)
     n = cfg.get("eval", {}).get("max_instances", 0) if max_instances is None else max_instances
