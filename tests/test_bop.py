@@ -10,8 +10,9 @@ from scipy.spatial.transform import Rotation
 
 from autosynth.errors import InputError
 from autosynth.eval.bop import BopDataset
-from autosynth.eval.evaluate import SUMMARY_KEYS, evaluate
+from autosynth.eval.evaluate import evaluate
 from autosynth.eval.results_csv import Estimate, read_results_csv, write_results_csv
+from autosynth.eval.score import SUMMARY_KEYS
 
 
 def test_real_models_and_info(bop_scenes, data_dir):

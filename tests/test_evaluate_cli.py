@@ -6,7 +6,7 @@ import json
 import pytest
 from conftest import DATA, run_cli
 
-from autosynth.eval.evaluate import SUMMARY_KEYS
+from autosynth.eval.score import SUMMARY_KEYS
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,70 @@
+"""Running: registration methods on the target instances of a BOP split.
+
+A method is given by its spec (``icp``, ``fgr``, ``ransac``, ``bpnet:CKPT``, ``idam:CKPT``,
+any registered name); ``file:POSES.csv`` (a BOP'19 results CSV) is read, not run. Source
+= points sampled on the model (metres, model frame), target = the observed cloud
+(metres, camera frame); the estimate is T_cam_from_model.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from ..errors import InputError
+from .bop import Instance
+from .results_csv import Estimate
+
+
+def method_label(spec: str) -> str:
+    """Short label of a method spec (``bpnet:runs/a/models/x_y`` -> ``bpnet-x-y``).
+
+    Letters, digits and ``-`` only: it is the METHOD of the BOP'19 results file name
+    ``METHOD_DATASET-SPLIT.csv``, where an ``_`` (or anything the toolkit splits at) would
+    break the toolkit's parsing (`results_csv.results_file_name`).
+    """
+    name, _, arg = spec.partition(":")
+    if arg:
+        stem = Path(arg.rstrip("/")).name
+        stem = re.sub(r"\.(pt|pth|ckpt|csv)$", "", stem)
+        name = f"{name}-{stem}"
+    return re.sub(r"[^A-Za-z0-9-]+", "-", name).strip("-") or "method"
+
+
+def eval_config(config: dict | None) -> dict:
+    """The ``eval`` section of a preset dict (empty when absent)."""
+    cfg = dict((config or {}).get("eval", {}) or {})
+    return cfg
+
+
+def method_kwargs(spec: str, ecfg: dict) -> dict:
+    """The keyword arguments ``eval.<method>`` of a method spec (empty when absent)."""
+    name = spec.partition(":")[0]
+    kw = ecfg.get(name)
+    return dict(kw) if isinstance(kw, dict) else {}
+
+
+def run_registration(spec: str, instances: Sequence[Instance], kwargs: dict | None = None,
+                     on_step: Callable[[], None] | None = None) -> list[Estimate]:
+    """One estimate per instance with at least 3 observed points (others: none)."""
+    from ..registration.base import get_method
+
+    method = get_method(spec, **(kwargs or {}))
+    out = []
+    for inst in instances:
+        if len(inst.observed) >= 3:
+            try:
+                r = method.register(inst.model_points, inst.observed)
+                out.append(Estimate(inst.scene_id, inst.im_id, inst.obj_id, float(r.score), r.pose,
+                                    gt_id=inst.gt_id, seconds=float(r.seconds), failed=bool(r.failed)))
+            except InputError:  # the method refused this input (degenerate cloud)
+                pass
+        if on_step:
+            on_step()
+    per_image: dict[tuple[int, int], float] = {}
+    for e in out:
+        per_image[(e.scene_id, e.im_id)] = per_image.get((e.scene_id, e.im_id), 0.0) + e.seconds
+    for e in out:
+        e.time = per_image[(e.scene_id, e.im_id)]
+    return out

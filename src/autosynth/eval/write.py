@@ -1,0 +1,116 @@
+"""Writing: the report folder of an evaluation (tables, per-instance rows, results CSVs, plots)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..io import write_json, write_text
+from . import metrics as M
+from .results_csv import Estimate, results_file_name, write_results_csv
+from .score import SUMMARY_KEYS
+
+
+def table_text(summary: dict[str, dict], dataset: str) -> tuple[str, str]:
+    """The Table-1 layout as (Markdown, CSV) text."""
+    head = ["Method", "R 5°", "R 10°", "R 20°", "t 1cm", "t 2cm", "t 5cm", "ADD 0.1d", "VSD", "MSSD", "MSPD", "AR", "n", "s/inst"]
+    lines = [f"Results on {dataset} (rotation / translation mAP, ADD(-S), BOP'19 recalls)", "",
+             "| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["method", *SUMMARY_KEYS, "n", "seconds_per_instance"])
+    for lab, s in summary.items():
+        vals = [f"{s[k]:.2f}" for k in SUMMARY_KEYS[:7]] + [f"{s[k]:.3f}" for k in SUMMARY_KEYS[7:]]
+        spi = s["seconds_per_instance"]
+        lines.append("| " + " | ".join([lab, *vals, str(s["n"]), "-" if not math.isfinite(spi) else f"{spi:.3f}"]) + " |")
+        w.writerow([lab, *[f"{s[k]:.6f}" for k in SUMMARY_KEYS], s["n"], f"{spi:.6f}"])
+    return "\n".join(lines) + "\n", buf.getvalue()
+
+
+def instances_csv(rows: list[dict]) -> str:
+    """One CSV row per (method, instance) of `autosynth.eval.score.score`."""
+    cols = ["method", "scene_id", "im_id", "obj_id", "gt_id", "visib_fract", "n_observed", "found", "failed",
+            "score", "seconds", "rot_err_deg", "trans_err_cm", "add_mm", "adi_mm", "add_used", "add_over_d",
+            "mssd_mm", "mspd_px", "vsd_mean", "R_est", "t_est_mm"]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n", extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    return buf.getvalue()
+
+
+def recall_plots(out: Path, curves: dict[str, dict], dataset: str) -> list[Path]:
+    """Recall-vs-threshold plots of every method; returns the PNG paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+
+    def cdf(ax, values, xs, scale, xlabel):
+        for lab, c in curves.items():
+            v = c[values]
+            ax.plot(xs * scale, [(v < x).mean() if len(v) else 0 for x in xs], label=lab)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("recall")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+
+    specs = [("recall_rotation.png", "rot", np.linspace(0, 30, 121), 1.0, "rotation error threshold (deg)"),
+             ("recall_translation.png", "trans", np.linspace(0, 0.10, 101), 100.0, "translation error threshold (cm)"),
+             ("recall_add.png", "add", np.linspace(0, 0.3, 121), 1.0, "ADD(-S) threshold (fraction of diameter)")]
+    for name, key, xs, scale, xlabel in specs:
+        fig, ax = plt.subplots(figsize=(5, 3.6))
+        cdf(ax, key, xs, scale, xlabel)
+        ax.set_title(f"{dataset}: recall vs threshold")
+        fig.tight_layout()
+        p = out / name
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        written.append(p)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    for ax, key, ths, xlabel in ((axes[0], "vsd", M.VSD_THRESHOLDS, "VSD threshold (mean over taus)"),
+                                 (axes[1], "mssd", M.MSSD_THRESHOLDS, "MSSD threshold (fraction of diameter)"),
+                                 (axes[2], "mspd", M.MSPD_THRESHOLDS_PX, "MSPD threshold (px at 640 wide)")):
+        for lab, c in curves.items():
+            ax.plot(ths, c[key], marker="o", ms=3, label=lab)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("recall")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"{dataset}: BOP'19 recalls")
+    fig.tight_layout()
+    p = out / "recall_bop.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    written.append(p)
+    return written
+
+
+def write_report(out: Path, dataset: str, split: str, estimates: dict[str, list[Estimate]], summary: dict[str, dict],
+                 rows: list[dict], curves: dict[str, dict], meta: dict, result: dict) -> Path:
+    """Write the report folder ``out`` (layout: `autosynth.eval.evaluate`); ``summary.json`` last.
+
+    Args:
+        estimates, summary, curves: per method label; rows: per (method, instance) (`score`).
+        meta: what ``report.json`` holds; result: what ``summary.json`` holds.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    for lab in estimates:
+        write_results_csv(out / "results" / results_file_name(lab, dataset, split), estimates[lab])
+    md, tcsv = table_text(summary, f"{dataset}/{split}")
+    write_text(out / "table.md", md)
+    write_text(out / "table.csv", tcsv)
+    write_text(out / "instances.csv", instances_csv(rows))
+    recall_plots(out, curves, f"{dataset}/{split}")
+    write_json(out / "report.json", meta)
+    write_json(out / "summary.json", result)  # last: its presence marks a complete report
+    return out
