@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import json
 import shutil
+import warnings
 from pathlib import Path
 from typing import Any
 
 from . import io as aio
+from .errors import InputError
 
 METRIC_COLS = [
     ("R@5deg", "5°"), ("R@10deg", "10°"), ("R@20deg", "20°"),
@@ -65,12 +67,17 @@ def _lookup(summary: dict[str, Any], spec: str) -> dict[str, Any] | None:
 def _journal_stats(journal: Path) -> dict[str, Any]:
     if not journal.exists():
         return {}
-    rows = []
-    for line in journal.read_text().splitlines():
+    rows, bad = [], []
+    for i, line in enumerate(journal.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
         try:
             rows.append(json.loads(line))
         except json.JSONDecodeError:
-            continue
+            bad.append(i)
+    if bad:  # e.g. a line torn by a kill; the trial counts below leave it out
+        warnings.warn(f"report.md: skipped {len(bad)} malformed line(s) of {journal} (line {', '.join(map(str, bad[:10]))})",
+                      stacklevel=2)
     ok = [r for r in rows if r.get("fitness") is not None]
     secs = [float(r.get("seconds") or 0.0) for r in ok]
     return {
@@ -88,7 +95,8 @@ def _train_seconds(run_dir: Path) -> float | None:
         if p.exists():
             try:
                 d = aio.read_json(p, "training log")
-            except Exception:
+            except InputError as e:  # corrupt or unreadable: the cost table goes without this row's source
+                warnings.warn(f"report.md: skipped a training log: {e}", stacklevel=2)
                 continue
             for k in ("seconds", "train_seconds", "wall_seconds"):
                 if isinstance(d, dict) and isinstance(d.get(k), (int, float)):

@@ -14,7 +14,7 @@ paper's rotation/translation mAP and ADD(-S) at 0.1 d per instance) and writing
 Report folder::
 
     summary.json        {spec: {n, R@5deg, ..., AR, label, provenance, ...}} one entry per method
-    report.json         dataset, split, instance count, labels, timings, provenance
+    report.json         dataset, split, instance count, labels, skipped instances, timings, provenance
     table.md, table.csv  the paper's Table-1 layout
     instances.csv        one row per (method, instance): errors and the estimated pose
     results/<label>_<dataset>-<split>.csv   BOP'19 results CSV per method (`results_file_name`)
@@ -23,6 +23,7 @@ Report folder::
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Sequence
@@ -63,7 +64,9 @@ def evaluate(
         The summary dict (what ``summary.json`` holds): ``summary[spec]`` is the entry of
         the method given as ``spec`` (the string passed in ``methods``), with ``n``, the
         `SUMMARY_KEYS` (fractions in [0, 1]), ``label`` (its name in tables and file
-        names), ``found``, ``seconds_per_instance``, ``dataset``, ``split``, ``provenance``.
+        names), ``found``, ``skipped`` (instances the method could not be run on, scored
+        as not found; each is named in ``report.json`` ``skipped`` and in a warning),
+        ``seconds_per_instance``, ``dataset``, ``split``, ``provenance``.
     """
     if not methods:
         raise InputError("give at least one --method")
@@ -119,6 +122,7 @@ def evaluate(
         else:
             bar.advance(count)
         estimates: dict[str, list[Estimate]] = {}
+        skipped: dict[str, list[dict]] = {lab: [] for lab in labels}
         t_methods = {}
         for spec, lab in zip(methods, labels):
             if lab in csv_inputs:
@@ -126,8 +130,10 @@ def evaluate(
                 estimates[lab] = [e for e in csv_inputs[lab] if (e.scene_id, e.im_id) in keys]
                 continue
             t0 = time.perf_counter()
-            estimates[lab] = run_registration(spec, instances, method_kwargs(spec, ecfg),
-                                              on_step=lambda lab=lab: bar.step(f"registering: {lab}"))
+            done = run_registration(spec, instances, method_kwargs(spec, ecfg),
+                                    on_step=lambda lab=lab: bar.step(f"registering: {lab}"))
+            estimates[lab] = done.estimates
+            skipped[lab] = [dataclasses.asdict(k) for k in done.skipped]
             t_methods[lab] = time.perf_counter() - t0
         t0 = time.perf_counter()
         summary, rows, curves = score(ds, selected, estimates, inst_count, n_obs,
@@ -136,10 +142,11 @@ def evaluate(
         t_score = time.perf_counter() - t0
     prov = provenance(methods=list(methods), labels=labels, seed=seed, eval_config=ecfg,
                       bop_root=str(root), dataset=dataset, split=split, max_instances=limit or None)
-    result = {spec: {**summary[lab], "label": lab, "dataset": dataset, "split": split, "provenance": prov}
+    result = {spec: {**summary[lab], "label": lab, "skipped": len(skipped[lab]), "dataset": dataset, "split": split,
+                     "provenance": prov}
               for spec, lab in zip(methods, labels)}
     meta = {"dataset": dataset, "split": split, "bop_root": str(root), "instances": count,
-            "labels": dict(zip(methods, labels)),
+            "labels": dict(zip(methods, labels)), "skipped": skipped,
             "timing": {"registration_s": t_methods, "scoring_s": t_score}, "provenance": prov}
     if out is not None:
         write_report(out, dataset, split, estimates, summary, rows, curves, meta, result)

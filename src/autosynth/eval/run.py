@@ -9,8 +9,11 @@ any registered name); ``file:POSES.csv`` (a BOP'19 results CSV) is read, not run
 from __future__ import annotations
 
 import re
+import warnings
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 from ..errors import InputError
 from .bop import Instance
@@ -45,21 +48,55 @@ def method_kwargs(spec: str, ecfg: dict) -> dict:
     return dict(kw) if isinstance(kw, dict) else {}
 
 
+@dataclass(frozen=True)
+class Skipped:
+    """A target instance a method made no estimate for, and why."""
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    gt_id: int
+    reason: str
+
+    def describe(self) -> str:
+        return f"scene {self.scene_id} image {self.im_id} object {self.obj_id} (gt {self.gt_id}): {self.reason}"
+
+
+class Registered(NamedTuple):
+    """What `run_registration` returns: the estimates, and the instances without one."""
+
+    estimates: list[Estimate]
+    skipped: list[Skipped]
+
+
+#: how many skipped instances a warning lists by name (the count is always given)
+WARN_LIST = 10
+
+
 def run_registration(spec: str, instances: Sequence[Instance], kwargs: dict | None = None,
-                     on_step: Callable[[], None] | None = None) -> list[Estimate]:
-    """One estimate per instance with at least 3 observed points (others: none)."""
+                     on_step: Callable[[], None] | None = None) -> Registered:
+    """Register every instance; one estimate each, except where the input cannot be registered.
+
+    An instance with fewer than 3 observed points, or whose clouds the method refuses
+    (it raises `InputError`, e.g. a degenerate cloud), gets no estimate: it is listed in
+    ``skipped`` with the reason, and a warning names the skipped instances.
+    """
     from ..registration.base import get_method
 
     method = get_method(spec, **(kwargs or {}))
-    out = []
+    out: list[Estimate] = []
+    skipped: list[Skipped] = []
     for inst in instances:
-        if len(inst.observed) >= 3:
+        key = (inst.scene_id, inst.im_id, inst.obj_id, inst.gt_id)
+        if len(inst.observed) < 3:
+            skipped.append(Skipped(*key, f"{len(inst.observed)} observed points, at least 3 needed"))
+        else:
             try:
                 r = method.register(inst.model_points, inst.observed)
                 out.append(Estimate(inst.scene_id, inst.im_id, inst.obj_id, float(r.score), r.pose,
                                     gt_id=inst.gt_id, seconds=float(r.seconds), failed=bool(r.failed)))
-            except InputError:  # the method refused this input (degenerate cloud)
-                pass
+            except InputError as e:  # the method refused this input (degenerate cloud)
+                skipped.append(Skipped(*key, f"{spec} refused the input: {e}"))
         if on_step:
             on_step()
     per_image: dict[tuple[int, int], float] = {}
@@ -67,4 +104,9 @@ def run_registration(spec: str, instances: Sequence[Instance], kwargs: dict | No
         per_image[(e.scene_id, e.im_id)] = per_image.get((e.scene_id, e.im_id), 0.0) + e.seconds
     for e in out:
         e.time = per_image[(e.scene_id, e.im_id)]
-    return out
+    if skipped:
+        listed = "; ".join(s.describe() for s in skipped[:WARN_LIST])
+        more = f"; and {len(skipped) - WARN_LIST} more" if len(skipped) > WARN_LIST else ""
+        warnings.warn(f"{spec}: no estimate for {len(skipped)} of {len(instances)} instances "
+                      f"(scored as not found): {listed}{more}", stacklevel=2)
+    return Registered(out, skipped)
