@@ -26,16 +26,23 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from autosynth.config import load_preset
-from autosynth.io import provenance, write_json
-from autosynth.search.executors import execute_trial
-from autosynth.search.run import run_search
+# the toy fitness is a test helper (tests/support/toy.py), imported by name here and in the
+# worker processes: the repository root goes on both paths
+ROOT = str(Path(__file__).resolve().parents[1])
+sys.path.insert(0, ROOT)
+os.environ["PYTHONPATH"] = os.pathsep.join([ROOT, *filter(None, [os.environ.get("PYTHONPATH")])])
 
-TOY = "autosynth.search.toy:fitness"
+from autosynth.config import load_preset  # noqa: E402
+from autosynth.io import provenance, write_json  # noqa: E402
+from autosynth.search.executors import execute_trial  # noqa: E402
+from autosynth.search.run import run_search  # noqa: E402
+
+TOY = "tests.support.toy:fitness"
 RESULTS = Path(__file__).resolve().parent / "results" / "bench_search.json"
 
 

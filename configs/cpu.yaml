@@ -60,7 +60,7 @@ search:               # Algorithm 1 (issue 4)
   retries: 1          # extra attempts for a trial that raises, returns NaN or whose worker dies
   fitness: "autosynth.fitness:run_trial"  # module:function (policy, target, config, seed) -> dict with 'fitness'
   gallery: 8        # shapes of the best policy in gallery.png (0 = none)
-  toy:                # settings of the toy fitness autosynth.search.toy:fitness (tests, benchmarks)
+  toy:                # settings of the toy fitness tests.support.toy:fitness (tests, benchmarks)
     work: 0           # chained SHA-256 rounds per trial (about 1e6 per second on one core)
     optimum: null     # 11 labels where the toy loss is 0; null = built-in
     noise: 0.0        # std of seeded Gaussian noise added to the toy loss

@@ -12,6 +12,15 @@ import pytest
 from autosynth.paths import shared_data_dir
 
 DATA = shared_data_dir()
+
+# `tests.support` (helpers such as the toy fitness ``tests.support.toy:fitness``) is imported
+# by name in this process, in worker processes (forkserver, Ray) and in the CLI subprocesses:
+# put the repository root on the path of all of them.
+ROOT = str(Path(__file__).resolve().parents[1])
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+if ROOT not in os.environ.get("PYTHONPATH", "").split(os.pathsep):
+    os.environ["PYTHONPATH"] = os.pathsep.join([ROOT, *filter(None, [os.environ.get("PYTHONPATH")])])
 BUNNY = DATA / "stanford_bunny" / "bun_zipper.ply"
 BUNNY_SMALL = DATA / "stanford_bunny" / "bun_zipper_res3.ply"
 

@@ -252,7 +252,7 @@ def test_out_onto_a_folder_names_the_path(tmp_path, capsys):
 
 def test_cut_off_journal_line_warns_once_without_a_python_warning(tmp_path):
     out = tmp_path / "run"
-    toy = "autosynth.search.toy:fitness"
+    toy = "tests.support.toy:fitness"
     args = ["search", "--preset", "smoke", "--target", str(BUNNY_SMALL), "--fitness", toy, "--set", "search.toy.work=0",
             "--trials", "6", "--population", "3", "--executor", "serial", "--seed", "2", "--out", str(out)]
     assert run_cli(*args).returncode == 0

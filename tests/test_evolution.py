@@ -11,7 +11,7 @@ from autosynth import seeding
 from autosynth.errors import InputError
 from autosynth.search.evolution import Evolution, LabelSpace
 from autosynth.search.strategies import FullRange, RandomSearch, check_search_config, make_strategy
-from autosynth.search.toy import DEFAULT_OPTIMUM, closed_form
+from tests.support.toy import DEFAULT_OPTIMUM, closed_form
 
 
 def f(labels):

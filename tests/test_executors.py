@@ -12,10 +12,10 @@ from autosynth.errors import InputError
 from autosynth.search.executors import LocalExecutor, SerialExecutor, execute_trial, make_executor, resolve_fitness
 from autosynth.search.journal import deterministic_view, read_journal
 from autosynth.search.run import run_search, trial_seed
-from autosynth.search.toy import DEFAULT_OPTIMUM, _fault_hit, closed_form
-from autosynth.search.toy import fitness as toy_fitness
+from tests.support.toy import DEFAULT_OPTIMUM, _fault_hit, closed_form
+from tests.support.toy import fitness as toy_fitness
 
-TOY = "autosynth.search.toy:fitness"
+TOY = "tests.support.toy:fitness"
 POLICY = dict(zip(("rotation", "translation", "scale", "shear_x", "shear_y", "shear_z", "stretch_x",
                    "stretch_y", "stretch_z", "num_primitives", "truncation"), [2] * 11))
 
@@ -44,7 +44,7 @@ def test_execute_trial_outcomes():
 def test_resolve_fitness_errors():
     assert resolve_fitness(TOY) is toy_fitness
     for bad, msg in (("nocolon", "module:function"), ("no_such_mod_xyz:f", "cannot import"),
-                     ("autosynth.search.toy:nope", "has no function")):
+                     ("tests.support.toy:nope", "has no function")):
         with pytest.raises(InputError, match=msg):
             resolve_fitness(bad)
     with pytest.raises(InputError, match="unknown executor 'gpu'.*local, ray, serial"):

@@ -15,10 +15,10 @@ from autosynth.search.evolution import Evolution, check_rungs
 from autosynth.search.journal import deterministic_view, read_journal
 from autosynth.search.run import run_search
 from autosynth.search.strategies import check_search_config
-from autosynth.search.toy import DEFAULT_OPTIMUM, _bias, closed_form
+from tests.support.toy import DEFAULT_OPTIMUM, _bias, closed_form
 
 RUNGS = (1, 4, 16)
-TOY = "autosynth.search.toy:fitness"
+TOY = "tests.support.toy:fitness"
 
 
 def toy(labels, iterations, fid=6.0):

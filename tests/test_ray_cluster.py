@@ -32,7 +32,7 @@ from autosynth.search.journal import read_journal
 ray = pytest.importorskip("ray")
 
 HOST = "127.0.0.1"
-TOY = "autosynth.search.toy:fitness"
+TOY = "tests.support.toy:fitness"
 TRIALS = 8
 
 

@@ -16,7 +16,7 @@ from conftest import BUNNY_SMALL, run_cli
 
 from autosynth.search.journal import deterministic_view, read_journal
 
-TOY = "autosynth.search.toy:fitness"
+TOY = "tests.support.toy:fitness"
 
 
 def search_args(out, *extra, trials=14, work=250_000, executor="serial", workers=1):

@@ -17,7 +17,7 @@ gets ``checkpoint=`` (where to leave its training state) and a promotion gets
 ``resume=`` (the checkpoint of the rung below) and ``checkpoint=`` (unless it is the
 top rung), so it continues training instead of starting over, with the member's seed.
 The fitness function must accept these keyword arguments (`autosynth.fitness.run_trial`
-and `autosynth.search.toy.fitness` do).
+does, and so does the test suite's toy, ``tests.support.toy:fitness``).
 
 Seeds: trial ``t`` is evaluated with ``derive_int(seed, "trial", t) % 2**31`` (retry
 ``a`` with ``derive_int(seed, "trial", t, "retry", a) % 2**31``), so a result does not

@@ -1,7 +1,8 @@
 """A cheap, deterministic fitness with the same signature as `autosynth.fitness.run_trial`.
 
 For tests, benchmarks and trying the search machinery without training a network:
-``--set search.fitness=autosynth.search.toy:fitness``. The value is closed form,
+``--set search.fitness=tests.support.toy:fitness`` (with the repository root on the Python path;
+the test suite and the benchmarks put it there). The value is closed form,
 
     fitness(labels) = sum_i (labels_i - optimum_i) ** 2     (0 at the optimum)
 
@@ -34,8 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from .. import seeding
-from .evolution import DEFAULT_OPS
+from autosynth import seeding
+from autosynth.search.evolution import DEFAULT_OPS
 
 DEFAULT_OPTIMUM = (3, 1, 4, 1, 5, 0, 2, 6, 5, 3, 5)
 
