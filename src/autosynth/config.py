@@ -222,15 +222,6 @@ def _shown(v: Any) -> str:
     return "true" if v is True else "false" if v is False else "null" if v is None else str(v)
 
 
-def get_dotted(cfg: dict[str, Any], key: str, default: Any = None) -> Any:
-    node: Any = cfg
-    for part in key.split("."):
-        if not isinstance(node, dict) or part not in node:
-            return default
-        node = node[part]
-    return node
-
-
 def config_hash(cfg: dict[str, Any]) -> str:
     """Stable short hash of a config (for caches and resume checks)."""
     text = json.dumps(cfg, sort_keys=True, default=str)

@@ -1,4 +1,4 @@
-"""PNG figures: shape galleries and curves (matplotlib, headless Agg backend).
+"""PNG figures: shape galleries (matplotlib, headless Agg backend).
 
 `gallery` draws a grid of shapes, point clouds as depth-coloured scatter plots and
 meshes as shaded images ray-cast with Open3D, all in the same normalised frame (unit
@@ -122,42 +122,6 @@ def gallery(points_or_meshes: Sequence, out_png: str | os.PathLike, title: str |
     if title:
         fig.suptitle(title, fontsize=10)
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92 if title else 1, wspace=0, hspace=0.05)
-    with atomic_path(out_png, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return Path(out_png)
-
-
-def plot_curve(x: Sequence[float], y: Sequence[float], out_png: str | os.PathLike, title: str | None = None,
-               xlabel: str = "trial", ylabel: str = "fitness (Chamfer x 1e3)", running_min: bool = True,
-               extra: dict[str, tuple[Sequence[float], Sequence[float]]] | None = None) -> Path:
-    """Plot ``y`` against ``x`` (NaN/None values skipped), with the running minimum.
-
-    Args:
-        extra: further named series ``name -> (x, y)`` drawn on the same axes.
-    """
-    from .io import atomic_path
-
-    plt = _mpl()
-    xa = np.asarray(x, dtype=float)
-    ya = np.asarray([np.nan if v is None else v for v in y], dtype=float)
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=110)
-    ok = np.isfinite(ya)
-    ax.plot(xa[ok], ya[ok], "o", ms=3, alpha=0.6, label=ylabel.split(" (")[0])
-    if running_min and ok.any():
-        rm = np.fmin.accumulate(np.where(ok, ya, np.inf))
-        rm[~np.isfinite(rm)] = np.nan
-        ax.plot(xa, rm, "-", lw=1.8, label="best so far")
-    for name, (ex, ey) in (extra or {}).items():
-        ey = np.asarray([np.nan if v is None else v for v in ey], dtype=float)
-        ax.plot(np.asarray(ex, float), ey, "-", lw=1.2, label=name)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    if title:
-        ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
     with atomic_path(out_png, suffix=".png") as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)

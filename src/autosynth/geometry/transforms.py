@@ -48,35 +48,6 @@ def rotation_matrix(rotvec: np.ndarray) -> np.ndarray:
     ])
 
 
-def shear_x(s: float) -> np.ndarray:
-    m = np.eye(3)
-    m[0, 1] = s
-    return m
-
-
-def shear_y(s: float) -> np.ndarray:
-    m = np.eye(3)
-    m[1, 2] = s
-    return m
-
-
-def shear_z(s: float) -> np.ndarray:
-    m = np.eye(3)
-    m[2, 0] = s
-    return m
-
-
-def shear_matrix(shear: np.ndarray) -> np.ndarray:
-    """``Shear = Sx(sx) @ Sy(sy) @ Sz(sz)``."""
-    sx, sy, sz = (float(v) for v in shear)
-    return shear_x(sx) @ shear_y(sy) @ shear_z(sz)
-
-
-def stretch_matrix(stretch: np.ndarray) -> np.ndarray:
-    """``Stretch = Ax @ Ay @ Az = diag(ax, ay, az)``."""
-    return np.diag(np.asarray(stretch, dtype=float).reshape(3))
-
-
 def linear_part(alpha: float, rotvec, shear, stretch) -> np.ndarray:
     """``alpha R(rotvec) Sx Sy Sz diag(stretch)`` (3x3), written out for speed.
 

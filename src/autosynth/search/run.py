@@ -28,7 +28,6 @@ the README section "Search".
 from __future__ import annotations
 
 import copy
-import datetime
 import os
 import time
 from collections.abc import Callable
@@ -403,7 +402,3 @@ def run_search(config: dict[str, Any], target: str | os.PathLike | None = None, 
         if records:
             notes += write_outputs(out, cfg, records, gallery=finished)
     return SearchResult(out, records, best_record(records), finished, notes)
-
-
-def utc_now() -> str:
-    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
