@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 from autosynth import seeding
 from autosynth.eval.bop import load_ply_mesh
 from autosynth.eval.metrics import pose_errors
-from autosynth.io import provenance, write_json
+from autosynth.io import provenance, relative_paths, write_json
 from autosynth.paths import REPO_ROOT, shared_data_dir
 from autosynth.registration.base import get_method
 
@@ -99,9 +99,9 @@ def main(argv=None):
         for label, v in rows.items():
             print(f"{setting:<9}{label:<15}{v['success']:>8.2f}{v['median_rot_err_deg']:>13.2f}°"
                   f"{v['seconds_per_pair']:>10.3f}{v['time_vs_icp']:>8.1f}")
-    write_json(a.out, {"results": results, "objects": list(OBJECTS), "pairs_per_object": a.pairs,
+    write_json(a.out, relative_paths({"results": results, "objects": list(OBJECTS), "pairs_per_object": a.pairs,
                        "success": "rotation < 5 deg and translation < 1 cm",
-                       "provenance": provenance(benchmark="bench_baselines", argv=sys.argv[1:])})
+                       "provenance": provenance(benchmark="bench_baselines", argv=sys.argv[1:])}))
     print(f"wrote {a.out}")
 
 

@@ -26,7 +26,7 @@ from autosynth.eval.bop import BopDataset
 from autosynth.eval.bop_writer import SceneOptions, write_scenes
 from autosynth.eval.raycast import paste, union_box
 from autosynth.geometry.render import render_depth
-from autosynth.io import provenance, write_json
+from autosynth.io import provenance, relative_paths, write_json
 from autosynth.paths import REPO_ROOT, shared_data_dir
 
 
@@ -112,9 +112,9 @@ def main(argv=None):
     for k, v in t.items():
         print(f"{k:<28}{v * 1e3:>14.2f}")
     print(f"VSD batching speed-up: {ratio:.1f}x (max |VSD batched - per-pose| = {diff:.2g})")
-    write_json(a.out, {"seconds_per_instance": t, "vsd_speedup": ratio, "vsd_max_abs_diff": diff, "vsd_agree": same,
+    write_json(a.out, relative_paths({"seconds_per_instance": t, "vsd_speedup": ratio, "vsd_max_abs_diff": diff, "vsd_agree": same,
                        "pairs": n_inst, "images": a.images, "estimates_per_instance": a.methods,
-                       "provenance": provenance(benchmark="bench_eval", argv=sys.argv[1:])})
+                       "provenance": provenance(benchmark="bench_eval", argv=sys.argv[1:])}))
     print(f"wrote {a.out}")
 
 

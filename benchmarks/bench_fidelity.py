@@ -503,7 +503,7 @@ def main(argv=None) -> int:
     png = out.with_suffix(".png")
     t_start = time.perf_counter()
 
-    from autosynth.io import provenance, write_json
+    from autosynth.io import provenance, relative_paths, write_json
 
     def write(stage_records):
         records = merge_stages(stage_records)
@@ -519,7 +519,7 @@ def main(argv=None) -> int:
             "trials": sorted(records, key=lambda r: (r["arm"], r["policy"], r["seed"])),
             "provenance": provenance(kind="bench_fidelity"),
         }
-        write_json(out, res)
+        write_json(out, relative_paths(res))
         try:
             plot(summary, budgets, png)
         except Exception as e:  # noqa: BLE001 - a plot failure must not lose the numbers

@@ -252,7 +252,7 @@ def main(argv=None) -> int:
 
     from autosynth.config import load_preset
     from autosynth.device import set_threads
-    from autosynth.io import provenance, write_json
+    from autosynth.io import provenance, relative_paths, write_json
 
     threads = set_threads(args.threads)
     cfg = load_preset(args.preset)
@@ -294,7 +294,7 @@ def main(argv=None) -> int:
                       f"{m['rot_median_deg']:8.1f} {m['trans_median_rel']:9.3f}")
     res["peak_rss_mb"] = _rss_mb()
     res["provenance"] = provenance(kind="benchmark", name="registration")
-    write_json(args.out, res)
+    write_json(args.out, relative_paths(res))
     print(f"wrote {args.out}")
     return 0
 

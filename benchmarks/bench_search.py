@@ -38,7 +38,7 @@ sys.path.insert(0, ROOT)
 os.environ["PYTHONPATH"] = os.pathsep.join([ROOT, *filter(None, [os.environ.get("PYTHONPATH")])])
 
 from autosynth.config import load_preset  # noqa: E402
-from autosynth.io import provenance, write_json  # noqa: E402
+from autosynth.io import provenance, relative_paths, write_json  # noqa: E402
 from autosynth.search.executors import execute_trial  # noqa: E402
 from autosynth.search.run import run_search  # noqa: E402
 
@@ -168,7 +168,7 @@ def main() -> None:
           f"{s1 / s2:.2f}x steady state "
           f"(best of {a.repeats}; load average {load_before:.1f} on {len(os.sched_getaffinity(0))} cores)")
     results = RESULTS.with_name(f"bench_search_threads{a.threads}.json") if a.threads else RESULTS
-    write_json(results, {
+    write_json(results, relative_paths({
         "rows": rows, "reference_trial": {"what": ref_name, "seconds": ref_s},
         "overhead_fraction": {k: v / ref_s for k, v in over.items()},
         "overhead_seconds": over, "fixed_seconds": fixed,
@@ -176,7 +176,7 @@ def main() -> None:
         "loadavg_1min_before": load_before, "loadavg_1min_after": os.getloadavg()[0],
         "cores": len(os.sched_getaffinity(0)),
         "args": vars(a), "provenance": provenance(benchmark="bench_search"),
-    })
+    }))
     print(f"wrote {results}")
 
 

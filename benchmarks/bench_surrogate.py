@@ -45,7 +45,7 @@ import torch
 
 from autosynth.config import load_preset
 from autosynth.fitness import peak_rss_mb, run_trial
-from autosynth.io import provenance, write_json
+from autosynth.io import provenance, relative_paths, write_json
 from autosynth.nn.chamfer import chamfer, chamfer_cdist, chamfer_naive
 from autosynth.nn.dgcnn import EdgeConv, knn, knn_naive, knn_public
 from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec, init_parameters
@@ -340,7 +340,7 @@ def main(argv=None) -> int:
     out = Path(args.out) if args.out else RESULTS / ("bench_fitness_rank.json" if args.rank else "bench_surrogate.json")
     res["provenance"] = provenance(kind="benchmark", script=Path(__file__).name, argv=sys.argv[1:],
                                    torch=torch.__version__)
-    write_json(out, res)
+    write_json(out, relative_paths(res))
     print(f"\nwrote {out}")
     return 0
 

@@ -31,7 +31,7 @@ import trimesh
 from autosynth import seeding
 from autosynth.geometry.sampling import normalize_unit_sphere
 from autosynth.geometry.transforms import Transform
-from autosynth.io import provenance, write_json
+from autosynth.io import provenance, relative_paths, write_json
 from autosynth.policy import Policy
 from autosynth.synth import build_mesh, generate_points, sample_shape_spec
 
@@ -151,9 +151,9 @@ def main() -> None:
         print(f"{r['policy']:<11} {r['method']:<{w}} {r['shapes_per_s']:>9.1f} {r['points_per_s'] / 1e6:>10.3f} "
               f"{r['speedup_vs_naive']:>8.2f} {cs:>13} {cx:>12}")
     print(f"load average during the run: {__import__('os').getloadavg()}")
-    write_json(a.out, {"benchmark": "bench_synth", "rows": rows, "args": vars(a),
+    write_json(a.out, relative_paths({"benchmark": "bench_synth", "rows": rows, "args": vars(a),
                        "load_average": list(__import__("os").getloadavg()),
-                       "provenance": provenance(cpu_count=__import__("os").cpu_count())})
+                       "provenance": provenance(cpu_count=__import__("os").cpu_count())}))
     print(f"wrote {a.out}")
 
 

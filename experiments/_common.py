@@ -83,9 +83,10 @@ def write_section(key: str, text: str) -> Path:
 
 
 def save_json(name: str, obj: Any) -> Path:
-    from autosynth.io import write_json
+    """Write ``experiments/results/NAME.json``; paths in it relative to the repository."""
+    from autosynth.io import relative_paths, write_json
 
-    return write_json(RESULTS_DIR / f"{name}.json", obj)
+    return write_json(RESULTS_DIR / f"{name}.json", relative_paths(obj))
 
 
 def spearman(a: Sequence[float], b: Sequence[float]) -> float:

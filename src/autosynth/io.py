@@ -12,6 +12,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -128,6 +129,42 @@ def write_json(path: str | os.PathLike, obj: Any, indent: int | None = 2) -> Pat
     with atomic_path(path) as tmp:
         tmp.write_text(text)
     return Path(path)
+
+
+#: an absolute POSIX path standing alone or inside a text ("median trial of /tmp/run/search"):
+#: a "/" that starts a word, followed by path characters (URLs' "//" and ratios such as "1/2" do not match)
+_ABS_PATH = re.compile(r"(?<![\w.~/-])/(?:[^\s/'\"(),;:=]+/)*[^\s/'\"(),;:=]+/?")
+
+
+def relative_paths(obj: Any, root: str | os.PathLike | None = None) -> Any:
+    """A copy of a JSON-able ``obj`` where every absolute path is written relative to ``root``.
+
+    Strings are rewritten wherever they occur (values, keys, lists; a path inside a longer
+    text too), so a result file says ``benchmarks/results/x.json`` or
+    ``../shared/data/bunny.ply`` instead of this machine's absolute paths. ``root``: the
+    repository root by default (`autosynth.paths.REPO_ROOT`).
+    """
+    if root is None:
+        from .paths import REPO_ROOT
+
+        root = REPO_ROOT
+    base = os.path.abspath(root)
+
+    def rel(m: re.Match) -> str:
+        return os.path.relpath(m.group(0), base) + ("/" if m.group(0).endswith("/") else "")
+
+    def walk(x: Any) -> Any:
+        if isinstance(x, str):
+            return _ABS_PATH.sub(rel, x)
+        if isinstance(x, os.PathLike):
+            return walk(os.fspath(x))
+        if isinstance(x, dict):
+            return {walk(k): walk(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [walk(v) for v in x]
+        return x
+
+    return walk(obj)
 
 
 def write_text(path: str | os.PathLike, text: str) -> Path:
