@@ -25,6 +25,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from ..shapes import ShapeError, check_shape
+
 #: default bound on the elements of one distance block (B * rows * m), 2**24 floats = 64 MB
 CHUNK_ELEMS = 1 << 24
 
@@ -39,12 +41,10 @@ class NearestResult(NamedTuple):
 def _check_pair(x: torch.Tensor, y: torch.Tensor) -> None:
     if not (isinstance(x, torch.Tensor) and isinstance(y, torch.Tensor)):
         raise TypeError("chamfer expects two torch tensors")
-    if x.dim() != 3 or y.dim() != 3:
-        raise ValueError(f"chamfer expects (B, n, D) and (B, m, D) tensors, got {tuple(x.shape)} and {tuple(y.shape)}")
-    if x.shape[0] != y.shape[0] or x.shape[2] != y.shape[2]:
-        raise ValueError(f"batch size and point dimension must agree, got {tuple(x.shape)} and {tuple(y.shape)}")
-    if x.shape[1] == 0 or y.shape[1] == 0:
-        raise ValueError(f"chamfer of an empty cloud is undefined, got {tuple(x.shape)} and {tuple(y.shape)}")
+    dims = check_shape(x, "B n D", "x")
+    check_shape(y, "B m D", "y", dims)  # same batch size and point dimension
+    if dims["n"] == 0 or dims["m"] == 0:
+        raise ShapeError(f"chamfer of an empty cloud is undefined, got {tuple(x.shape)} and {tuple(y.shape)}")
     if x.dtype != y.dtype or x.device != y.device:
         raise ValueError(f"x and y must share dtype and device, got {x.dtype}/{x.device} and {y.dtype}/{y.device}")
 

@@ -30,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..shapes import check_shape
+
 #: bound on the elements of one (B, rows, N) distance block in `knn`
 CHUNK_ELEMS = 1 << 24
 
@@ -54,8 +56,7 @@ def knn(
     Returns:
         (B, N, k) int64 indices into the N points, in no particular order; no gradient.
     """
-    if x.dim() != 3:
-        raise ValueError(f"knn expects a (B, N, C) tensor, got shape {tuple(x.shape)}")
+    check_shape(x, "B C N" if channels_first else "B N C", "x")
     if channels_first:
         x = x.transpose(1, 2)
     b, n, c = x.shape
@@ -188,8 +189,7 @@ class EdgeConv(nn.Module):
 
     def forward(self, x: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
         """x: (B, N, C); idx: (B, N, k) neighbour indices (computed by `knn` when None)."""
-        if x.dim() != 3 or x.shape[2] != self.in_channels:
-            raise ValueError(f"EdgeConv expects (B, N, {self.in_channels}), got {tuple(x.shape)}")
+        check_shape(x, f"B N {self.in_channels}", "EdgeConv input x")
         if idx is None:
             idx = knn(x, self.k)
         if self.naive:

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from ..errors import InputError
+from ..shapes import ShapeError, check_shape
 from .dgcnn import DGCNN
 
 
@@ -101,10 +102,9 @@ class SurrogateAE(nn.Module):
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, N, 3) -> latent codes (B, latent)."""
-        if x.dim() != 3 or x.shape[2] != 3:
-            raise ValueError(f"surrogate expects (B, N, 3) clouds, got {tuple(x.shape)}")
-        if x.shape[1] < self.spec.k:
-            raise ValueError(f"surrogate needs at least k={self.spec.k} points, got {x.shape[1]}")
+        n = check_shape(x, "B N 3", "surrogate input x")["N"]
+        if n < self.spec.k:
+            raise ShapeError(f"surrogate input x: needs at least k={self.spec.k} points, got {n}")
         f = self.encoder(x)  # (B, N, E)
         pooled = torch.cat([f.amax(dim=1), f.mean(dim=1)], dim=1)
         return self.to_latent(pooled)

@@ -14,6 +14,7 @@ import trimesh
 
 from ..errors import InputError
 from ..policy import Policy, SearchSpace
+from ..shapes import ShapeError, check_shape
 from .mesh import build_mesh
 
 if TYPE_CHECKING:
@@ -50,10 +51,15 @@ class Dataset:
         return Policy.from_dict(p) if isinstance(p, Mapping) else None
 
 
-def _check_cloud_array(a: np.ndarray, name: str, path) -> np.ndarray:
+def _check_cloud_array(a: np.ndarray, name: str, path, dims: dict[str, int] | None = None) -> np.ndarray:
+    """``a`` as an (N, P, 3) float32 array of finite values, N, P >= 1 (``dims``: sizes it must share)."""
     a = np.asarray(a)
-    if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 1 or a.shape[1] < 1:
-        raise InputError(f"'{name}' must have shape (N, P, 3) with N, P >= 1, found {a.shape}", path)
+    try:
+        check_shape(a, "N P 3", f"'{name}'", dims)
+    except ShapeError as e:
+        raise ShapeError(str(e), path) from None
+    if a.shape[0] < 1 or a.shape[1] < 1:
+        raise ShapeError(f"'{name}' must hold N, P >= 1 shapes and points, found shape {a.shape}", path)
     if a.dtype != np.float32:
         raise InputError(f"'{name}' must be float32, found {a.dtype}", path)
     if not np.all(np.isfinite(a)):
@@ -74,11 +80,10 @@ def write_dataset(path: str | os.PathLike, points: np.ndarray, normals: np.ndarr
 
     from ..io import atomic_path, dumps_json, provenance
 
-    pts = _check_cloud_array(points, "points", path)
+    dims: dict[str, int] = {}
+    pts = _check_cloud_array(points, "points", path, dims)
     if normals is not None:
-        nrm = _check_cloud_array(normals, "normals", path)
-        if nrm.shape != pts.shape:
-            raise InputError(f"normals shape {nrm.shape} differs from points shape {pts.shape}", path)
+        nrm = _check_cloud_array(normals, "normals", path, dims)  # the same (N, P, 3) as the points
     if specs is not None and len(specs) != len(pts):
         raise InputError(f"{len(specs)} specs for {len(pts)} shapes", path)
     attrs = dict(attrs or {})
@@ -114,12 +119,11 @@ def read_dataset(path: str | os.PathLike) -> Dataset:
         with h5py.File(p, "r") as f:
             if "points" not in f:
                 raise InputError("HDF5 file has no 'points' dataset (not a D_syn file)", p)
-            pts = _check_cloud_array(f["points"][()], "points", p)
+            dims: dict[str, int] = {}
+            pts = _check_cloud_array(f["points"][()], "points", p, dims)
             nrm = None
             if "normals" in f:
-                nrm = _check_cloud_array(f["normals"][()], "normals", p)
-                if nrm.shape != pts.shape:
-                    raise InputError(f"normals shape {nrm.shape} differs from points shape {pts.shape}", p)
+                nrm = _check_cloud_array(f["normals"][()], "normals", p, dims)
             specs = None
             if "specs" in f:
                 raw = f["specs"][()]
