@@ -62,17 +62,6 @@ def test_depth_and_masks_match_the_poses(bop_scenes):
         np.testing.assert_allclose(depth_m[visib], alone[visib], atol=0.06e-3)
 
 
-def test_object_rotations_are_uniform_on_so3():
-    import so3_law
-
-    from autosynth.eval.bop_writer import _random_rotation
-
-    r = seeding.rng(0, "so3-test")
-    so3_law.assert_haar(np.stack([_random_rotation(r) for _ in range(2000)]))
-    with pytest.raises(AssertionError, match="uniform-SO"):
-        so3_law.assert_haar(so3_law.uniform_in_angle(2000, r))
-
-
 def test_noise_model_grows_with_distance_and_drops_edges():
     r = seeding.rng(0)
     depth = np.full((100, 100), 0.5)

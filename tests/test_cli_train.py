@@ -95,7 +95,7 @@ def test_register_with_run_folder_and_checkpoint_file(run, clouds, tmp_path, cap
     assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0, abs=1e-5)  # a rotation, not a reflection
     # the checkpoint reloads to the same network: the Python API on the same clouds gives
     # the pose the command printed (and wrote to --json)
-    from autosynth.registration.models import load_registrar
+    from autosynth.registration.learned.models import load_registrar
 
     reg = load_registrar(str(run), device="cpu")
     api = reg.register(np.asarray(trimesh.load(a).vertices), np.asarray(trimesh.load(b).vertices)).pose

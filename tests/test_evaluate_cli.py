@@ -8,7 +8,7 @@ import pytest
 from conftest import DATA, run_cli
 from PIL import Image
 
-from autosynth.eval.report import SUMMARY_KEYS
+from autosynth.eval.score import SUMMARY_KEYS
 
 
 @pytest.fixture(scope="module")

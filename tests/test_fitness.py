@@ -74,7 +74,7 @@ def test_target_rotations_are_uniform_on_so3():
     import so3_law
 
     from autosynth import seeding
-    from autosynth.target import random_rotations
+    from autosynth.geometry.rotations import random_rotations  # what make_target draws D_tgt's poses with
 
     Rs = random_rotations(4000, seeding.rng(0, "so3-test"))
     assert Rs.shape == (4000, 3, 3)

@@ -1,0 +1,184 @@
+"""Evaluate registration methods on a BOP split: run them, score them, write the report folder.
+
+``evaluate(methods, root, dataset, split, out, max_instances, config)`` runs every
+method (``icp``, ``fgr``, ``ransac``, ``bpnet:CKPT``, ``idam:CKPT``, any registered name,
+or ``file:POSES.csv`` for a BOP'19 results CSV made by any tool) on every target
+instance: source = points sampled on the model (metres, model frame), target = the
+observed cloud (metres, camera frame); the estimate is T_cam_from_model.
+
+Three steps, one module each: running (`autosynth.eval.run`), scoring
+(`autosynth.eval.score`: BOP'19 VSD/MSSD/MSPD recalls matched one-to-one, and the
+paper's rotation/translation mAP and ADD(-S) at 0.1 d per instance) and writing
+(`autosynth.eval.write`, the folder below).
+
+Report folder::
+
+    summary.json        {spec: {n, R@5deg, ..., AR, label, provenance, ...}} one entry per method
+    report.json         dataset, split, instance count, labels, skipped instances, timings, provenance
+    table.md, table.csv  the paper's Table-1 layout
+    instances.csv        one row per (method, instance): errors and the estimated pose
+    results/<label>_<dataset>-<split>.csv   BOP'19 results CSV per method (`results_file_name`)
+    recall_rotation.png, recall_translation.png, recall_add.png, recall_bop.png
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from ..bop import BopDataset, GroundTruth, Instance
+from ..errors import InputError
+from ..io import check_writable, provenance
+from .results_csv import Estimate, read_results_csv
+from .run import eval_config, method_kwargs, method_label, run_registration
+from .score import score
+from .write import write_report
+
+
+def evaluate(
+    methods: Sequence[str],
+    bop_root: str | os.PathLike,
+    dataset: str,
+    split: str = "test",
+    out: str | os.PathLike | None = None,
+    max_instances: int | None = None,
+    config: dict | None = None,
+    seed: int | None = None,
+    progress: bool = False,
+) -> dict:
+    """Evaluate methods on a BOP split; write the report folder ``out`` when given.
+
+    Args:
+        methods: method specs (see module docstring); labels must be distinct.
+        bop_root, dataset, split: the BOP data (``bop_root/dataset/split``).
+        max_instances: score only the first N target instances (sorted by scene, image,
+            GT index); None/0 = all.
+        config: a preset dict; reads its ``eval`` section (points, VSD delta, and the
+            per-method kwargs ``eval.<method>``).
+        progress: show a rich progress bar.
+
+    Returns:
+        The summary dict (what ``summary.json`` holds): ``summary[spec]`` is the entry of
+        the method given as ``spec`` (the string passed in ``methods``), with ``n``, the
+        `SUMMARY_KEYS` (fractions in [0, 1]), ``label`` (its name in tables and file
+        names), ``found``, ``skipped`` (instances the method could not be run on, scored
+        as not found; each is named in ``report.json`` ``skipped`` and in a warning),
+        ``seconds_per_instance``, ``dataset``, ``split``, ``provenance``.
+    """
+    if not methods:
+        raise InputError("give at least one --method")
+    ecfg = eval_config(config)
+    seed = int((config or {}).get("seed", 0) if seed is None else seed)
+    labels = [method_label(m) for m in methods]
+    if len(set(labels)) != len(labels):
+        raise InputError(f"methods must have distinct names, got {labels}")
+    csv_inputs = {}
+    for spec, lab in zip(methods, labels):
+        if spec.startswith("file:"):
+            csv_inputs[lab] = read_results_csv(spec[5:])
+        else:
+            from ..registration.base import available_methods
+
+            if spec.partition(":")[0] not in available_methods():
+                raise InputError(f"unknown method {spec!r}; valid: {', '.join(available_methods())}, file:POSES.csv")
+    root = bop_root
+    ds = BopDataset(root, dataset, split, model_points=int(ecfg.get("model_points", 2048)),
+                    max_observed=int(ecfg.get("observed_points", 2048)), seed=seed,
+                    targets=str(ecfg.get("targets", "auto")), masks=str(ecfg.get("masks", "file")))
+    if out is not None:
+        out = Path(out)
+        if out.exists() and not out.is_dir():
+            raise InputError("report output must be a folder", out)
+        if not out.exists():
+            check_writable(out)  # creates the parent only; the report folder comes at the end
+    inst_count = {(s, im, o): n for s, im, o, n in ds.targets}
+    selected: dict[tuple[int, int], list[GroundTruth]] = {}
+    count = 0
+    limit = int(max_instances or 0)
+    for s, im in ds.images():
+        for g in ds.target_gts(s, im):
+            if limit and count >= limit:
+                break
+            selected.setdefault((s, im), []).append(g)
+            count += 1
+    if count == 0:
+        raise InputError("no target instances to evaluate", ds.split_dir)
+    reg_specs = [(spec, lab) for spec, lab in zip(methods, labels) if not spec.startswith("file:")]
+    steps = count * len(reg_specs) + count + len(selected)
+    bar = _Bar(progress, steps)
+    instances: list[Instance] = []
+    n_obs = {}
+    with bar:
+        if reg_specs:
+            for (s, im), gts in sorted(selected.items()):
+                for g in gts:
+                    inst = ds.instance(s, im, g)
+                    instances.append(inst)
+                    n_obs[(s, im, g.gt_id)] = len(inst.observed)
+                    bar.step("loading instances")
+        else:
+            bar.advance(count)
+        estimates: dict[str, list[Estimate]] = {}
+        skipped: dict[str, list[dict]] = {lab: [] for lab in labels}
+        t_methods = {}
+        for spec, lab in zip(methods, labels):
+            if lab in csv_inputs:
+                keys = {(s, im) for s, im in selected}
+                estimates[lab] = [e for e in csv_inputs[lab] if (e.scene_id, e.im_id) in keys]
+                continue
+            t0 = time.perf_counter()
+            done = run_registration(spec, instances, method_kwargs(spec, ecfg),
+                                    on_step=lambda lab=lab: bar.step(f"registering: {lab}"))
+            estimates[lab] = done.estimates
+            skipped[lab] = [dataclasses.asdict(k) for k in done.skipped]
+            t_methods[lab] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        summary, rows, curves = score(ds, selected, estimates, inst_count, n_obs,
+                                      delta=float(ecfg.get("vsd_delta_mm", 15.0)) * 1e-3,
+                                      on_image=lambda: bar.step("scoring"))
+        t_score = time.perf_counter() - t0
+    prov = provenance(methods=list(methods), labels=labels, seed=seed, eval_config=ecfg,
+                      bop_root=str(root), dataset=dataset, split=split, max_instances=limit or None)
+    result = {spec: {**summary[lab], "label": lab, "skipped": len(skipped[lab]), "dataset": dataset, "split": split,
+                     "provenance": prov}
+              for spec, lab in zip(methods, labels)}
+    meta = {"dataset": dataset, "split": split, "bop_root": str(root), "instances": count,
+            "labels": dict(zip(methods, labels)), "skipped": skipped,
+            "timing": {"registration_s": t_methods, "scoring_s": t_score}, "provenance": prov}
+    if out is not None:
+        write_report(out, dataset, split, estimates, summary, rows, curves, meta, result)
+    return result
+
+
+class _Bar:
+    """A rich progress bar, or nothing."""
+
+    def __init__(self, enabled: bool, total: int):
+        self.enabled, self.total = enabled, total
+        self._p = None
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._p = Progress(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(),
+                               TimeElapsedColumn(), transient=False)
+            self._p.__enter__()
+            self._task = self._p.add_task("evaluating", total=self.total)
+        return self
+
+    def step(self, desc: str) -> None:
+        if self._p is not None:
+            self._p.update(self._task, advance=1, description=desc)
+
+    def advance(self, n: int) -> None:
+        if self._p is not None:
+            self._p.update(self._task, advance=n)
+
+    def __exit__(self, *exc):
+        if self._p is not None:
+            self._p.__exit__(*exc)
+        return False
