@@ -24,7 +24,7 @@ from autosynth import seeding
 from autosynth.bop import BopDataset
 from autosynth.eval import metrics as M
 from autosynth.eval.bop_writer import SceneOptions, write_scenes
-from autosynth.eval.raycast import paste, union_box
+from autosynth.geometry.raycast import paste, union_box
 from autosynth.geometry.render import render_depth
 from autosynth.io import provenance, relative_paths, write_json
 from autosynth.paths import REPO_ROOT, shared_data_dir

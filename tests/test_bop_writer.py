@@ -11,7 +11,7 @@ from autosynth.bop import BopDataset, load_ply_mesh
 from autosynth.errors import InputError
 from autosynth.eval.bop_writer import SceneOptions, dataset_name_for, named_camera, write_scenes
 from autosynth.eval.noise import NoiseModel
-from autosynth.eval.raycast import ModelRenderer
+from autosynth.geometry.raycast import ModelRenderer
 from autosynth.geometry.render import Camera
 
 

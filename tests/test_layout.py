@@ -111,3 +111,29 @@ def test_registration_does_not_import_eval():
     bad = sorted(f"{m} -> {d}" for m, deps in g.items() if m.startswith("autosynth.registration")
                  for d in deps if d.startswith("autosynth.eval"))
     assert not bad, "evaluation uses registration, not the reverse: " + "; ".join(bad)
+
+
+def reachable(graph: dict[str, set[str]], start: str) -> dict[str, str]:
+    """Every module reachable from ``start``, each with the module it was reached from."""
+    seen, todo = {start: ""}, [start]
+    while todo:
+        m = todo.pop()
+        for d in sorted(graph.get(m, ())):
+            if d not in seen:
+                seen[d] = m
+                todo.append(d)
+    return seen
+
+
+def test_registration_does_not_reach_eval_through_other_modules():
+    """Not even through the BOP reader (which training uses) or any other shared module."""
+    g = import_graph()
+    for m in sorted(x for x in g if x.startswith("autosynth.registration")):
+        via = reachable(g, m)
+        bad = sorted(d for d in via if d.startswith("autosynth.eval"))
+        assert not bad, f"{m} reaches {bad[0]} via {via[bad[0]]}"
+
+
+def test_reachability_sees_an_indirect_import():
+    g = {"a": {"b"}, "b": {"c"}, "c": set()}
+    assert reachable(g, "a") == {"a": "", "b": "a", "c": "b"}

@@ -9,9 +9,10 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from autosynth import seeding
+from autosynth.bop import symmetry_transforms
 from autosynth.eval import metrics as M
 from autosynth.eval.matching import Group, average_recall, match_greedy, recall
-from autosynth.eval.raycast import ModelRenderer
+from autosynth.geometry.raycast import ModelRenderer
 from autosynth.geometry.render import Camera, render_depth
 
 K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
@@ -129,20 +130,20 @@ def test_adds_of_symmetric_object_at_symmetry_is_zero_but_add_is_not():
 
 
 def test_symmetry_transforms_discrete_and_continuous():
-    assert M.symmetry_transforms({"diameter": 1}).shape == (1, 4, 4)
+    assert symmetry_transforms({"diameter": 1}).shape == (1, 4, 4)
     info = {"diameter": 100, "symmetries_discrete": [[-1, 0, 0, 10, 0, -1, 0, 20, 0, 0, 1, 0, 0, 0, 0, 1]]}
-    S = M.symmetry_transforms(info)
+    S = symmetry_transforms(info)
     assert S.shape == (2, 4, 4) and np.allclose(S[0], np.eye(4))
     assert np.allclose(S[1][:3, 3], [0.010, 0.020, 0.0])  # mm -> m
     cont = {"diameter": 100, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
-    C = M.symmetry_transforms(cont)
+    C = symmetry_transforms(cont)
     assert len(C) == math.ceil(math.pi / 0.01)
     angles = np.degrees(Rotation.from_matrix(C[:, :3, :3]).magnitude())
     assert angles.max() > 179 and np.all(np.abs(C[:, 2, :3] - [0, 0, 1]) < 1e-12)
-    both = M.symmetry_transforms({**info, **cont})
+    both = symmetry_transforms({**info, **cont})
     assert len(both) == 2 * len(C)
     # a continuous symmetry about an offset axis leaves points on the axis fixed
-    off = M.symmetry_transforms({"diameter": 1, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [5, 0, 0]}]})
+    off = symmetry_transforms({"diameter": 1, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [5, 0, 0]}]})
     p = np.array([0.005, 0, 0.3])
     assert np.allclose(M.transform(p[None], off)[:, 0], p)
 
@@ -180,7 +181,7 @@ def test_add_adi_match_naive(n):
 def test_symmetry_chunks_give_the_same_answer(monkeypatch):
     r = seeding.rng(9)
     pts = r.normal(size=(50, 3)) * 0.05
-    syms = M.symmetry_transforms({"diameter": 1, "symmetries_continuous": [{"axis": [0, 1, 0], "offset": [0, 0, 0]}]},
+    syms = symmetry_transforms({"diameter": 1, "symmetries_continuous": [{"axis": [0, 1, 0], "offset": [0, 0, 0]}]},
                                  max_sym_disc_step=0.2)
     Tg = _pose(Rotation.random(random_state=r).as_matrix())
     Te = _pose(Rotation.random(random_state=r).as_matrix(), (0.01, 0, 0.8))

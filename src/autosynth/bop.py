@@ -58,7 +58,6 @@ import numpy as np
 
 from . import seeding
 from .errors import InputError
-from .eval.metrics import symmetry_transforms
 from .geometry.render import Camera, backproject
 from .io import read_json
 
@@ -75,6 +74,44 @@ MASK_MODES = ("file", "render")
 
 #: PIL modes of a 16-bit (or float TIFF) depth image.
 _DEPTH_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I", "F")
+
+
+def symmetry_transforms(model_info: dict, max_sym_disc_step: float = 0.01, unit: float = 1e-3) -> np.ndarray:
+    """Symmetry transformations of a model, (S, 4, 4) float64, the identity first.
+
+    Args:
+        model_info: one object's entry of BOP ``models_info.json``; reads
+            ``symmetries_discrete`` (row-major 4x4, translation in the file's units) and
+            ``symmetries_continuous`` (``axis``, ``offset``).
+        max_sym_disc_step: continuous symmetries are discretised into
+            ``ceil(pi / max_sym_disc_step)`` rotations (BOP's rule: the model point
+            furthest from the axis moves at most this fraction of the diameter per step).
+        unit: factor converting the file's lengths to metres (BOP files are mm: 1e-3).
+    """
+    disc = [np.eye(4)]
+    for s in model_info.get("symmetries_discrete", []) or []:
+        S = np.asarray(s, dtype=np.float64).reshape(4, 4).copy()
+        S[:3, 3] *= unit
+        disc.append(S)
+    cont = []
+    for s in model_info.get("symmetries_continuous", []) or []:
+        axis = np.asarray(s["axis"], dtype=np.float64)
+        axis = axis / np.linalg.norm(axis)
+        offset = np.asarray(s.get("offset", [0, 0, 0]), dtype=np.float64) * unit
+        n = int(math.ceil(math.pi / max_sym_disc_step))
+        from scipy.spatial.transform import Rotation
+
+        for i in range(n):
+            R = Rotation.from_rotvec(axis * (2.0 * math.pi * i / n)).as_matrix()
+            C = np.eye(4)
+            C[:3, :3] = R
+            C[:3, 3] = offset - R @ offset
+            cont.append(C)
+    if not cont:
+        return np.stack(disc)
+    return np.stack([C @ D for D in disc for C in cont])
+
+
 
 
 @dataclasses.dataclass
@@ -120,7 +157,7 @@ class ObjectModel:
 
     @functools.cached_property
     def renderer(self):
-        from .eval.raycast import ModelRenderer
+        from .geometry.raycast import ModelRenderer
 
         return ModelRenderer(self.vertices, self.faces)
 
@@ -509,7 +546,7 @@ class BopDataset:
         pixel it covers is visible where its distance to the camera centre is at most
         `MASK_DELTA_MM` behind the measured distance, or where the depth is missing (0).
         """
-        from .eval.metrics import depth_to_dist
+        from .geometry.render import depth_to_dist
 
         cam, _ = self.camera(scene_id, im_id)
         depth = self.depth(scene_id, im_id)

@@ -295,7 +295,7 @@ def _write_split(split_dir, split, available, info, meshes, num_scenes, images_p
     """The scene folders of one split; returns the BOP'19 targets (instances visible enough)."""
     import trimesh
 
-    from .raycast import ModelRenderer
+    from ..geometry.raycast import ModelRenderer
 
     K = camera.K
     keys = () if split == "test" else (split,)  # test keeps its historical streams; other splits their own

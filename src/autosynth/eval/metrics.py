@@ -20,12 +20,12 @@ model frame (metres), the identity included.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..geometry.render import depth_to_dist
 from ..geometry.rotations import rotation_error_deg
 
 #: BOP'19 correctness thresholds.
@@ -81,42 +81,6 @@ def adi(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray, tree: cKDTree |
     return float(d.mean())
 
 
-def symmetry_transforms(model_info: dict, max_sym_disc_step: float = 0.01, unit: float = 1e-3) -> np.ndarray:
-    """Symmetry transformations of a model, (S, 4, 4) float64, the identity first.
-
-    Args:
-        model_info: one object's entry of BOP ``models_info.json``; reads
-            ``symmetries_discrete`` (row-major 4x4, translation in the file's units) and
-            ``symmetries_continuous`` (``axis``, ``offset``).
-        max_sym_disc_step: continuous symmetries are discretised into
-            ``ceil(pi / max_sym_disc_step)`` rotations (BOP's rule: the model point
-            furthest from the axis moves at most this fraction of the diameter per step).
-        unit: factor converting the file's lengths to metres (BOP files are mm: 1e-3).
-    """
-    disc = [np.eye(4)]
-    for s in model_info.get("symmetries_discrete", []) or []:
-        S = np.asarray(s, dtype=np.float64).reshape(4, 4).copy()
-        S[:3, 3] *= unit
-        disc.append(S)
-    cont = []
-    for s in model_info.get("symmetries_continuous", []) or []:
-        axis = np.asarray(s["axis"], dtype=np.float64)
-        axis = axis / np.linalg.norm(axis)
-        offset = np.asarray(s.get("offset", [0, 0, 0]), dtype=np.float64) * unit
-        n = int(math.ceil(math.pi / max_sym_disc_step))
-        from scipy.spatial.transform import Rotation
-
-        for i in range(n):
-            R = Rotation.from_rotvec(axis * (2.0 * math.pi * i / n)).as_matrix()
-            C = np.eye(4)
-            C[:3, :3] = R
-            C[:3, 3] = offset - R @ offset
-            cont.append(C)
-    if not cont:
-        return np.stack(disc)
-    return np.stack([C @ D for D in disc for C in cont])
-
-
 _CHUNK = 2_000_000  # points x symmetries handled at once (bounds memory for continuous symmetries)
 
 
@@ -150,18 +114,6 @@ def mspd(T_est: np.ndarray, T_gt: np.ndarray, K: np.ndarray, points: np.ndarray,
         pg = project_points(transform(points, np.asarray(T_gt) @ chunk), K)
         best = min(best, float(np.linalg.norm(pg - pe[None], axis=2).max(axis=1).min()))
     return best
-
-
-def depth_to_dist(depth: np.ndarray, K: np.ndarray, offset: tuple[int, int] = (0, 0)) -> np.ndarray:
-    """Distance-to-camera-centre image from a z-depth image (0 stays 0).
-
-    ``offset = (u0, v0)`` is the pixel of ``depth[0, 0]`` when ``depth`` is a crop.
-    """
-    h, w = depth.shape
-    u = (np.arange(w) + offset[0] - K[0, 2]) / K[0, 0]
-    v = (np.arange(h) + offset[1] - K[1, 2]) / K[1, 1]
-    d = depth.astype(np.float64)
-    return d * np.sqrt(1.0 + u[None, :] ** 2 + v[:, None] ** 2)
 
 
 def vsd(

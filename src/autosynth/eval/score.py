@@ -16,9 +16,9 @@ from collections.abc import Callable
 import numpy as np
 
 from ..bop import BopDataset, GroundTruth
+from ..geometry.raycast import paste, union_box
 from . import metrics as M
 from .matching import Group, average_recall
-from .raycast import paste, union_box
 from .results_csv import Estimate
 
 #: summary keys per method (DESIGN.md), in table order.

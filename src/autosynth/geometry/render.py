@@ -125,3 +125,15 @@ def project(points: np.ndarray, camera: Camera) -> np.ndarray:
     p = np.asarray(points, dtype=np.float64)
     uvw = p @ camera.K.T
     return uvw[:, :2] / uvw[:, 2:3]
+
+
+def depth_to_dist(depth: np.ndarray, K: np.ndarray, offset: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """Distance-to-camera-centre image from a z-depth image (0 stays 0).
+
+    ``offset = (u0, v0)`` is the pixel of ``depth[0, 0]`` when ``depth`` is a crop.
+    """
+    h, w = depth.shape
+    u = (np.arange(w) + offset[0] - K[0, 2]) / K[0, 0]
+    v = (np.arange(h) + offset[1] - K[1, 2]) / K[1, 1]
+    d = depth.astype(np.float64)
+    return d * np.sqrt(1.0 + u[None, :] ** 2 + v[:, None] ** 2)

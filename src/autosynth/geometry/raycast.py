@@ -16,7 +16,7 @@ import dataclasses
 
 import numpy as np
 
-from ..geometry.render import Camera
+from .render import Camera
 
 
 @dataclasses.dataclass
