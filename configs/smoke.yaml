@@ -93,8 +93,8 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     min_confidence: 0.02  # matches kept for the pose
     icp_refine: false     # refine the pose with Open3D ICP in register()
     icp_distance: 0.1     # ICP correspondence distance, fraction of the source radius
-    features: xyz         # xyz (the paper's: coordinates) | fpfh (rotation-invariant FPFH + edge length)
-    fpfh_radius: [0.25, 0.5]  # FPFH normal / feature radius, normalised frame (features: fpfh)
+    features: xyz         # xyz (the paper's: coordinates) | fpfh (FPFH of the network's points + edge length) | fpfh_dense (FPFH of the dense clouds, residual FPFH score)
+    fpfh_radius: [0.25, 0.5]  # FPFH normal / feature radius: fpfh: normalised frame; fpfh_dense: x object radius
     pose: svd             # svd (weighted Procrustes on the matches, the paper's) | ransac (robust fit)
     ransac_distance: 0.1  # pose: ransac: inlier distance, normalised frame
     ransac_iterations: 20000  # pose: ransac: most hypotheses

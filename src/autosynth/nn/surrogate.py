@@ -136,7 +136,8 @@ def init_parameters(model: nn.Module, generator: torch.Generator) -> nn.Module:
     then Xavier-uniform (what its constructor does); batch and layer norms: weight 1,
     bias 0, running statistics reset. Parameters are drawn on the CPU in module order, so
     the result does not depend on the device the model later moves to. A parameter none
-    of these rules covers is a `TypeError` (a new layer type needs a rule here).
+    of these rules covers is a `TypeError` (a new layer type needs a rule here), unless its
+    module names it in ``constant_init`` (parameters the module sets to fixed values itself).
     """
     from .dgcnn import EdgeConv, PointLinear
 
@@ -179,6 +180,9 @@ def init_parameters(model: nn.Module, generator: torch.Generator) -> nn.Module:
                 for q in m.parameters():
                     if q.dim() > 1:
                         draw(q, nn.init.xavier_uniform_)
+    for m in model.modules():  # parameters a module sets to fixed values itself (e.g. a residual gain of 0)
+        for name in getattr(m, "constant_init", ()):
+            done.add(id(getattr(m, name)))
     missed = [name for name, q in model.named_parameters() if id(q) not in done]
     if missed:
         raise TypeError(f"init_parameters has no rule for {', '.join(missed[:5])}")

@@ -77,7 +77,7 @@ DEFAULTS: dict[str, Any] = {
     "ransac_distance": 0.1,
     "ransac_iterations": 20000,
 }
-FEATURES = ("xyz", "fpfh")
+FEATURES = ("xyz", "fpfh", "fpfh_dense")
 POSES = ("svd", "ransac")
 
 
@@ -418,6 +418,9 @@ class MatchNormDGCNN(nn.Module):
 
     def point_features(self, x):
         """Per-point input features of x (B, N, 3): x itself, or (B, N, 33) FPFH."""
+        if self.features == "fpfh_dense":
+            raise InputError("features: fpfh_dense needs the point features computed on the dense clouds "
+                             "(models.dense_fpfh); none were given")
         return x if self.features == "xyz" else models.fpfh_features(x, self.fpfh_radius).to(x.dtype)
 
     def graph(self, x, f):
@@ -444,9 +447,16 @@ class MatchNormDGCNN(nn.Module):
             z = z + (x[bi, idx] - x[:, :, None]).norm(dim=-1, keepdim=True) * W[:, 2 * F_]
         return z
 
-    def forward(self, src, tgt):
-        """Embeddings of both clouds: src (B, N, 3), tgt (B, M, 3) -> (B, N, E), (B, M, E)."""
-        fs0, ft0 = self.point_features(src), self.point_features(tgt)
+    def forward(self, src, tgt, features=None):
+        """Embeddings of both clouds: src (B, N, 3), tgt (B, M, 3) -> (B, N, E), (B, M, E).
+
+        ``features`` = given per-point inputs ((B, N, F), (B, M, F)) instead of
+        `point_features` (``features: fpfh_dense``).
+        """
+        if features is None:
+            fs0, ft0 = self.point_features(src), self.point_features(tgt)
+        else:
+            fs0, ft0 = (f.to(src.dtype) for f in features)
         ps, pt = [], []
         if self.naive:
             es, et = self.graph(src, fs0), self.graph(tgt, ft0)
@@ -493,21 +503,38 @@ class BPNet(nn.Module):
                                       dim_feedforward=ff, dropout=0.0, batch_first=True, norm_first=True,
                                       custom_encoder=enc)
         self.register_buffer("dustbin", torch.tensor(float(cfg["dustbin"])))
+        if cfg["features"] == "fpfh_dense":
+            # residual matching: scores = gain * learned + exp(log_beta) * centred cosine of the
+            # input FPFH. gain starts at 0, so the untrained network matches as dense FPFH does
+            # and training moves away from that only where it lowers the loss
+            self.gain = nn.Parameter(torch.zeros(()))
+            self.log_beta = nn.Parameter(torch.tensor(math.log(10.0)))
+            self.constant_init = ("gain", "log_beta")  # init_parameters keeps these values
         self.naive = False
 
     def set_naive(self, naive: bool) -> None:
         self.naive = bool(naive)
         self.emb.naive = bool(naive)
 
-    def forward(self, src, tgt):
+    def forward(self, src, tgt, features=None):
         """Log-assignment of src (B, N, 3) to tgt (B, M, 3): (B, N+1, M+1), last row and
-        column the dustbins; ``exp`` of a real row sums to ~1."""
-        fs, ft = self.emb(src, tgt)
+        column the dustbins; ``exp`` of a real row sums to ~1.
+
+        ``features`` = (source (B, N, 33), target (B, M, 33)) FPFH of the dense clouds
+        (`models.DenseFeatures`), required with ``features: fpfh_dense``, ignored otherwise.
+        """
+        dense = self.cfg["features"] == "fpfh_dense"
+        fs, ft = self.emb(src, tgt, features if dense else None)
         ft_p = self.pointer(fs, ft)  # target queries attend to the source
         fs_p = self.pointer(ft, fs)
         fs = torch.relu(fs + fs_p)
         ft = torch.relu(ft + ft_p)
         scores = fs @ ft.transpose(1, 2) / math.sqrt(fs.shape[-1])
+        if dense:
+            a = nn.functional.normalize(features[0].to(scores.dtype), dim=-1)
+            b = nn.functional.normalize(features[1].to(scores.dtype), dim=-1)
+            cos = a @ b.transpose(1, 2)
+            scores = self.gain * scores + self.log_beta.exp() * (cos - cos.mean(dim=(1, 2), keepdim=True))
         sink = sinkhorn_log if self.naive else sinkhorn_scaled
         return sink(scores / float(self.cfg["lam"]), self.dustbin, int(self.cfg["sinkhorn_iters"]))
 
@@ -517,9 +544,10 @@ def build(cfg: dict):
     return BPNet(models.net_config("bpnet", cfg))
 
 
-def loss(model, src, tgt, R, t, generator=None):
-    """NLL of mutual-NN labels; normalised clouds (B,N,3)/(B,M,3), ground truth R (B,3,3), t (B,3)."""
-    log_p = model(src, tgt)
+def loss(model, src, tgt, R, t, generator=None, features=None):
+    """NLL of mutual-NN labels; normalised clouds (B,N,3)/(B,M,3), ground truth R (B,3,3), t (B,3)
+    (``features``: see `BPNet.forward`)."""
+    log_p = model(src, tgt, features)
     with torch.no_grad():
         src_gt = src @ R.transpose(1, 2).to(src) + t[:, None].to(src)
         lab = match_labels(src_gt, tgt, float(model.cfg["match_radius"]))
@@ -633,8 +661,8 @@ def pose_ransac(log_p, src, tgt, min_confidence: float, distance: float, iterati
     return as_t(Rs), as_t(ts), as_t(conf)
 
 
-def predict(model, src, tgt):
-    log_p = model(src, tgt)
+def predict(model, src, tgt, features=None):
+    log_p = model(src, tgt, features)
     if model.cfg.get("pose", "svd") == "ransac":
         return pose_ransac(log_p, src, tgt, float(model.cfg["min_confidence"]), float(model.cfg["ransac_distance"]),
                            int(model.cfg["ransac_iterations"]))

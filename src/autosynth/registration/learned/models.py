@@ -136,55 +136,115 @@ def to_matrix(R, t) -> np.ndarray:
     return T
 
 
-def predict_poses(spec: NetSpec, model, src, tgt) -> tuple[np.ndarray, np.ndarray]:
-    """Batched poses (B,4,4) float64 in input units and confidences (B,) for metric clouds."""
+def predict_poses(spec: NetSpec, model, src, tgt, features=None) -> tuple[np.ndarray, np.ndarray]:
+    """Batched poses (B,4,4) float64 in input units and confidences (B,) for metric clouds.
+
+    ``features``: (source (B,N,F), target (B,M,F)) point features for networks that take
+    them from outside (``features: fpfh_dense``), else None.
+    """
     dims = check_shape(src, "B N 3", "src")
     check_shape(tgt, "B M 3", "tgt", dims)
+    if features is not None:
+        check_shape(features[0], "B N F", "source features", dims)
+        check_shape(features[1], "B M F", "target features", dims)
     import torch
 
     with torch.no_grad():
         n = normalise(src, tgt)
-        R, t_n, conf = spec.predict(model, n.src, n.tgt)
+        extra = {} if features is None else {"features": features}
+        R, t_n, conf = spec.predict(model, n.src, n.tgt, **extra)
         t = denormalise_pose(R.to(n.s.dtype), t_n.to(n.s.dtype), n)
     return to_matrix(R, t), conf.detach().double().cpu().numpy()
+
+
+def _oriented_fpfh(pts: np.ndarray, r_n: float, r_f: float, centre: np.ndarray) -> np.ndarray:
+    """(N, 33) float32 FPFH (Open3D) of one cloud (N, 3), normals oriented away from ``centre``.
+
+    Points with fewer than 4 neighbours in the normal ball take the normal of their 8
+    nearest points (Open3D gives them a fixed (0, 0, 1), which no rotation moves), and
+    every normal is flipped to point away from ``centre``, because the eigen-solver's
+    sign is not rotation invariant. For a whole object that is the outward side; for a
+    depth view the centroid lies behind the visible surface, so its normals also point
+    outward (to the camera).
+    """
+    from scipy.spatial import cKDTree
+
+    from ..._o3d import o3d
+
+    pts = np.asarray(pts, dtype=np.float64)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=float(r_n), max_nn=30))
+    n = np.asarray(pcd.normals).copy()
+    sparse = cKDTree(pts).query_ball_point(pts, float(r_n), return_length=True) < 4
+    if sparse.any():
+        knn = o3d.geometry.PointCloud(pcd.points)
+        knn.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=8))
+        n[sparse] = np.asarray(knn.normals)[sparse]
+    n[np.einsum("ij,ij->i", n, pts - centre) < 0] *= -1.0
+    pcd.normals = o3d.utility.Vector3dVector(n)
+    f = o3d.pipelines.registration.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=float(r_f), max_nn=100))
+    return np.asarray(f.data, dtype=np.float32).T
 
 
 def fpfh_features(x, radii=(0.1, 0.2)) -> Any:
     """(B, N, 33) float32 FPFH descriptors (Open3D) of clouds x (B, N, 3), no gradient.
 
     Invariant to rotations of x about its origin, so networks fed with them see the
-    same input under any pose: neighbourhoods are radius balls, normals come from
-    local PCA (of the 8 nearest points where the normal ball holds fewer than 4, since
-    Open3D gives such points a fixed normal) and are then oriented *away from the origin* (the clouds' centroid in the
-    Match-Normalised frame), because the eigen-solver's sign is not rotation invariant.
-    For a whole object that is the outward side; for a depth view the centroid lies
-    behind the visible surface, so its normals also point outward (to the camera).
-
-    ``radii`` = (normal radius, feature radius) in the units of x.
+    same input under any pose: neighbourhoods are radius balls and normals are oriented
+    away from the origin (the clouds' centroid in the Match-Normalised frame), see
+    `_oriented_fpfh`. ``radii`` = (normal radius, feature radius) in the units of x.
     """
     check_shape(x, "B N 3", "x")
     import torch
+
+    pts = x.detach().cpu().double().numpy()
+    out = np.stack([_oriented_fpfh(p, radii[0], radii[1], np.zeros(3)) for p in pts])
+    return torch.from_numpy(out).to(x.device)
+
+
+def dense_fpfh(dense: np.ndarray, points: np.ndarray, radius: float, radii=(0.12, 0.3)) -> np.ndarray:
+    """(len(points), 33) float32 FPFH computed on the *dense* cloud, read at ``points``.
+
+    The network sees a few hundred points, too sparse for stable normals and
+    histograms; the classical RANSAC(FPFH) baseline computes them on a fine voxel grid.
+    Here ``dense`` (D, 3) (metres: the model's surface samples, or the observed points) is
+    thinned with a voxel of half the normal radius, FPFH is computed there
+    (`_oriented_fpfh`, normals away from the dense cloud's centroid) and every point of
+    ``points`` (P, 3) takes the descriptor of its nearest dense point. ``radii`` =
+    (normal, feature) radius as fractions of ``radius`` (the object radius: 0.12 / 0.3
+    are the RANSAC baseline's 0.06 / 0.15 of the diameter). Rotating both clouds changes
+    the result only through the voxel grid's alignment, as for the baseline.
+    """
     from scipy.spatial import cKDTree
 
-    from ..._o3d import o3d
+    check_shape(dense, "D 3", "dense")
+    check_shape(points, "P 3", "points")
+    r_n, r_f = float(radii[0]) * float(radius), float(radii[1]) * float(radius)
+    dense = np.asarray(dense, dtype=np.float64)
+    thin = voxel_downsample(dense, 0.5 * r_n)
+    thin = thin if len(thin) >= 16 else dense
+    f = _oriented_fpfh(thin, r_n, r_f, thin.mean(0))
+    return f[cKDTree(thin).query(np.asarray(points, dtype=np.float64))[1]]
 
-    r_n, r_f = float(radii[0]), float(radii[1])
-    pts = x.detach().cpu().double().numpy()
-    out = np.zeros(pts.shape[:2] + (33,), dtype=np.float32)
-    for b in range(len(pts)):
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[b]))
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=r_n, max_nn=30))
-        n = np.asarray(pcd.normals).copy()
-        sparse = cKDTree(pts[b]).query_ball_point(pts[b], r_n, return_length=True) < 4
-        if sparse.any():  # Open3D gives such points a fixed (0, 0, 1): take their 8 nearest instead
-            knn = o3d.geometry.PointCloud(pcd.points)
-            knn.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=8))
-            n[sparse] = np.asarray(knn.normals)[sparse]
-        n[np.einsum("ij,ij->i", n, pts[b]) < 0] *= -1.0
-        pcd.normals = o3d.utility.Vector3dVector(n)
-        f = o3d.pipelines.registration.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=r_f, max_nn=100))
-        out[b] = np.asarray(f.data).T
-    return torch.from_numpy(out).to(x.device)
+
+@dataclasses.dataclass(frozen=True)
+class DenseFeatures:
+    """Per-pair dense FPFH for networks with ``features: fpfh_dense`` (`dense_fpfh` on both
+    clouds; picklable, so DataLoader workers compute them beside the pair rendering)."""
+
+    radii: tuple[float, float] = (0.12, 0.3)
+
+    def __call__(self, source_dense, target_dense, source, target, radius: float):
+        return (dense_fpfh(source_dense, source, radius, self.radii),
+                dense_fpfh(target_dense, target, radius, self.radii))
+
+
+def dense_features_for(net_cfg: dict) -> DenseFeatures | None:
+    """The `DenseFeatures` a network config asks for (``features: fpfh_dense``), or None."""
+    if net_cfg.get("features") != "fpfh_dense":
+        return None
+    r = net_cfg.get("fpfh_radius", (0.12, 0.3))
+    return DenseFeatures((float(r[0]), float(r[1])))
 
 
 def init_weights(model, seed: int):
@@ -310,6 +370,7 @@ class LearnedRegistrar:
         self.voxel = float(pc.get("voxel", 0.035))
         self.refine = bool(cfg.get("icp_refine", False)) if refine is None else bool(refine)
         self.icp_distance = float(cfg.get("icp_distance", 0.1)) if icp_distance is None else float(icp_distance)
+        self.dense = dense_features_for(cfg)  # features: fpfh_dense reads FPFH off the input clouds
 
     def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
         import torch
@@ -321,10 +382,15 @@ class LearnedRegistrar:
             s, t, radius = resample_pair(src, tgt, self.n_src, self.n_tgt, self.voxel)
         if not radius > 0:
             raise InputError("source points all coincide: no shape to register")
+        feats = None
+        if self.dense is not None:
+            with timer("features"):
+                fs, ft = self.dense(src, tgt, s, t, radius)
+                feats = (torch.from_numpy(fs)[None].to(self.device), torch.from_numpy(ft)[None].to(self.device))
         with timer("network"):
             st = torch.from_numpy(s)[None].to(self.device)
             tt = torch.from_numpy(t)[None].to(self.device)
-            poses, conf = predict_poses(self.spec, self.model, st, tt)
+            poses, conf = predict_poses(self.spec, self.model, st, tt, feats)
         pose = poses[0]
         failed = not np.all(np.isfinite(pose))
         if failed:

@@ -120,7 +120,10 @@ def evaluate_pairs(spec, model, pairs: list[Pair], device: str = "cpu", batch_si
             chunk = pairs[i : i + batch_size]
             src = torch.from_numpy(np.stack([p.source for p in chunk])).to(device)
             tgt = torch.from_numpy(np.stack([p.target for p in chunk])).to(device)
-            preds.append(models.predict_poses(spec, model, src, tgt)[0])
+            feats = None
+            if chunk[0].features is not None:
+                feats = tuple(torch.from_numpy(np.stack([p.features[j] for p in chunk])).to(device) for j in (0, 1))
+            preds.append(models.predict_poses(spec, model, src, tgt, feats)[0])
     finally:
         model.train(was)
     pred = np.concatenate(preds)
@@ -227,6 +230,7 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     reg = dict(config.get("registration") or {})
     pcfg = PairConfig.from_config(reg.get("pairs"))
     ncfg = models.net_config(net, reg.get(net))
+    dense = models.dense_features_for(ncfg)  # features: fpfh_dense: FPFH of the dense clouds, made with each pair
     tcfg = train_config(reg.get("train"))
     device = pick_device(config.get("device", "auto"))
     set_threads(config.get("threads", 0))
@@ -254,8 +258,8 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         train_im, val_im = (set(x) for x in split_meshes(images, seed, float(tcfg["val_fraction"])))
         train_items = [it for it in items if (it.scene_id, it.im_id) in train_im]
         val_items = [it for it in items if (it.scene_id, it.im_id) in val_im]
-        train_ds = BopPairDataset(train_items, model_pts, pcfg, seed, split="train")
-        val_ds = BopPairDataset(val_items, model_pts, pcfg, seed, split="val")
+        train_ds = BopPairDataset(train_items, model_pts, pcfg, seed, split="train", features=dense)
+        val_ds = BopPairDataset(val_items, model_pts, pcfg, seed, split="val", features=dense)
         held_out = val_im != train_im  # False with fewer than 5 images: same instances, other subsets
         sizes = {"train_shapes": len({it.obj_id for it in train_items}),
                  "val_shapes": len({it.obj_id for it in val_items}) if held_out else 0,
@@ -265,8 +269,8 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         if meshes is None:
             meshes = load_training_meshes(data, int(tcfg["num_shapes"]), seed)
         train_meshes, val_meshes = split_meshes(list(meshes), seed, float(tcfg["val_fraction"]))
-        train_ds = PairDataset(train_meshes, pcfg, seed, split="train")
-        val_ds = PairDataset(val_meshes, pcfg, seed, split="val")
+        train_ds = PairDataset(train_meshes, pcfg, seed, split="train", features=dense)
+        val_ds = PairDataset(val_meshes, pcfg, seed, split="val", features=dense)
         sizes = {"train_shapes": len(train_meshes), "val_shapes": len(val_meshes) if val_meshes is not train_meshes else 0}
 
     model = models.init_weights(spec.build(ncfg), seed)
@@ -306,6 +310,9 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     val_file = out / "val_pairs.h5"
     if val_file.is_file():
         val_pairs = read_pairs(val_file)
+        if dense is not None and val_pairs[0].features is None:
+            raise InputError("validation pairs have no point features, but features: fpfh_dense needs them: "
+                             "this run folder was started with other features", val_file)
     else:
         val_pairs = [val_ds.pair(i) for i in range(int(tcfg["val_pairs"]))]
         write_pairs(val_file, val_pairs, {"seed": int(seed), "data": str(data)})
@@ -357,7 +364,10 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
             R = pose[:, :3, :3]
             t_n = models.normalise_pose(R, pose[:, :3, 3], n)
             gen = seeding.torch_generator(seed, "step", step)
-            value, stats = spec.loss(model, n.src, n.tgt, R, t_n, gen)
+            extra = {}
+            if "source_features" in batch:
+                extra["features"] = (batch["source_features"].to(device), batch["target_features"].to(device))
+            value, stats = spec.loss(model, n.src, n.tgt, R, t_n, gen, **extra)
             opt.zero_grad(set_to_none=True)
             if torch.isfinite(value):
                 value.backward()

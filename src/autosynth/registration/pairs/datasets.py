@@ -47,12 +47,16 @@ class _PairStream:
         import torch
 
         p = self.pair(i)
-        return {
+        item = {
             "source": torch.from_numpy(p.source),
             "target": torch.from_numpy(p.target),
             "pose": torch.from_numpy(p.pose),
             "scale": torch.tensor(p.info["scale"], dtype=torch.float64),
         }
+        if p.features is not None:  # features: fpfh_dense (made beside the pair, in the worker)
+            item["source_features"] = torch.from_numpy(p.features[0])
+            item["target_features"] = torch.from_numpy(p.features[1])
+        return item
 
 
 class PairDataset(_PairStream):
@@ -64,12 +68,15 @@ class PairDataset(_PairStream):
     indices at every step).
     """
 
-    def __init__(self, meshes: Sequence, cfg: PairConfig, seed: int, split: str = "train", length: int = 10**9):
+    def __init__(self, meshes: Sequence, cfg: PairConfig, seed: int, split: str = "train", length: int = 10**9,
+                 features=None):
         self.meshes = self._init_stream(meshes, "meshes", cfg, seed, split, length)
+        self.features = features
 
     def pair(self, i: int) -> Pair:
         m = int(i) % len(self.meshes)
-        return make_pair(self.meshes[m], seeding.rng(self.seed, self.split, int(i)), self.cfg, mesh_index=m)
+        return make_pair(self.meshes[m], seeding.rng(self.seed, self.split, int(i)), self.cfg, mesh_index=m,
+                         features=self.features)
 
 
 class BopPairDataset(_PairStream):
@@ -81,15 +88,19 @@ class BopPairDataset(_PairStream):
     """
 
     def __init__(self, items: Sequence[BopItem], model_points: dict[int, np.ndarray], cfg: PairConfig, seed: int,
-                 split: str = "train", length: int = 10**9):
+                 split: str = "train", length: int = 10**9, features=None):
         self.items = self._init_stream(items, "BOP instances", cfg, seed, split, length)
         self.model_points = dict(model_points)
+        self.features = features
 
     def pair(self, i: int) -> Pair:
         it = self.items[int(i) % len(self.items)]
         src, tgt, radius = resample_pair(self.model_points[it.obj_id], it.observed, self.cfg.source_points,
                                          self.cfg.target_points, self.cfg.voxel,
                                          seed=seeding.derive_int(self.seed, self.split, int(i)))
+        feats = None
+        if self.features is not None:
+            feats = tuple(f.astype(np.float32) for f in self.features(self.model_points[it.obj_id], it.observed, src, tgt, radius))
         return Pair(source=src, target=tgt, pose=np.array(it.pose, dtype=np.float64),
                     info={"scale": float(radius), "visible": int(len(it.observed)), "mesh_index": int(it.obj_id),
-                          "scene_id": it.scene_id, "im_id": it.im_id, "gt_id": it.gt_id})
+                          "scene_id": it.scene_id, "im_id": it.im_id, "gt_id": it.gt_id}, features=feats)

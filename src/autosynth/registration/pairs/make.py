@@ -126,31 +126,41 @@ class Pair:
         pose: (4, 4) float64 ``T_target_from_source`` (= ``T_cam_from_obj``).
         info: scalars: ``scale`` (object radius, m), ``visible`` (back-projected pixels),
             ``mesh_index``.
+        features: None, or (source (N, F), target (M, F)) float32 point features computed
+            on the dense clouds (networks with ``features: fpfh_dense``, `models.DenseFeatures`).
     """
 
     source: np.ndarray
     target: np.ndarray
     pose: np.ndarray
     info: dict[str, Any] = dataclasses.field(default_factory=dict)
+    features: tuple[np.ndarray, np.ndarray] | None = None
 
 
-def sample_source(mesh, n: int, dense: int, voxel: float, rng: np.random.Generator) -> np.ndarray:
-    """(n, 3) float64 points uniform on the whole surface of ``mesh``."""
+def sample_source(mesh, n: int, dense: int, voxel: float, rng: np.random.Generator, with_dense: bool = False):
+    """(n, 3) float64 points uniform on the whole surface of ``mesh`` (and, with
+    ``with_dense``, the ``dense`` surface samples they were thinned from)."""
     import trimesh
 
     pts, _ = trimesh.sample.sample_surface(mesh, max(int(dense), n), seed=rng)
     pts = np.asarray(pts, dtype=np.float64)
     down = voxel_downsample(pts, voxel)
-    return subsample(down if len(down) >= n else pts, n, rng)
+    out = subsample(down if len(down) >= n else pts, n, rng)
+    return (out, pts) if with_dense else out
 
 
-def make_pair(mesh, rng: np.random.Generator, cfg: PairConfig, max_tries: int = 20, mesh_index: int = -1) -> Pair:
+def make_pair(mesh, rng: np.random.Generator, cfg: PairConfig, max_tries: int = 20, mesh_index: int = -1,
+              features=None) -> Pair:
     """One pair (full source, rendered partial target, pose) from a unit-sphere mesh.
 
     Args:
         mesh: `trimesh.Trimesh`, centred and inside the unit sphere (`normalize_mesh`).
         rng: the only source of randomness.
         cfg: sizes and ranges.
+        features: None, or a callable ``(source_dense, target_dense, source, target,
+            radius) -> (fs, ft)`` (`models.DenseFeatures`) filling `Pair.features` from the
+            dense clouds: the ``source_dense`` surface samples and at most as many of the
+            noisy observed points (a seeded subset, as `autosynth.bop.BopDataset` keeps at test time).
     Raises:
         InputError when no pose in ``max_tries`` shows ``cfg.min_visible`` pixels.
     """
@@ -189,10 +199,17 @@ def make_pair(mesh, rng: np.random.Generator, cfg: PairConfig, max_tries: int = 
         pad = 0.1 * (hi - lo) + 1e-6
         idx = rng.choice(cfg.target_points, size=n_out, replace=False)
         target[idx] = rng.uniform(lo - pad, hi + pad, size=(n_out, 3))
-    source = sample_source(scaled, cfg.source_points, cfg.source_dense, cfg.voxel * r, rng)
+    if features is None:
+        source = sample_source(scaled, cfg.source_points, cfg.source_dense, cfg.voxel * r, rng)
+        feats = None
+    else:
+        source, source_dense = sample_source(scaled, cfg.source_points, cfg.source_dense, cfg.voxel * r, rng, with_dense=True)
+        target_dense = subsample(pts, min(len(pts), cfg.source_dense), rng)
+        feats = tuple(f.astype(np.float32) for f in features(source_dense, target_dense, source, target, r))
     return Pair(
         source=source.astype(np.float32),
         target=target.astype(np.float32),
         pose=T,
         info={"scale": float(r), "visible": int(visible), "mesh_index": int(mesh_index)},
+        features=feats,
     )

@@ -1,0 +1,137 @@
+"""BPNet with ``features: fpfh_dense``: FPFH of the dense clouds read at the network's
+points, the residual FPFH score, pairs and checkpoints that carry the features, and a
+registrar that recovers an arbitrary pose of a real scanned object."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from autosynth.registration.learned import bpnet, models
+from autosynth.registration.pairs.cache import read_pairs, write_pairs
+from autosynth.registration.pairs.datasets import PairDataset
+from autosynth.registration.pairs.make import PairConfig
+
+SMALL = {"k": 6, "widths": [8, 8, 16, 16], "embedding": 16, "heads": 2, "ff": 32, "sinkhorn_iters": 10,
+         "match_radius": 0.2, "features": "fpfh_dense", "fpfh_radius": [0.12, 0.3]}
+
+
+def _surface(n, seed):
+    import trimesh
+
+    return np.asarray(trimesh.sample.sample_surface(trimesh.creation.torus(1.0, 0.4), n, seed=seed)[0])
+
+
+def test_dense_fpfh_is_read_off_the_dense_cloud_and_rotation_invariant():
+    dense = _surface(2000, 0)
+    pts = dense[::10]
+    f = models.dense_fpfh(dense, pts, 1.4, (0.12, 0.3))
+    assert f.shape == (200, 33) and f.dtype == np.float32
+    # the 200 points alone give other (sparser, noisier) histograms: the dense cloud is used
+    assert np.abs(f - models.dense_fpfh(pts, pts, 1.4, (0.12, 0.3))).max() > 5.0
+    # rotation changes a descriptor far less than descriptors differ between points (only the
+    # axis-aligned thinning grid moves with the pose; the classical baseline thins the same way)
+    spread = np.linalg.norm(f[:, None] - f[None], axis=2).mean()
+    for seed in range(3):
+        R = Rotation.random(random_state=seed).as_matrix()
+        g = models.dense_fpfh(dense @ R.T, pts @ R.T, 1.4, (0.12, 0.3))
+        assert np.linalg.norm(f - g, axis=1).mean() < 0.4 * spread
+    np.testing.assert_array_equal(models.dense_fpfh(dense, pts, 1.4, (0.12, 0.3)), f)
+
+
+def test_untrained_network_scores_by_fpfh_alone_and_needs_the_features():
+    torch.manual_seed(0)
+    net = bpnet.build(SMALL).double().eval()
+    g = torch.Generator().manual_seed(1)
+    src = torch.randn(2, 30, 3, generator=g, dtype=torch.float64)
+    tgt = torch.randn(2, 20, 3, generator=g, dtype=torch.float64)
+    feats = (torch.rand(2, 30, 33, generator=g, dtype=torch.float64), torch.rand(2, 20, 33, generator=g, dtype=torch.float64))
+    with torch.no_grad():
+        a = net(src, tgt, feats)
+        other = copy.deepcopy(net)
+        for name, p in other.named_parameters():
+            if name not in ("gain", "log_beta"):
+                p.add_(torch.randn_like(p))
+        b = other(src, tgt, feats)
+        net.gain.fill_(1.0)
+        c = net(src, tgt, feats)
+    torch.testing.assert_close(b, a)  # gain 0: the learned path does not move the scores yet
+    assert (c - a).abs().max() > 1e-3  # ... and it does once the gain is non-zero
+    with pytest.raises(ValueError, match="fpfh_dense needs the point features"):
+        net(src, tgt)
+
+
+def test_fast_form_equals_reference_with_dense_features():
+    torch.manual_seed(0)
+    fast = bpnet.build(SMALL).double()
+    with torch.no_grad():
+        fast.gain.fill_(0.7)
+    ref = copy.deepcopy(fast)
+    ref.set_naive(True)
+    g = torch.Generator().manual_seed(2)
+    src = torch.randn(2, 25, 3, generator=g, dtype=torch.float64)
+    tgt = torch.randn(2, 18, 3, generator=g, dtype=torch.float64)
+    feats = (torch.rand(2, 25, 33, generator=g, dtype=torch.float64) * 50, torch.rand(2, 18, 33, generator=g, dtype=torch.float64) * 50)
+    w = torch.randn(2, 26, 19, generator=g, dtype=torch.float64)
+    outs = []
+    for net in (ref, fast):
+        out = net(src, tgt, feats)
+        (out * w).sum().backward()
+        outs.append((out.detach(), {k: p.grad for k, p in net.named_parameters()}))
+    torch.testing.assert_close(outs[1][0], outs[0][0], atol=1e-9, rtol=0)
+    for k in outs[0][1]:
+        torch.testing.assert_close(outs[1][1][k], outs[0][1][k], atol=1e-8, rtol=1e-7, msg=k)
+
+
+def test_pairs_carry_features_deterministically_and_through_the_cache(tmp_path):
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(2)
+    mesh.vertices *= 0.9
+    cfg = PairConfig(source_points=64, target_points=48, source_dense=512, image_size=96, min_visible=32)
+    dense = models.DenseFeatures((0.12, 0.3))
+    ds = PairDataset([mesh, trimesh.creation.capsule(1.0, 0.4).apply_scale(0.6)], cfg, seed=3, features=dense)
+    a, b = ds[1], ds[1]
+    assert a["source_features"].shape == (64, 33) and a["target_features"].shape == (48, 33)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    plain = PairDataset([mesh], cfg, seed=3)[0]
+    assert "source_features" not in plain
+    pairs = [ds.pair(i) for i in range(3)]
+    back = read_pairs(write_pairs(tmp_path / "p.h5", pairs))
+    for p, q in zip(pairs, back):
+        np.testing.assert_array_equal(p.features[0], q.features[0])
+        np.testing.assert_array_equal(p.features[1], q.features[1])
+
+
+def test_registrar_with_dense_features_recovers_an_arbitrary_pose_of_a_real_scan(tmp_path, data_dir):
+    """The untrained residual network is FPFH matching + Sinkhorn + RANSAC + ICP: on the
+    real LM-O ape model under a large rotation it must find the pose."""
+    from autosynth.geometry.meshio import load_object
+
+    obj = load_object(data_dir / "bop_lmo" / "models" / "obj_000001.ply", normalize=False)  # millimetres
+    import trimesh
+
+    pts = np.asarray(trimesh.sample.sample_surface(obj.mesh, 4000, seed=0)[0]) / 1000.0
+    rng = np.random.default_rng(0)
+    source = pts[rng.choice(len(pts), 1024, replace=False)]
+    R = Rotation.from_rotvec([0.0, 2.5, 1.0]).as_matrix()  # 155 degrees
+    t = np.array([0.05, -0.02, 0.6])
+    seen = pts[pts @ np.array([0.0, 0.0, 1.0]) > np.median(pts[:, 2])]  # one half: a partial view
+    target = seen[rng.choice(len(seen), 900, replace=False)] @ R.T + t
+    cfg = models.net_config("bpnet", {"k": 10, "widths": [16, 16, 32, 32], "embedding": 32, "heads": 2, "ff": 64,
+                                      "features": "fpfh_dense", "fpfh_radius": [0.12, 0.3], "pose": "ransac",
+                                      "icp_refine": True})
+    torch.manual_seed(0)
+    net = bpnet.build(cfg)
+    ck = tmp_path / "net.pt"
+    models.save_checkpoint(ck, net="bpnet", net_cfg=cfg, pair_cfg={"source_points": 256, "target_points": 192, "voxel": 0.08},
+                           model=net)
+    reg = models.load_registrar(ck, expect="bpnet", device="cpu")
+    res = reg.register(source, target)
+    T = res.pose
+    ang = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3].T @ R) - 1) / 2, -1, 1)))
+    assert ang < 5.0 and np.linalg.norm(T[:3, 3] - t) < 0.01, (ang, T[:3, 3] - t)
+    assert "features" in res.timings
