@@ -1,4 +1,4 @@
-"""Does the cheap fitness rank policies like a longer-trained surrogate? (issue 17)
+"""Does the cheap fitness rank policies like a longer-trained surrogate?
 
 The surrogate trains with constant-learning-rate Adam and a batch stream fixed by the
 trial seed, so iteration t of a long run is the same computation as the end of a

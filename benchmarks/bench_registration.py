@@ -49,9 +49,9 @@ def _rss_mb() -> float:
 def _meshes():
     import trimesh
 
-    from autosynth.registration.pairs.meshes import normalize_mesh
+    from autosynth.registration.pairs.meshes import normalise_mesh
 
-    return [normalize_mesh(m) for m in (trimesh.creation.box(extents=(1.0, 0.6, 0.3)), trimesh.creation.cone(0.5, 1.0),
+    return [normalise_mesh(m) for m in (trimesh.creation.box(extents=(1.0, 0.6, 0.3)), trimesh.creation.cone(0.5, 1.0),
                                         trimesh.creation.torus(1.0, 0.3), trimesh.creation.icosphere(2))]
 
 

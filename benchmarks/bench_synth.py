@@ -29,7 +29,7 @@ import numpy as np
 import trimesh
 
 from autosynth import seeding
-from autosynth.geometry.sampling import normalize_unit_sphere
+from autosynth.geometry.sampling import normalise_unit_sphere
 from autosynth.geometry.transforms import Transform
 from autosynth.io import provenance, relative_paths, write_json
 from autosynth.policy import Policy
@@ -85,7 +85,7 @@ def naive_shape(spec: dict, n: int, rng: np.random.Generator) -> np.ndarray:
         m.apply_transform(Transform.from_dict(p).matrix)
         parts.append(m)
     mesh = trimesh.util.concatenate(parts)
-    c, s = normalize_unit_sphere(mesh.vertices)
+    c, s = normalise_unit_sphere(mesh.vertices)
     pts, _ = trimesh.sample.sample_surface(mesh, n, seed=rng)
     return ((pts - c) / s).astype(np.float32)
 

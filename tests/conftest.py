@@ -53,7 +53,7 @@ def run_cli(*args: str, cwd: str | os.PathLike | None = None, timeout: float = 6
     )
 
 
-# ---- evaluation (issue 6): a tiny BOP dataset rendered from the real LM-O models ----------
+# ---- evaluation: a tiny BOP dataset rendered from the real LM-O models ----------
 @pytest.fixture(scope="session")
 def bop_scenes(tmp_path_factory, data_dir):
     """A BOP root holding ``lmo``: 1 scene x 2 images, 320 x 240, exact depth, one occluder."""

@@ -1,4 +1,4 @@
-"""Bad input that used to slip through (issue 15): each case exits 2 with a message that
+"""Bad input that used to slip through: each case exits 2 with a message that
 names the file and the problem, and leaves no output behind."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The statistics and stage bookkeeping of benchmarks/bench_fidelity.py (issue 17)."""
+"""The statistics and stage bookkeeping of benchmarks/bench_fidelity.py."""
 
 from __future__ import annotations
 

@@ -111,7 +111,7 @@ def test_registrar_with_dense_features_recovers_an_arbitrary_pose_of_a_real_scan
     real LM-O ape model under a large rotation it must find the pose."""
     from autosynth.geometry.meshio import load_object
 
-    obj = load_object(data_dir / "bop_lmo" / "models" / "obj_000001.ply", normalize=False)  # millimetres
+    obj = load_object(data_dir / "bop_lmo" / "models" / "obj_000001.ply", normalise=False)  # millimetres
     import trimesh
 
     pts = np.asarray(trimesh.sample.sample_surface(obj.mesh, 4000, seed=0)[0]) / 1000.0

@@ -176,12 +176,12 @@ def test_smoke_training_with_full_rotations_lowers_the_loss(tmp_path):
 
     from autosynth.config import load_preset
     from autosynth.registration.learned.train import train
-    from autosynth.registration.pairs.meshes import normalize_mesh
+    from autosynth.registration.pairs.meshes import normalise_mesh
 
     cfg = load_preset("smoke", ["registration.pairs.max_rotation_deg=180", "registration.train.iterations=120",
                                 "registration.train.log_every=10", "registration.train.val_every=120",
                                 "registration.train.workers=0", "registration.bpnet.features=fpfh"])
-    meshes = [normalize_mesh(m) for m in (trimesh.creation.box(extents=(1.0, 0.6, 0.3)),
+    meshes = [normalise_mesh(m) for m in (trimesh.creation.box(extents=(1.0, 0.6, 0.3)),
                                           trimesh.creation.cone(0.5, 1.0), trimesh.creation.torus(1.0, 0.3))]
     out = train("bpnet", "meshes", cfg, tmp_path / "run", seed=0, progress=False, meshes=meshes)
     with open(out / "log.csv") as fh:

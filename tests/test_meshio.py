@@ -8,7 +8,7 @@ import trimesh
 
 from autosynth._o3d import o3d
 from autosynth.errors import InputError
-from autosynth.geometry.meshio import load_object, normalize_unit_sphere
+from autosynth.geometry.meshio import load_object, normalise_unit_sphere
 
 
 def _check_normalised(o):
@@ -28,7 +28,7 @@ def test_real_files(data_dir, rel, is_mesh):
     _check_normalised(o)
     if is_mesh:
         np.testing.assert_allclose(o.mesh.vertices, o.points)
-    raw = load_object(data_dir / rel, normalize=False)
+    raw = load_object(data_dir / rel, normalise=False)
     np.testing.assert_allclose(raw.points, o.points * o.scale + o.centre, atol=1e-9)
     assert load_object(f"data:{rel}").points.shape == o.points.shape
 
@@ -53,7 +53,7 @@ def test_mesh_formats(tmp_path, box_mesh, ext):
 
 def test_cloud_formats(tmp_path):
     x = np.random.default_rng(0).normal(size=(300, 3)) * [1, 2, 3] + 5
-    ref = normalize_unit_sphere(x)
+    ref = normalise_unit_sphere(x)
     f_npy = tmp_path / "c.npy"
     np.save(f_npy, x)
     f_xyz = tmp_path / "c.xyz"

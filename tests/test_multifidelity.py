@@ -1,4 +1,4 @@
-"""The multi-fidelity schedule of the evolution (search.rungs, search.eta; issue 17):
+"""The multi-fidelity schedule of the evolution (search.rungs, search.eta):
 promotion order, same-fidelity tournaments, replay, and the runner's checkpoints."""
 
 from __future__ import annotations

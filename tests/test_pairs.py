@@ -12,7 +12,7 @@ from autosynth.geometry.rotations import random_rotation
 from autosynth.registration.pairs.cache import read_pairs, write_pairs
 from autosynth.registration.pairs.datasets import PairDataset
 from autosynth.registration.pairs.make import PairConfig, make_pair
-from autosynth.registration.pairs.meshes import load_training_meshes, normalize_mesh
+from autosynth.registration.pairs.meshes import load_training_meshes, normalise_mesh
 from autosynth.registration.sampling import voxel_downsample
 
 CFG = PairConfig(source_points=128, target_points=96, image_size=128, voxel=0.05, source_dense=1024)
@@ -20,10 +20,10 @@ CFG = PairConfig(source_points=128, target_points=96, image_size=128, voxel=0.05
 
 def _meshes():
     return [
-        normalize_mesh(trimesh.creation.box(extents=(1.0, 0.6, 0.3))),
-        normalize_mesh(trimesh.creation.icosphere(subdivisions=2)),
-        normalize_mesh(trimesh.creation.cylinder(radius=0.3, height=1.0, sections=24)),
-        normalize_mesh(trimesh.creation.torus(1.0, 0.3)),
+        normalise_mesh(trimesh.creation.box(extents=(1.0, 0.6, 0.3))),
+        normalise_mesh(trimesh.creation.icosphere(subdivisions=2)),
+        normalise_mesh(trimesh.creation.cylinder(radius=0.3, height=1.0, sections=24)),
+        normalise_mesh(trimesh.creation.torus(1.0, 0.3)),
     ]
 
 
@@ -127,7 +127,7 @@ def test_noise_and_outliers():
     """
     from scipy import stats
 
-    mesh = normalize_mesh(trimesh.creation.box(extents=(1.0, 0.6, 0.3)))
+    mesh = normalise_mesh(trimesh.creation.box(extents=(1.0, 0.6, 0.3)))
     sigma, n = 1e-4, 2000
     base = dict(source_points=64, target_points=n, image_size=256, voxel=0.0, source_dense=256,
                 object_size=(0.1, 0.1), image_fill=(0.6, 0.6), noise_std=sigma)

@@ -13,7 +13,7 @@ from scipy.stats import chisquare
 
 from autosynth.errors import InputError
 from autosynth.geometry.primitives import get_primitive, point_triangle_distance
-from autosynth.geometry.sampling import normalize_unit_sphere, sample_triangles, sample_triangles_naive, triangle_areas
+from autosynth.geometry.sampling import normalise_unit_sphere, sample_triangles, sample_triangles_naive, triangle_areas
 from autosynth.geometry.transforms import Transform, transform_plane
 from autosynth.policy import Policy, SearchSpace
 from autosynth.seeding import rng
@@ -121,7 +121,7 @@ def test_boolean_union_mesh_is_closed_outer_surface():
     # boolean surface points are not inside either primitive
     pts = sample_points(spec, 2000, rng(4), union="boolean")
     assert pts.shape == (2000, 3)
-    c, s = normalize_unit_sphere(np.vstack([get_primitive("cuboid").mesh.vertices,
+    c, s = normalise_unit_sphere(np.vstack([get_primitive("cuboid").mesh.vertices,
                                             get_primitive("sphere").mesh.vertices + [0.4, 0, 0]]))
     world = pts * s + c
     inner = np.minimum(get_primitive("cuboid").sdf(world), get_primitive("sphere").sdf(world - [0.4, 0, 0]))
@@ -157,7 +157,7 @@ def test_point_path_area_uniform_on_stretched_cube():
     spec = _spec([{"type": "cuboid", "stretch": st}])
     n = 20000
     pts = sample_points(spec, n, rng(7))
-    c, s = normalize_unit_sphere(get_primitive("cuboid").mesh.vertices * st)
+    c, s = normalise_unit_sphere(get_primitive("cuboid").mesh.vertices * st)
     w = pts * s + c
     half = np.array(st) / 2
     face_axis = np.argmax(np.abs(w) / half, axis=1)
@@ -186,8 +186,8 @@ def test_truncated_point_path_matches_mesh_path(name):
     ref2 = sample_points_mesh(spec, N, rng(10, name))
     assert chamfer(pts, ref) < 1.5 * chamfer(ref, ref2) + 1e-5
     # the cutting plane in the normalised frame
-    mesh = build_mesh(spec, normalize=False)
-    c, s = normalize_unit_sphere(mesh.vertices)
+    mesh = build_mesh(spec, normalise=False)
+    c, s = normalise_unit_sphere(mesh.vertices)
     tr = Transform.from_dict(p)
     nw, ow = transform_plane(tr.linear, tr.t, n_l, 0.12)
     on = (ow - nw @ c) / s
@@ -353,8 +353,8 @@ def test_area_fractions_per_primitive_match_mesh_path():
          "truncation": {"normal": n_l.tolist(), "offset": 0.1}},
     ]
     spec = _spec(prims)
-    mesh = build_mesh(spec, normalize=False)
-    c, s = normalize_unit_sphere(mesh.vertices)
+    mesh = build_mesh(spec, normalise=False)
+    c, s = normalise_unit_sphere(mesh.vertices)
 
     def label(pts):
         world = pts.astype(float) * s + c
@@ -379,8 +379,8 @@ def test_surface_normals_are_outward():
     spec = _spec([{"type": "sphere", "stretch": [1.5, 1.0, 0.7], "rotvec": [0.3, 0.2, 0.1]}])
     pts, nrm = sample_points(spec, 3000, rng(30), normals=True)
     tr = Transform.from_dict(spec["primitives"][0])
-    mesh = build_mesh(spec, normalize=False)
-    c, s = normalize_unit_sphere(mesh.vertices)
+    mesh = build_mesh(spec, normalise=False)
+    c, s = normalise_unit_sphere(mesh.vertices)
     world = pts.astype(float) * s + c
     # moving along the normal leaves the (ellipsoid) primitive
     f = get_primitive("sphere").sdf

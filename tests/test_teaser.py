@@ -175,7 +175,7 @@ def _mirror_case(seed):
 def test_mirror_clique_is_rejected_and_the_rigid_one_found():
     # Pairwise distances cannot tell a reflection from a rotation: the maximum clique is
     # the 40 mirrored matches, which plain TEASER++ (max_cliques=1) then cannot fit.
-    # Found on the LM-O ape, whose FPFH matches include such a mirror set (issue 16).
+    # Found on the LM-O ape, whose FPFH matches include such a mirror set.
     for seed in range(3):
         a, b, T, d = _mirror_case(seed)
         plain = TE.solve_correspondences(a, b, 0.01 * d, max_cliques=1)
@@ -254,7 +254,7 @@ def test_factory_validates_parameters():
 
 @pytest.mark.slow
 def test_depth_views_as_ransac():
-    # issue 16: on camera depth views of the ape plain TEASER++ with mutual matches
+    # on camera depth views of the ape plain TEASER++ with mutual matches
     # recovered 4/10 where RANSAC on the same FPFH recovered 10/10; with RANSAC's
     # putative set, its voxel and the mirror-clique rejection: 9/10 (10 views, bench_global)
     ok = 0

@@ -16,12 +16,12 @@ from autosynth.registration.learned import models
 from autosynth.registration.learned.train import evaluate_pairs, pose_metrics, train
 from autosynth.registration.pairs.datasets import PairDataset
 from autosynth.registration.pairs.make import PairConfig
-from autosynth.registration.pairs.meshes import normalize_mesh
+from autosynth.registration.pairs.meshes import normalise_mesh
 
 
 def _meshes():
-    return [normalize_mesh(trimesh.creation.box(extents=(1.0, 0.6, 0.3))), normalize_mesh(trimesh.creation.cone(0.5, 1.0)),
-            normalize_mesh(trimesh.creation.cylinder(0.3, 1.0, sections=16))]
+    return [normalise_mesh(trimesh.creation.box(extents=(1.0, 0.6, 0.3))), normalise_mesh(trimesh.creation.cone(0.5, 1.0)),
+            normalise_mesh(trimesh.creation.cylinder(0.3, 1.0, sections=16))]
 
 
 def _cfg(iterations=4, **extra):

@@ -51,7 +51,7 @@ def check_not_degenerate(points: np.ndarray, path: str | os.PathLike) -> None:
 def load_target_points(path: str | os.PathLike, points: int, rng: np.random.Generator,
                        _obj=None) -> np.ndarray:
     """One normalised sample of ``points`` points (points, 3) float64 of the object."""
-    obj = _obj if _obj is not None else load_object(path, normalize=True)
+    obj = _obj if _obj is not None else load_object(path, normalise=True)
     if obj.mesh is not None:
         tris = np.asarray(obj.mesh.vertices, dtype=np.float64)[np.asarray(obj.mesh.faces)]
         try:
@@ -110,9 +110,9 @@ def _make_target_cached(path: str, stamp, rotations: int, points: int, seed: int
         files = object_files(path)
         if not files:
             raise InputError("target folder holds no mesh or point-cloud file", path)
-        objs = [load_object(f, normalize=True) for f in files]
+        objs = [load_object(f, normalise=True) for f in files]
     else:
-        objs = [load_object(path, normalize=True)]
+        objs = [load_object(path, normalise=True)]
     for obj in objs:
         check_not_degenerate(obj.points if obj.mesh is None else obj.mesh.vertices, obj.path)
     rot = random_rotations(rotations, seeding.rng(seed, "target", "rotations"))

@@ -25,7 +25,7 @@ def read_cloud(path: Path, what: str) -> np.ndarray:
     from ..errors import InputError
     from ..geometry.meshio import load_object
 
-    obj = load_object(path, normalize=False)
+    obj = load_object(path, normalise=False)
     pts = np.asarray(obj.points, dtype=np.float64)
     if len(pts) < MIN_POINTS:
         raise InputError(f"{what} has {len(pts)} points, at least {MIN_POINTS} needed", obj.path)

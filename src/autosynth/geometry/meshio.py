@@ -4,7 +4,7 @@ Meshes: PLY, OBJ, OFF, STL (trimesh). Point clouds: PLY without faces, PCD and P
 (Open3D), XYZ (text, first three columns), NPY ((n, 3) or (n, >=3) array, no pickle).
 Every problem (missing file, unknown extension, unparsable content, no vertices,
 NaN/inf coordinates, degenerate extent) raises `InputError` naming the file.
-With ``normalize=True`` the object is centred and scaled into the unit sphere exactly
+With ``normalise=True`` the object is centred and scaled into the unit sphere exactly
 as synthetic shapes are (bounding-box centre, largest distance -> 1).
 """
 
@@ -18,7 +18,7 @@ import numpy as np
 import trimesh
 
 from ..errors import InputError
-from .sampling import normalize_unit_sphere as _normalize
+from .sampling import normalise_unit_sphere as _normalise
 
 MESH_EXTS = (".ply", ".obj", ".off", ".stl")
 CLOUD_EXTS = (".ply", ".pcd", ".xyz", ".pts", ".npy")
@@ -47,9 +47,9 @@ class LoadedObject:
         return self.mesh is not None
 
 
-def normalize_unit_sphere(x: np.ndarray) -> tuple[np.ndarray, float]:
+def normalise_unit_sphere(x: np.ndarray) -> tuple[np.ndarray, float]:
     """``(centre, scale)`` so that ``(x - centre) / scale`` fits the unit sphere (max norm 1)."""
-    return _normalize(x)
+    return _normalise(x)
 
 
 _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
@@ -231,12 +231,12 @@ def check_input_file(p: Path, what: str = "file") -> None:
         raise InputError(f"{what} is not readable (permission denied)", p)
 
 
-def load_object(path: str | os.PathLike, normalize: bool = True) -> LoadedObject:
+def load_object(path: str | os.PathLike, normalise: bool = True) -> LoadedObject:
     """Load a mesh (PLY, OBJ, OFF, STL) or a point cloud (PLY, PCD, XYZ, PTS, NPY), validated.
 
     Args:
         path: the file; ``data:REL`` paths resolve into the shared data folder.
-        normalize: centre (bounding-box centre) and scale into the unit sphere.
+        normalise: centre (bounding-box centre) and scale into the unit sphere.
     Raises:
         InputError: missing/unreadable/corrupt file, unknown extension, no points, NaN or
             inf coordinates, all points equal.
@@ -273,9 +273,9 @@ def load_object(path: str | os.PathLike, normalize: bool = True) -> LoadedObject
         if faces.min() < 0 or faces.max() >= len(pts):
             raise InputError("face indices out of range", p)
     centre, scale = np.zeros(3), 1.0
-    if normalize:
+    if normalise:
         try:
-            centre, scale = normalize_unit_sphere(pts if mesh is None else pts[np.unique(mesh.faces)])
+            centre, scale = normalise_unit_sphere(pts if mesh is None else pts[np.unique(mesh.faces)])
         except ValueError as e:
             raise InputError(f"cannot normalise: {e}", p) from None
         pts = (pts - centre) / scale

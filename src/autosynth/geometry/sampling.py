@@ -67,7 +67,7 @@ def sample_triangles_naive(tris: np.ndarray, n: int, rng: np.random.Generator) -
     return np.array(pts).reshape(-1, 3), np.array(ids, dtype=np.int64)
 
 
-def normalize_unit_sphere(x: np.ndarray) -> tuple[np.ndarray, float]:
+def normalise_unit_sphere(x: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre and scale that map ``x`` (n, 3) into the unit sphere.
 
     The centre is the bounding-box centre and the scale the largest distance of a point

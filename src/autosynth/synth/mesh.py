@@ -19,12 +19,12 @@ from ..errors import InputError
 from ..geometry.compose import UNIONS, truncate_mesh
 from ..geometry.compose import union as union_meshes
 from ..geometry.primitives import get_primitive
-from ..geometry.sampling import normalize_unit_sphere
+from ..geometry.sampling import normalise_unit_sphere
 from ..geometry.transforms import Transform
 from .spec import check_spec
 
 
-def build_mesh(spec: Mapping[str, Any] | str, union: str = "fast", normalize: bool = True) -> trimesh.Trimesh:
+def build_mesh(spec: Mapping[str, Any] | str, union: str = "fast", normalise: bool = True) -> trimesh.Trimesh:
     """The mesh of a spec: truncate (capped), transform (eq. 2), union, normalise.
 
     Deterministic: the same spec always gives the same mesh. The spec is stored in
@@ -33,7 +33,7 @@ def build_mesh(spec: Mapping[str, Any] | str, union: str = "fast", normalize: bo
     Args:
         spec: a shape spec (dict or JSON text).
         union: ``"fast"`` (merge, the paper's) or ``"boolean"`` (manifold3d).
-        normalize: centre and scale into the unit sphere.
+        normalise: centre and scale into the unit sphere.
     """
     spec = check_spec(spec)
     if union not in UNIONS:
@@ -50,9 +50,9 @@ def build_mesh(spec: Mapping[str, Any] | str, union: str = "fast", normalize: bo
     if not parts:
         raise InputError("shape spec yields an empty shape (every primitive cut away)")
     out = union_meshes(parts, union)
-    if normalize:
+    if normalise:
         used = np.unique(out.faces)
-        c, s = normalize_unit_sphere(out.vertices[used])
+        c, s = normalise_unit_sphere(out.vertices[used])
         out.apply_translation(-c)
         out.apply_scale(1.0 / s)
     out.metadata["autosynth_spec"] = json.dumps(spec)

@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.compose import UNIONS
 from ..geometry.primitives import get_primitive
-from ..geometry.sampling import normalize_unit_sphere
+from ..geometry.sampling import normalise_unit_sphere
 from ..geometry.transforms import Transform, transform_plane
 from .mesh import sample_points_mesh
 from .spec import check_spec
@@ -151,7 +151,7 @@ def _plan(spec: dict[str, Any]) -> tuple[list, np.ndarray, np.ndarray, float]:
         raise InputError("shape spec yields an empty shape (every primitive cut away)")
     groups = surfaces + caps
     areas = np.array([g.cum[-1] for g in surfaces] + [c.size[0] * c.size[1] for c in caps])
-    c, sc = normalize_unit_sphere(np.concatenate(norm_pts, axis=0))
+    c, sc = normalise_unit_sphere(np.concatenate(norm_pts, axis=0))
     return groups, areas, c, sc
 
 

@@ -22,7 +22,7 @@ Pipeline of `Teaser.register(source, target)`:
    adaptive voting (exact 1D TLS over the interval arrangement), bound ``beta``;
 6. mirror cliques (not in TEASER++): pairwise distances do not tell a reflection from a
    rotation, and on objects with a near symmetry plane the maximum clique of FPFH
-   matches is often a mirror-image matching that no rotation fits (issue 16). When fewer
+   matches is often a mirror-image matching that no rotation fits. When fewer
    than ``rigid_fraction`` of the clique survive stages 4-5, its other members are removed
    and the clique search repeated (at most ``max_cliques`` searches); each search's pose is
    refined by ICP and the one explaining most of the target is kept. ``max_cliques=1``,
@@ -431,7 +431,7 @@ class Teaser:
         max_cliques, rigid_fraction: mirror-clique rejection (module docstring, stage 6);
             defaults 8 and 0.8; ``max_cliques=1`` = plain TEASER++.
         spacing_floor: the voxel is at least this x the source's median point spacing
-            (default 0 = off, the voxel RANSAC uses; 2.5 before issue 16).
+            (default 0 = off, the voxel RANSAC uses; 2.5 in the first version).
         min_inliers: a maximum clique smaller than this gives ``failed=True`` (default 5).
         gnc_factor, max_iterations: GNC schedule.
         icp: refine with Open3D point-to-plane ICP on the full-resolution source (default

@@ -1,7 +1,7 @@
 """One registration training pair: full model cloud, rendered partial view, ground-truth pose.
 
 A pair is made from one mesh (a synthetic shape, a ModelNet-style mesh, a real object
-model, normalised by `meshes.normalize_mesh`) the way BPNet makes its training data:
+model, normalised by `meshes.normalise_mesh`) the way BPNet makes its training data:
 
 * the mesh is centred (bounding-box centre) and scaled to the unit sphere, then scaled
   to an object size drawn from ``object_size`` (diameter in metres, default 0.05-0.3 m,
@@ -154,7 +154,7 @@ def make_pair(mesh, rng: np.random.Generator, cfg: PairConfig, max_tries: int = 
     """One pair (full source, rendered partial target, pose) from a unit-sphere mesh.
 
     Args:
-        mesh: `trimesh.Trimesh`, centred and inside the unit sphere (`normalize_mesh`).
+        mesh: `trimesh.Trimesh`, centred and inside the unit sphere (`normalise_mesh`).
         rng: the only source of randomness.
         cfg: sizes and ranges.
         features: None, or a callable ``(source_dense, target_dense, source, target,

@@ -12,7 +12,7 @@ from ...errors import InputError
 from ...geometry.meshio import MESH_EXTS, load_object
 
 
-def normalize_mesh(mesh, what: str = "mesh"):
+def normalise_mesh(mesh, what: str = "mesh"):
     """A copy of ``mesh`` centred on its bounding-box centre and scaled into the unit sphere."""
     import trimesh
 
@@ -24,10 +24,10 @@ def normalize_mesh(mesh, what: str = "mesh"):
         raise InputError(f"{what}: mesh has {len(v)} vertices and {len(f)} faces, need a surface")
     if not np.all(np.isfinite(v)):
         raise InputError(f"{what}: mesh has non-finite vertex coordinates")
-    from ...geometry.sampling import normalize_unit_sphere
+    from ...geometry.sampling import normalise_unit_sphere
 
     try:
-        centre, r = normalize_unit_sphere(v)  # the same normalisation as synthetic shapes
+        centre, r = normalise_unit_sphere(v)  # the same normalisation as synthetic shapes
     except ValueError:
         raise InputError(f"{what}: mesh is degenerate (all vertices coincide)") from None
     m = trimesh.Trimesh(vertices=(v - centre) / r, faces=f, process=False)
@@ -62,10 +62,10 @@ def load_mesh_file(path: str | os.PathLike, max_faces: int = 20000):
     Read by the one validated loader, `autosynth.geometry.meshio.load_object`; a file that
     holds a point cloud and no faces is an `InputError`.
     """
-    obj = load_object(path, normalize=False)
+    obj = load_object(path, normalise=False)
     if obj.mesh is None:
         raise InputError("holds a point cloud without faces, not a triangle mesh", obj.path)
-    return simplify_mesh(normalize_mesh(obj.mesh, what=str(obj.path)), max_faces)
+    return simplify_mesh(normalise_mesh(obj.mesh, what=str(obj.path)), max_faces)
 
 
 def mesh_files(folder: str | os.PathLike) -> list[Path]:
@@ -121,14 +121,14 @@ def load_training_meshes(data: str | os.PathLike, num_shapes: int, seed: int) ->
             raise InputError("dataset holds no shape specs, so its meshes cannot be rebuilt "
                              "(regenerate it with autosynth generate)", p)
         union = str(ds.attrs.get("union", "fast"))  # rebuild the shapes the way they were generated
-        return [normalize_mesh(build_mesh(s, union=union), what=f"{p} shape {i}")
+        return [normalise_mesh(build_mesh(s, union=union), what=f"{p} shape {i}")
                 for i, s in enumerate(list(specs)[: int(num_shapes)])]
     if suffix == ".json":
         from ...policy import Policy
         from ...synth import generate_meshes
 
         policy = Policy.load(p)
-        return [normalize_mesh(m, what=f"{p} shape {i}") for i, m in enumerate(generate_meshes(policy, int(num_shapes), int(seed)))]
+        return [normalise_mesh(m, what=f"{p} shape {i}") for i, m in enumerate(generate_meshes(policy, int(num_shapes), int(seed)))]
     if suffix in MESH_EXTS:
         return [load_mesh_file(p)]
     raise InputError(f"unsupported training data {p.suffix!r}: expected D.h5, a mesh folder or POLICY.json", p)
