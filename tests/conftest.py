@@ -34,11 +34,23 @@ def data_dir() -> Path:
 
 @pytest.fixture(scope="session", autouse=True)
 def _few_threads():
-    # keep tests from oversubscribing the two cores
+    # keep tests from oversubscribing the two cores: under pytest-xdist (`make test` runs two
+    # workers) each worker's in-process torch work gets one thread
     import torch
 
-    torch.set_num_threads(min(2, torch.get_num_threads()))
+    torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else min(2, torch.get_num_threads()))
     yield
+
+
+#: the files whose tests take longest (end-to-end runs): collected first, so that with
+#: `pytest -n 2 --dist loadfile` they start at once instead of forming the tail of the run
+SLOW_FILES = ("test_pipeline.py", "test_cli_train.py", "test_bop_train.py", "test_bpnet_fast.py", "test_search_cli.py",
+              "test_surrogate.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FILES)}
+    items.sort(key=lambda it: rank.get(Path(str(it.fspath)).name, len(SLOW_FILES)))  # stable: file order kept otherwise
 
 
 def run_cli(*args: str, cwd: str | os.PathLike | None = None, timeout: float = 600, env=None):
