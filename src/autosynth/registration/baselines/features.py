@@ -328,3 +328,15 @@ def as_float(name: str, value, low: float = 0.0, low_open: bool = True, high: fl
         rng = f"{'(' if low_open else '['}{low}, {high if high is not None else 'inf'}]"
         raise InputError(f"parameter {name} must be in {rng}, got {value!r}")
     return v
+
+
+def explained_result(timer, T: np.ndarray, explained: float, min_score: float, info: dict):
+    """The `RegistrationResult` of a global method whose best pose ``T`` explains the
+    fraction ``explained`` of the target: failed (with a ``reason``) below ``min_score``."""
+    from ..base import RegistrationResult
+
+    info["explained"] = explained
+    failed = explained < min_score
+    if failed:
+        info["reason"] = f"refined pose explains {explained:.3f} of the target, min_score {min_score}"
+    return RegistrationResult.timed(timer, pose=T, score=explained, failed=failed, info=info)

@@ -392,11 +392,8 @@ class PPF:
                 if best is None or explained > best[0]:
                     best = (explained, T, score, size)
         explained, T, score, size = best
-        info.update(explained=explained, cluster_votes=score, cluster_size=size)
-        failed = explained < self.min_score
-        if failed:
-            info["reason"] = f"refined pose explains {explained:.3f} of the target, min_score {self.min_score}"
-        return RegistrationResult.timed(timer, pose=T, score=explained, failed=failed, info=info)
+        info.update(cluster_votes=score, cluster_size=size)
+        return F.explained_result(timer, T, explained, self.min_score, info)
 
 
 @register_method("ppf")

@@ -193,11 +193,8 @@ class PPFOpenCV:
                 if best is None or explained > best[0]:
                     best = (explained, T, float(p.numVotes), k)
         explained, T, votes, k = best
-        info.update(explained=explained, cluster_votes=votes, cluster_rank=k)
-        failed = explained < self.min_score
-        if failed:
-            info["reason"] = f"refined pose explains {explained:.3f} of the target, min_score {self.min_score}"
-        return RegistrationResult.timed(timer, pose=T, score=explained, failed=failed, info=info)
+        info.update(cluster_votes=votes, cluster_rank=k)
+        return F.explained_result(timer, T, explained, self.min_score, info)
 
 
 @register_method("ppf-opencv")
