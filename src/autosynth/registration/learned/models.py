@@ -215,16 +215,27 @@ def dense_fpfh(dense: np.ndarray, points: np.ndarray, radius: float, radii=(0.12
     are the RANSAC baseline's 0.06 / 0.15 of the diameter). Rotating both clouds changes
     the result only through the voxel grid's alignment, as for the baseline.
     """
+    check_shape(points, "P 3", "points")
+    return read_fpfh(dense_fpfh_table(dense, radius, radii), points)
+
+
+def dense_fpfh_table(dense: np.ndarray, radius: float, radii=(0.12, 0.3)):
+    """(kd-tree of the thinned dense cloud, its (T, 33) FPFH): the part of `dense_fpfh`
+    that depends on the dense cloud only, for callers that read one cloud many times."""
     from scipy.spatial import cKDTree
 
     check_shape(dense, "D 3", "dense")
-    check_shape(points, "P 3", "points")
     r_n, r_f = float(radii[0]) * float(radius), float(radii[1]) * float(radius)
     dense = np.asarray(dense, dtype=np.float64)
     thin = voxel_downsample(dense, 0.5 * r_n)
     thin = thin if len(thin) >= 16 else dense
-    f = _oriented_fpfh(thin, r_n, r_f, thin.mean(0))
-    return f[cKDTree(thin).query(np.asarray(points, dtype=np.float64))[1]]
+    return cKDTree(thin), _oriented_fpfh(thin, r_n, r_f, thin.mean(0))
+
+
+def read_fpfh(table, points: np.ndarray) -> np.ndarray:
+    """Descriptors of a `dense_fpfh_table` at ``points`` (P, 3): each its nearest dense point's."""
+    tree, f = table
+    return f[tree.query(np.asarray(points, dtype=np.float64))[1]]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -92,6 +92,7 @@ class BopPairDataset(_PairStream):
         self.items = self._init_stream(items, "BOP instances", cfg, seed, split, length)
         self.model_points = dict(model_points)
         self.features = features
+        self._model_fpfh: dict[int, Any] = {}  # obj_id -> dense FPFH table of its model (features only)
 
     def pair(self, i: int) -> Pair:
         it = self.items[int(i) % len(self.items)]
@@ -100,7 +101,13 @@ class BopPairDataset(_PairStream):
                                          seed=seeding.derive_int(self.seed, self.split, int(i)))
         feats = None
         if self.features is not None:
-            feats = tuple(f.astype(np.float32) for f in self.features(self.model_points[it.obj_id], it.observed, src, tgt, radius))
+            from ..learned.models import dense_fpfh, dense_fpfh_table, read_fpfh
+
+            # the model, hence its radius and dense FPFH, is the same for every pair of an object
+            if it.obj_id not in self._model_fpfh:
+                self._model_fpfh[it.obj_id] = dense_fpfh_table(self.model_points[it.obj_id], radius, self.features.radii)
+            feats = (read_fpfh(self._model_fpfh[it.obj_id], src).astype(np.float32),
+                     dense_fpfh(it.observed, tgt, radius, self.features.radii).astype(np.float32))
         return Pair(source=src, target=tgt, pose=np.array(it.pose, dtype=np.float64),
                     info={"scale": float(radius), "visible": int(len(it.observed)), "mesh_index": int(it.obj_id),
                           "scene_id": it.scene_id, "im_id": it.im_id, "gt_id": it.gt_id}, features=feats)
