@@ -268,7 +268,7 @@ def test_kill9_mid_rung_serial_resume_gives_the_uninterrupted_journal(tmp_path):
     want = read_journal(tmp_path / "ref" / "journal.jsonl").records
     assert sum(r["kind"] == "promote" for r in want) >= 4
     out = tmp_path / "killed"
-    seen = kill_resume_cycles(out, args, seed=3, cycles=7)
+    seen = kill_resume_cycles(out, args, seed=3, cycles=7, total=len(want))
     assert sum(0 < len(s) < len(want) for s in seen) >= 3, "kills must land mid-run"
     assert any(r["kind"] == "promote" for s in seen[:-1] for r in s), "a kill must land after a promotion"
     final = read_journal(out / "journal.jsonl").records

@@ -39,9 +39,11 @@ def _lines(path):
         return 0
 
 
-def kill_resume_cycles(out, args_fn, seed, cycles, trial_s=0.3):
+def kill_resume_cycles(out, args_fn, seed, cycles, total, trial_s=0.3):
     """Start, wait until 1-3 more trials are recorded, SIGKILL a random moment later (so
-    the kill lands inside a trial or a write), resume; repeat; then let it finish.
+    the kill lands inside a trial or a write), resume; repeat until ``cycles`` kills or a
+    complete journal (``total`` records: a kill while the last outputs are written leaves
+    nothing for another cycle to do); then let it finish.
     Returns the journals seen after each kill."""
     g = np.random.default_rng(seed)
     seen = []
@@ -60,7 +62,7 @@ def kill_resume_cycles(out, args_fn, seed, cycles, trial_s=0.3):
         p.communicate(timeout=60)
         if (out / "journal.jsonl").exists():
             seen.append(read_journal(out / "journal.jsonl").records)
-        if p.returncode == 0:
+        if p.returncode == 0 or (seen and len(seen[-1]) >= total):
             break
     done = run_cli(*args_fn(out, "--resume"), timeout=300)
     assert done.returncode == 0, done.stderr
@@ -81,7 +83,7 @@ def test_kill9_serial_resume_gives_the_uninterrupted_journal(tmp_path):
     assert ref.returncode == 0, ref.stderr
     want = read_journal(tmp_path / "ref" / "journal.jsonl").records
     out = tmp_path / "killed"
-    seen = kill_resume_cycles(out, search_args, seed=0, cycles=6)
+    seen = kill_resume_cycles(out, search_args, seed=0, cycles=6, total=14)
     assert sum(0 < len(s) < 14 for s in seen) >= 3, "kills must land mid-run"
     lens = [len(s) for s in seen]  # every kill came after progress: the journal grew each cycle
     assert all(b > a for a, b in zip([0, *lens], lens)), lens
@@ -98,7 +100,7 @@ def test_kill9_serial_resume_gives_the_uninterrupted_journal(tmp_path):
 def test_kill9_local_two_workers_loses_and_duplicates_nothing(tmp_path):
     args = lambda out, *e: search_args(out, *e, executor="local", workers=2, trials=16)  # noqa: E731
     out = tmp_path / "run"
-    seen = kill_resume_cycles(out, args, seed=1, cycles=5)
+    seen = kill_resume_cycles(out, args, seed=1, cycles=5, total=16)
     # kills landed mid-run: after progress (the journal grew each cycle), before the end
     lens = [len(s) for s in seen]
     assert sum(0 < n < 16 for n in lens) >= 3 and all(b > a for a, b in zip([0, *lens], lens)), lens
