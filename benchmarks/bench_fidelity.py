@@ -60,6 +60,9 @@ FIXED = {
     "mixed": "2,5,7,1,3,8,0,6,4,2,5",
 }
 
+#: policies left out of ``between_budgets_nontrivial``
+TRIVIAL = {"all-0"}
+
 
 def policies(n_random: int, seed: int = 17) -> dict[str, str]:
     """`FIXED` plus ``n_random`` policies with labels drawn uniformly from 0..8 (seeded)."""
@@ -290,6 +293,16 @@ def summarise(records: list[dict], names: list[str], seeds: list[int], budgets: 
         b = [fit[p][str(j)] for p in ps]
         pairs[f"{i}-{j}"] = {**correlation(a, b, seed=i * 100003 + j), "n_policies": len(ps)}
     out["between_budgets"] = pairs
+    # all-0 (no augmentation: 11 near-identical unit shapes) is last at every budget and
+    # props up every correlation; the ranking among the others is what a search decides
+    rest = [p for p in names if p not in TRIVIAL]
+    out["between_budgets_nontrivial"] = {"excluded": sorted(TRIVIAL)}
+    for i, j in itertools.combinations(shown, 2):
+        ps = [p for p in avail[i] if p in avail[j] and p in rest]
+        if len(ps) >= min_policies:
+            out["between_budgets_nontrivial"][f"{i}-{j}"] = {
+                **correlation([fit[p][str(i)] for p in ps], [fit[p][str(j)] for p in ps], seed=i * 100019 + j),
+                "n_policies": len(ps)}
     # the same for each seed alone (a seed may have reached longer budgets than the others)
     out["per_seed"] = {}
     for sd in seeds:
@@ -502,6 +515,11 @@ def main(argv=None) -> int:
     out = Path(args.out) if args.out else RESULTS / f"{name}.json"
     png = out.with_suffix(".png")
     t_start = time.perf_counter()
+    # --report runs nothing: it keeps the wall time of the last run that did
+    last_wall = None
+    if args.report and out.is_file():
+        old = json.loads(out.read_text())
+        last_wall = old.get("wall_seconds_last_run", old.get("wall_seconds_this_invocation"))
 
     from autosynth.io import provenance, relative_paths, write_json
 
@@ -513,6 +531,8 @@ def main(argv=None) -> int:
             "policies": pols, "seeds": seeds, "budgets": budgets, "stages": ends, "points_budget": pb,
             "workers": args.workers, "threads_per_trial": 1,
             "trials_total": len(tasks), "wall_seconds_this_invocation": time.perf_counter() - t_start,
+            "wall_seconds_last_run": last_wall if args.report else time.perf_counter() - t_start,
+            "stage_seconds_total": sum(r["seconds"] for r in stage_records),
             "load_average_now": list(os.getloadavg()),
             **summary,
             "chosen_budget": choose_budget(summary),

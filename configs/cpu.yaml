@@ -34,7 +34,7 @@ surrogate:            # DGCNN autoencoder
 
 fitness:              # one trial
   num_shapes: 512     # shapes in D_syn per trial
-  iterations: 500     # Adam steps per trial (paper: 20000)
+  iterations: 1000    # Adam steps per trial (paper: 20000); the cheapest budget ranking like 8000 (docs/results.md "Fitness fidelity")
   batch_size: 8
   lr: 0.001
   log_every: 25       # training-curve resolution (iterations per point)
