@@ -286,23 +286,23 @@ def summarise(records: list[dict], names: list[str], seeds: list[int], budgets: 
         if v:
             out["seconds_per_trial"][str(b)] = {"mean": float(np.mean(v)), "min": float(np.min(v)),
                                                 "max": float(np.max(v)), "runs": len(v)}
-    pairs = {}
-    for i, j in itertools.combinations(shown, 2):
-        ps = [p for p in avail[i] if p in avail[j]]
-        a = [fit[p][str(i)] for p in ps]
-        b = [fit[p][str(j)] for p in ps]
-        pairs[f"{i}-{j}"] = {**correlation(a, b, seed=i * 100003 + j), "n_policies": len(ps)}
-    out["between_budgets"] = pairs
+    def budget_pairs(keep, seed_base, min_n=0):
+        """Correlations of the seed-mean fitness between every pair of reported budgets,
+        over the policies in ``keep`` measured at both (pairs with fewer than ``min_n``
+        left out)."""
+        pairs = {}
+        for i, j in itertools.combinations(shown, 2):
+            ps = [p for p in avail[i] if p in avail[j] and p in keep]
+            if len(ps) >= min_n:
+                pairs[f"{i}-{j}"] = {**correlation([fit[p][str(i)] for p in ps], [fit[p][str(j)] for p in ps],
+                                                   seed=i * seed_base + j), "n_policies": len(ps)}
+        return pairs
+
+    out["between_budgets"] = budget_pairs(names, 100003)
     # all-0 (no augmentation: 11 near-identical unit shapes) is last at every budget and
     # props up every correlation; the ranking among the others is what a search decides
-    rest = [p for p in names if p not in TRIVIAL]
-    out["between_budgets_nontrivial"] = {"excluded": sorted(TRIVIAL)}
-    for i, j in itertools.combinations(shown, 2):
-        ps = [p for p in avail[i] if p in avail[j] and p in rest]
-        if len(ps) >= min_policies:
-            out["between_budgets_nontrivial"][f"{i}-{j}"] = {
-                **correlation([fit[p][str(i)] for p in ps], [fit[p][str(j)] for p in ps], seed=i * 100019 + j),
-                "n_policies": len(ps)}
+    out["between_budgets_nontrivial"] = {"excluded": sorted(TRIVIAL),
+                                         **budget_pairs([p for p in names if p not in TRIVIAL], 100019, min_policies)}
     # the same for each seed alone (a seed may have reached longer budgets than the others)
     out["per_seed"] = {}
     for sd in seeds:
@@ -519,7 +519,7 @@ def main(argv=None) -> int:
     last_wall = None
     if args.report and out.is_file():
         old = json.loads(out.read_text())
-        last_wall = old.get("wall_seconds_last_run", old.get("wall_seconds_this_invocation"))
+        last_wall = old.get("wall_seconds_last_run")
 
     from autosynth.io import provenance, relative_paths, write_json
 

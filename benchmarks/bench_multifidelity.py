@@ -49,6 +49,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 def _search(arm: str, preset: str, sets: list[str], seed: int, cache: Path) -> dict:
     """One search (resumed from its journal if it was cut off); its best and its cost."""
     from autosynth.config import load_preset
+    from autosynth.io import write_json
     from autosynth.search.run import run_search
 
     out = cache / f"{arm}-seed{seed}"
@@ -90,7 +91,7 @@ def _search(arm: str, preset: str, sets: list[str], seed: int, cache: Path) -> d
         "journal_span_seconds": _span(started, finished),
         "finished": res.finished,
     }
-    done.write_text(json.dumps(info, indent=1))
+    write_json(done, info)
     return info
 
 
@@ -113,29 +114,31 @@ def _eval_task(task: dict) -> dict:
     return {**task, "fitness": float(res["fitness"]), "seconds": time.perf_counter() - t0}
 
 
-def _eval_key(task: dict) -> str:
-    blob = json.dumps({k: task[k] for k in ("labels", "seed", "iterations", "sets", "preset")}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+def eval_task(preset: str, sets: list[str], labels: str, seed: int, iterations: int) -> dict:
+    """The long evaluation of one policy; its cache key is its content."""
+    t = {"preset": preset, "sets": list(sets), "labels": labels, "seed": seed, "iterations": iterations}
+    t["key"] = hashlib.sha256(json.dumps(t, sort_keys=True).encode()).hexdigest()[:16]
+    return t
 
 
 def evaluate(tasks: list[dict], cache: Path, workers: int) -> dict[str, dict]:
     """Run the evaluations not yet cached, ``workers`` at a time; key -> record."""
+    from autosynth.io import write_json
+
     (cache / "eval").mkdir(parents=True, exist_ok=True)
-    out, todo = {}, []
+    out, todo = {}, {}
     for t in tasks:
-        f = cache / "eval" / f"{_eval_key(t)}.json"
+        f = cache / "eval" / f"{t['key']}.json"
         if f.is_file():
-            out[_eval_key(t)] = json.loads(f.read_text())
-        elif _eval_key(t) not in {_eval_key(u) for u in todo}:
-            todo.append(t)
+            out[t["key"]] = json.loads(f.read_text())
+        else:
+            todo[t["key"]] = t  # two searches with the same best share one evaluation
     print(f"{len(out)} evaluations cached, {len(todo)} to run", flush=True)
     if todo:
         with mp.get_context("spawn").Pool(max(1, min(workers, len(todo)))) as pool:
-            for rec in pool.imap_unordered(_eval_task, todo):
-                f = cache / "eval" / f"{_eval_key(rec)}.json"
-                f.with_suffix(".tmp").write_text(json.dumps(rec, indent=1))
-                os.replace(f.with_suffix(".tmp"), f)
-                out[_eval_key(rec)] = rec
+            for rec in pool.imap_unordered(_eval_task, todo.values()):
+                write_json(cache / "eval" / f"{rec['key']}.json", rec)
+                out[rec["key"]] = rec
                 print(f"  eval {rec['labels']} seed {rec['seed']} at {rec['iterations']} it: "
                       f"fitness {rec['fitness']:.2f} ({rec['seconds']:.0f} s)", flush=True)
     return out
@@ -191,13 +194,12 @@ def main(argv=None) -> int:
                   f" at {info['best_iterations']} it), {info['individuals']} individuals + {info['promotions']} "
                   f"promotions, {info['iterations_trained']} iterations, {info['journal_span_seconds']:.0f} s",
                   flush=True)
-    tasks = [{"preset": preset, "sets": list(common), "labels": info["best_labels"], "seed": es,
-              "iterations": eval_it} for info in searches.values() for es in eval_seeds]
-    evals = evaluate(tasks, cache, args.workers)
+    tasks = {(info["best_labels"], es): eval_task(preset, common, info["best_labels"], es, eval_it)
+             for info in searches.values() for es in eval_seeds}
+    evals = evaluate(list(tasks.values()), cache, args.workers)
 
     def long_fitness(info):
-        return float(np.mean([evals[_eval_key({"preset": preset, "sets": list(common), "labels": info["best_labels"],
-                                               "seed": es, "iterations": eval_it})]["fitness"] for es in eval_seeds]))
+        return float(np.mean([evals[tasks[info["best_labels"], es]["key"]]["fitness"] for es in eval_seeds]))
 
     rows = []
     for sd in seeds:

@@ -13,11 +13,9 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import bench_multifidelity as bm  # noqa: E402
 
+from autosynth.search.journal import read_journal  # noqa: E402
+
 pytestmark = pytest.mark.slow
-
-
-def _journal(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def test_smoke_comparison_matches_the_journals(tmp_path):
@@ -32,8 +30,8 @@ def test_smoke_comparison_matches_the_journals(tmp_path):
         evals[e["labels"], e["seed"]] = e["fitness"]
     for row in res["rows"]:
         plain, mf = row["plain"], row["multifidelity"]
-        jp = _journal(cache / f"plain-seed{row['seed']}" / "journal.jsonl")
-        jm = _journal(cache / f"multifidelity-seed{row['seed']}" / "journal.jsonl")
+        jp = read_journal(cache / f"plain-seed{row['seed']}" / "journal.jsonl").records
+        jm = read_journal(cache / f"multifidelity-seed{row['seed']}" / "journal.jsonl").records
         # plain: every trial trains fitness.iterations (20 in the smoke settings), none is promoted
         assert plain["promotions"] == 0 and plain["iterations_trained"] == 20 * len(jp) == 20 * plain["individuals"]
         # multi-fidelity: a rung-0 trial trains 10, a promotion continues 10 -> 40 (30 more)
