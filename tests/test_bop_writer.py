@@ -118,3 +118,27 @@ def test_scene_kwargs_from_presets():
     assert kw["noise"].depth_std_mm == 1.0 and kw["options"].occluders == 1
     with pytest.raises(InputError, match="camera"):
         scene_kwargs(load_preset("smoke", ["eval.render.camera=kinect"]), "lmo")
+
+
+def test_visible_mask_stays_inside_the_full_mask_on_the_demo_scenes(tmp_path, data_dir):
+    """The quick preset's LM-O scenes with the pipeline's seed (what `make demo` renders): the
+    scene z-buffer once marked an edge pixel visible that the object's own render left out,
+    giving visib_fract 1.0001, which the reader rightly refuses. BOP: mask_visib within mask."""
+    from autosynth.config import load_preset
+    from autosynth.eval.bop_writer import scene_kwargs
+
+    cfg = load_preset("quick")
+    r = cfg["eval"]["render"]
+    seed = seeding.derive_int(int(cfg["seed"]), "bop", "lmo") % (2**31)
+    lmo = write_scenes(tmp_path, "lmo", data_dir / "bop_lmo" / "models", int(r["scenes"]), int(r["images_per_scene"]),
+                        seed=seed, overwrite=True, **scene_kwargs(cfg, "lmo"))
+    ds = BopDataset(tmp_path, "lmo")
+    for sd in sorted(p for p in (lmo / "test").iterdir() if p.is_dir()):
+        assert ds.scene_gt(int(sd.name))  # the reader checks scene_gt_info.json
+        info = json.loads((sd / "scene_gt_info.json").read_text())
+        for im, lst in info.items():
+            for g, e in enumerate(lst):
+                assert 0 <= e["visib_fract"] <= 1
+                mask = np.asarray(Image.open(sd / "mask" / f"{int(im):06d}_{g:06d}.png")) > 0
+                visib = np.asarray(Image.open(sd / "mask_visib" / f"{int(im):06d}_{g:06d}.png")) > 0
+                assert not (visib & ~mask).any()

@@ -348,7 +348,9 @@ def _write_split(split_dir, split, available, info, meshes, num_scenes, images_p
             gts, gt_infos = [], []
             for g, (o, T) in enumerate(zip(objs, poses)):
                 full = renderers[o].render(T[None], camera)[0].full(camera) > 0
-                visib = ids == g
+                # BOP: the visible mask is part of the full one (visib_fract <= 1). The scene's z-buffer
+                # and the object's own render can disagree on an edge pixel; such a pixel is not visible
+                visib = (ids == g) & full
                 _save_png(sd / "mask" / f"{im:06d}_{g:06d}.png", (full * 255).astype(np.uint8))
                 _save_png(sd / "mask_visib" / f"{im:06d}_{g:06d}.png", (visib * 255).astype(np.uint8))
                 n_all, n_vis = int(full.sum()), int(visib.sum())
