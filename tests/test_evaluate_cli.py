@@ -103,7 +103,9 @@ def test_known_pose_errors_give_the_recalls_worked_out_by_hand(rendered, tmp_pat
     gts = json.loads((lmo / "test/000001/scene_gt.json").read_text())
     cams = json.loads((lmo / "test/000001/scene_camera.json").read_text())
     with open(out / "instances.csv") as fh:  # which instances are scored (the BOP targets)
-        scored = [(int(x["im_id"]), int(x["gt_id"])) for x in csv.DictReader(fh) if x["method"] == s[f"file:{near}"]["label"]]
+        rows = list(csv.DictReader(fh))
+    mine = [x for x in rows if x["method"] == s[f"file:{near}"]["label"]]
+    scored = [(int(x["im_id"]), int(x["gt_id"])) for x in mine]
     assert scored
     add, mssd, mspd = [], [], []
     for im, gt_id in scored:
@@ -127,6 +129,14 @@ def test_known_pose_errors_give_the_recalls_worked_out_by_hand(rendered, tmp_pat
     assert {k: m[k] for k in want} == pytest.approx(want, abs=1e-12)
     assert 0.0 < m["AR_VSD"] < 1.0  # 15 mm is the VSD visibility tolerance: partly correct
     assert m["AR"] == pytest.approx((m["AR_VSD"] + m["AR_MSSD"] + m["AR_MSPD"]) / 3, abs=1e-12)
+    # per-instance shares (one object per image here): the same recalls instance by instance,
+    # and their means are the summary's (csv rounds to 6 digits)
+    assert [float(x["mssd_recall"]) for x in mine] == pytest.approx(mssd, abs=1e-6)
+    assert [float(x["mspd_recall"]) for x in mine] == pytest.approx(mspd, abs=1e-6)
+    for col, key in (("vsd_recall", "AR_VSD"), ("ar", "AR")):
+        assert np.mean([float(x[col]) for x in mine]) == pytest.approx(m[key], abs=1e-5)
+    far_rows = [x for x in rows if x["method"] == s[f"file:{far}"]["label"]]
+    assert {float(x["ar"]) for x in far_rows} == {0.0}
     m = s[f"file:{far}"]
     want = dict.fromkeys(SUMMARY_KEYS, 0.0) | {"R@5deg": 1.0, "R@10deg": 1.0, "R@20deg": 1.0}
     assert m["n"] == len(scored) and {k: m[k] for k in SUMMARY_KEYS} == pytest.approx(want, abs=1e-12)

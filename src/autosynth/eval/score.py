@@ -26,6 +26,20 @@ SUMMARY_KEYS = ("R@5deg", "R@10deg", "R@20deg", "t@1cm", "t@2cm", "t@5cm", "ADD@
                 "AR_VSD", "AR_MSSD", "AR_MSPD", "AR")
 
 
+def instance_recalls(err_vsd: np.ndarray, err_mssd: float, err_mspd: float) -> dict[str, float]:
+    """One instance's share of the BOP'19 recalls: the fraction of (tau,) thresholds its own
+    estimate passes for VSD, MSSD (x d) and MSPD (px at 640 wide), and their mean ``ar``.
+
+    The mean of ``ar`` over instances is the summary's AR whenever the BOP matching gives each
+    instance its own estimate (every object at most once per image, as in LM-O and TUD-L);
+    per-instance values let experiments bootstrap AR over instances.
+    """
+    v = float((np.asarray(err_vsd, dtype=float)[:, None] < np.asarray(M.VSD_THRESHOLDS)[None]).mean())
+    s = float((err_mssd < np.asarray(M.MSSD_THRESHOLDS)).mean())
+    p = float((err_mspd < np.asarray(M.MSPD_THRESHOLDS_PX)).mean())
+    return {"vsd_recall": v, "mssd_recall": s, "mspd_recall": p, "ar": (v + s + p) / 3.0}
+
+
 def score(
     ds: BopDataset,
     selected: dict[tuple[int, int], list[GroundTruth]],
@@ -126,6 +140,7 @@ def score(
                                    add_over_d=(adi_ if model.symmetric else add_) / model.diameter,
                                    mssd_mm=err_mssd[i, j] * model.diameter * 1000,
                                    mspd_px=err_mspd[i, j] * scale_px, vsd_mean=float(err_vsd[i, j].mean()),
+                                   **instance_recalls(err_vsd[i, j], err_mssd[i, j], err_mspd[i, j]),
                                    R_est=" ".join(f"{x:.9g}" for x in e.pose[:3, :3].reshape(-1)),
                                    t_est_mm=" ".join(f"{x * 1000:.4f}" for x in e.pose[:3, 3]))
                     else:
@@ -133,7 +148,8 @@ def score(
                                    rot_err_deg=float("inf"), trans_err_cm=float("inf"), add_mm=float("inf"),
                                    adi_mm=float("inf"), add_used="adi" if model.symmetric else "add",
                                    add_over_d=float("inf"), mssd_mm=float("inf"), mspd_px=float("inf"),
-                                   vsd_mean=1.0, R_est="", t_est_mm="")
+                                   vsd_mean=1.0, R_est="", t_est_mm="",
+                                   **instance_recalls(np.ones(n_taus), np.inf, np.inf))
                     rows.append(row)
                     per_inst[lab].append(row)
         if on_image:

@@ -35,7 +35,7 @@ def instances_csv(rows: list[dict]) -> str:
     """One CSV row per (method, instance) of `autosynth.eval.score.score`."""
     cols = ["method", "scene_id", "im_id", "obj_id", "gt_id", "visib_fract", "n_observed", "found", "failed",
             "score", "seconds", "rot_err_deg", "trans_err_cm", "add_mm", "adi_mm", "add_used", "add_over_d",
-            "mssd_mm", "mspd_px", "vsd_mean", "R_est", "t_est_mm"]
+            "mssd_mm", "mspd_px", "vsd_mean", "vsd_recall", "mssd_recall", "mspd_recall", "ar", "R_est", "t_est_mm"]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=cols, lineterminator="\n", extrasaction="ignore")
     w.writeheader()
