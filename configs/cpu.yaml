@@ -6,7 +6,7 @@
 preset: cpu
 seed: 0
 device: auto          # auto | cpu | cuda | cuda:N
-threads: 0            # torch intra-op threads; 0 = all cores available to the process
+threads: 0            # torch intra-op threads; 0 = all cores available to the process (training: minus its DataLoader workers)
 
 synth:                # D_syn(P): shapes from primitives
   num_shapes: 256     # shapes in a generated dataset (autosynth generate default)

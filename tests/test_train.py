@@ -156,3 +156,21 @@ def test_initial_weights_come_from_the_run_seed_not_the_global_rng(net):
     moved = [k for k in params if not torch.equal(a[k], c[k])]
     # every weight matrix depends on the seed (norm weights and zero biases do not)
     assert {k for k in params if a[k].dim() > 1} <= set(moved)
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_auto_threads_leave_the_pair_workers_their_cores(tmp_path, workers):
+    """threads: 0 = every core of the process, minus the DataLoader workers that render pairs
+    (they would otherwise share cores with torch's threads); metrics.json records the count."""
+    import os
+
+    cores = len(os.sched_getaffinity(0))
+    before = torch.get_num_threads()
+    try:
+        cfg = load_preset("smoke", ["registration.train.iterations=2", "registration.train.val_every=2",
+                                    "registration.train.val_pairs=3", "threads=0", "device=cpu",
+                                    f"registration.train.workers={workers}"])
+        out = train("idam", "shapes", cfg, tmp_path / "run", seed=0, progress=False, meshes=_meshes())
+        assert json.loads((out / "metrics.json").read_text())["threads"] == max(1, cores - workers)
+    finally:
+        torch.set_num_threads(before)

@@ -233,7 +233,13 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     dense = models.dense_features_for(ncfg)  # features: fpfh_dense: FPFH of the dense clouds, made with each pair
     tcfg = train_config(reg.get("train"))
     device = pick_device(config.get("device", "auto"))
-    set_threads(config.get("threads", 0))
+    threads = int(config.get("threads", 0) or 0)
+    if not threads and device == "cpu" and int(tcfg["workers"]):
+        # the DataLoader workers render pairs on cores of their own: torch's threads on every core
+        # as well oversubscribe them, and each op waits for its slowest thread (2 cores, 1 worker:
+        # 0.47-0.51 s per quick BPNet step with 1 thread, 0.65 s with 2; docs/registration.md)
+        threads = max(1, set_threads(0) - int(tcfg["workers"]))
+    set_threads(threads)
 
     out = Path(out)
     last_path = out / models.LAST
@@ -406,6 +412,7 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         "skipped_nonfinite": skipped,
         "seconds": time.perf_counter() - t_start,
         "iters_per_s": steps_run / loop_s if loop_s > 0 and steps_run else None,
+        "threads": torch.get_num_threads(),
         **sizes,
         "init": init_info,
         "untrained": history[0] if history else None,
