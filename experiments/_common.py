@@ -104,3 +104,47 @@ def run_cli(*args: str) -> None:
 
 def summary_of(report_dir: Path) -> dict[str, Any]:
     return json.loads((Path(report_dir) / "summary.json").read_text())
+
+
+def seeds_bootstrap(cells: dict[str, Any], reference: str | None = None, n: int = 4000, seed: int = 0,
+                    level: float = 0.95) -> dict[str, Any]:
+    """Mean and percentile bootstrap interval of per-instance scores averaged over training seeds.
+
+    ``cells[name]`` is an (S, I) array: one row per training seed, one column per evaluated
+    instance, the same instances in the same order in every cell. Each bootstrap draw
+    resamples the instances (shared by all cells, so differences are paired over instances)
+    and, independently per cell, the seeds. With ``reference``, the differences
+    ``reference - other`` get the same treatment, with ``p_not_better``: the fraction of
+    draws in which the reference is not above the other.
+    """
+    import numpy as np
+
+    arrs = {k: np.asarray(v, dtype=float) for k, v in cells.items()}
+    if not arrs:
+        return {"cells": {}, "differences": {}}
+    shapes = {a.shape[1] for a in arrs.values()}
+    if len(shapes) != 1 or any(a.ndim != 2 or a.shape[0] < 1 for a in arrs.values()):
+        raise ValueError(f"cells must be (seeds, instances) arrays over the same instances, got "
+                         f"{ {k: a.shape for k, a in arrs.items()} }")
+    n_inst = shapes.pop()
+    rng = np.random.default_rng(seed)
+    draws = {k: np.empty(n) for k in arrs}
+    for b in range(n):
+        ii = rng.integers(0, n_inst, n_inst)
+        for k, a in arrs.items():
+            ss = rng.integers(0, a.shape[0], a.shape[0])
+            draws[k][b] = a[ss][:, ii].mean()
+    q = [(1 - level) / 2, (1 + level) / 2]
+    out: dict[str, Any] = {"cells": {}, "differences": {}, "instances": n_inst, "draws": n, "level": level}
+    for k, a in arrs.items():
+        out["cells"][k] = {"mean": float(a.mean()), "ci": [float(x) for x in np.quantile(draws[k], q)],
+                           "per_seed": [float(x) for x in a.mean(axis=1)]}
+    if reference is not None:
+        for k in arrs:
+            if k == reference:
+                continue
+            d = draws[reference] - draws[k]
+            out["differences"][k] = {"mean": float(arrs[reference].mean() - arrs[k].mean()),
+                                     "ci": [float(x) for x in np.quantile(d, q)],
+                                     "p_not_better": float((d <= 0).mean())}
+    return out
