@@ -189,9 +189,11 @@ def ray_head():
 def test_search_on_a_ray_head_survives_a_killed_worker(tmp_path, ray_head):
     address, url, env = ray_head
     out = tmp_path / "run"
-    # trials of about 1-2 s (toy fitness: chained SHA-256), so one is surely running when killed
+    # trials of about 4-8 s (toy fitness: chained SHA-256), so one is surely running when the
+    # killer sees it: under load the Ray state API answers only every few seconds (with 1-2 s
+    # trials a loaded machine finished the 8 trials before the killer saw one running)
     args = [sys.executable, "-m", "autosynth", "search", "--preset", "smoke", "--target", str(BUNNY_SMALL),
-            "--fitness", TOY, "--set", "search.toy.work=1500000", "--trials", str(TRIALS), "--population", "4",
+            "--fitness", TOY, "--set", "search.toy.work=6000000", "--trials", str(TRIALS), "--population", "4",
             "--executor", "ray", "--ray-address", address, "--workers", "2", "--seed", "3", "--out", str(out)]
     search = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                               start_new_session=True)
