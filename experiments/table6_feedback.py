@@ -195,7 +195,16 @@ def report(args, out: Path, runs: dict, pols: dict, m: dict, times: dict, secs: 
     res = {"machine": m, "preset": args.preset, "net": args.net, "seeds": args.seeds, "seconds": secs,
            "stage_seconds": times, "policies": {k: json.loads(Path(p).read_text()) for k, p in pols.items()},
            "datasets": {}}
-    train_s = [v for k, v in times.items() if k.startswith("train-")]
+    # wall time per training from its metrics.json; a run resumed after an interruption is
+    # scaled from the steps of its last part to the whole budget
+    train_s, resumed = [], 0
+    for run in runs.values():
+        mt = json.loads((run / "metrics.json").read_text())
+        part = int(mt.get("steps_this_run") or mt["steps"])
+        resumed += part < int(mt["steps"])
+        train_s.append(float(mt["seconds"]) * int(mt["steps"]) / max(1, part))
+    res["training_seconds"] = {"min": min(train_s), "max": max(train_s), "mean": float(np.mean(train_s)),
+                               "resumed_runs_scaled": resumed}
     net = "BPNet" if args.net == "bpnet" else "IDAM"
     lines = [
         "## Table 6 analogue: effectiveness of the surrogate's feedback",
@@ -205,7 +214,8 @@ def report(args, out: Path, runs: dict, pols: dict, m: dict, times: dict, secs: 
         f"Machine: {machine_line(m)}.",
         f"{net} trained {len(runs)} times (4 training sets x {args.seeds} seeds, {args.jobs} at a time"
         + (", one thread each" if args.jobs > 1 else "") + ")"
-        + (f", {min(train_s) / 60:.0f}-{max(train_s) / 60:.0f} min per training" if train_s else "")
+        + f", {min(train_s) / 60:.0f}-{max(train_s) / 60:.0f} min per training"
+        + (f" ({resumed} resumed after an interruption, scaled to the whole budget)" if resumed else "")
         + f"; evaluated on {args.scenes} x {args.images_per_scene} rendered images per dataset "
         f"(render seed {args.render_seed}, occluders on), at most {args.max_instances} target instances each.",
         f"Searched policy: `{json.dumps(res['policies']['searched'])}`.",
