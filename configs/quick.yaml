@@ -124,6 +124,7 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
 
 eval:                 # BOP evaluation; lengths relative to the object diameter d
   max_instances: 40      # target instances scored by `evaluate` (0 = all)
+  workers: 0            # methods registered at once in worker processes (0 = one per core; 1 = in this process)
   model_points: 1024     # source cloud: points sampled on the model surface
   observed_points: 1024  # target cloud: at most this many observed points (seeded subset)
   targets: auto         # auto (test_targets_bop19.json if present, else all) | bop19 | all

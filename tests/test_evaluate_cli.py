@@ -177,3 +177,29 @@ def test_render_bop_bad_models_folder(tmp_path):
     r = run_cli("render-bop", "--preset", "smoke", "--out", str(tmp_path / "o"), "--models", str(tmp_path / "none"))
     assert r.returncode == 2 and "models_info.json" in r.stderr
     assert not (tmp_path / "o" / "none").exists() and not (tmp_path / "o" / "dataset").exists()
+
+
+def test_methods_in_worker_processes_give_the_in_process_results(rendered, tmp_path):
+    """eval.workers = 2 registers the methods in two spawned processes: the same poses and
+    scores as one process (icp and our seeded Super4PCS are deterministic), listed in the order
+    the methods were given, a results CSV next to them; the per-instance seconds may differ."""
+    from autosynth.config import load_preset
+    from autosynth.eval.evaluate import eval_workers, evaluate
+
+    gt = _gt_csv(rendered, tmp_path / "gt.csv")
+    methods = ["icp", f"file:{gt}", "super4pcs"]
+    out = {}
+    for w in (1, 2):
+        cfg = load_preset("smoke", [f"eval.workers={w}"])
+        out[w] = evaluate(methods, rendered, "lmo", out=tmp_path / f"w{w}", config=cfg)
+    assert list(out[2]) == methods
+    drop = {"seconds_per_instance", "provenance"}
+    for m in methods:
+        assert {k: v for k, v in out[2][m].items() if k not in drop} == {k: v for k, v in out[1][m].items() if k not in drop}
+
+    def rows(w):
+        with open(tmp_path / f"w{w}" / "instances.csv") as fh:
+            return [{k: v for k, v in r.items() if k != "seconds"} for r in csv.DictReader(fh)]
+    assert rows(2) == rows(1)
+    assert eval_workers({"workers": 0}, 5) >= 1 and eval_workers({"workers": 3}, 2) == 2
+    assert eval_workers({"workers": 1}, 9) == 1

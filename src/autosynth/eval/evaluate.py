@@ -124,17 +124,24 @@ def evaluate(
         estimates: dict[str, list[Estimate]] = {}
         skipped: dict[str, list[dict]] = {lab: [] for lab in labels}
         t_methods = {}
-        for spec, lab in zip(methods, labels):
-            if lab in csv_inputs:
-                keys = {(s, im) for s, im in selected}
-                estimates[lab] = [e for e in csv_inputs[lab] if (e.scene_id, e.im_id) in keys]
-                continue
-            t0 = time.perf_counter()
-            done = run_registration(spec, instances, method_kwargs(spec, ecfg),
-                                    on_step=lambda lab=lab: bar.step(f"registering: {lab}"))
-            estimates[lab] = done.estimates
-            skipped[lab] = [dataclasses.asdict(k) for k in done.skipped]
-            t_methods[lab] = time.perf_counter() - t0
+        keys = {(s, im) for s, im in selected}
+        for lab in csv_inputs:
+            estimates[lab] = [e for e in csv_inputs[lab] if (e.scene_id, e.im_id) in keys]
+        workers = eval_workers(ecfg, len(reg_specs))
+        if workers > 1:
+            for lab, done, secs in _register_in_workers(reg_specs, instances, ecfg, workers):
+                estimates[lab], t_methods[lab] = done.estimates, secs
+                skipped[lab] = [dataclasses.asdict(k) for k in done.skipped]
+                bar.advance(count)
+        else:
+            for spec, lab in reg_specs:
+                t0 = time.perf_counter()
+                done = run_registration(spec, instances, method_kwargs(spec, ecfg),
+                                        on_step=lambda lab=lab: bar.step(f"registering: {lab}"))
+                estimates[lab] = done.estimates
+                skipped[lab] = [dataclasses.asdict(k) for k in done.skipped]
+                t_methods[lab] = time.perf_counter() - t0
+        estimates = {lab: estimates[lab] for lab in labels}  # the order the methods were given in
         t0 = time.perf_counter()
         summary, rows, curves = score(ds, selected, estimates, inst_count, n_obs,
                                       delta=float(ecfg.get("vsd_delta_mm", 15.0)) * 1e-3,
@@ -151,6 +158,46 @@ def evaluate(
     if out is not None:
         write_report(out, dataset, split, estimates, summary, rows, curves, meta, result)
     return result
+
+
+def eval_workers(ecfg: dict, n_methods: int) -> int:
+    """Processes registering methods at once: ``eval.workers`` (0 = one per core of this
+    process), at most one per method; 1 = in this process."""
+    w = int(ecfg.get("workers", 1) or 0)
+    if w < 0:
+        raise InputError(f"eval.workers must be >= 0, got {w}")
+    if w == 0:
+        w = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(w, n_methods))
+
+
+def _worker_init(threads: int) -> None:
+    import signal
+
+    from ..device import set_threads
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the parent, which terminates the pool
+    set_threads(threads)
+
+
+def _register_task(task):
+    spec, instances, kwargs = task
+    t0 = time.perf_counter()
+    done = run_registration(spec, instances, kwargs)
+    return done, time.perf_counter() - t0
+
+
+def _register_in_workers(reg_specs, instances, ecfg, workers: int):
+    """Yield (label, Registered, seconds) per method, each method in one of ``workers``
+    spawned processes (torch threads: the cores shared out). An interrupt or error
+    terminates the pool."""
+    import multiprocessing as mp
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    tasks = [(spec, instances, method_kwargs(spec, ecfg)) for spec, _ in reg_specs]
+    with mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(max(1, cores // workers),)) as pool:
+        for (_, lab), (done, secs) in zip(reg_specs, pool.imap(_register_task, tasks)):
+            yield lab, done, secs
 
 
 class _Bar:
