@@ -156,8 +156,8 @@ def main(argv=None) -> None:
                "--method", "ransac"]
         for run in runs.values():
             cmd += ["--method", f"{args.net}:{run}"]
-        if args.jobs > 1:
-            cmd += ["--set", "threads=1"]
+        if args.jobs > 1:  # the two datasets side by side, one process each
+            cmd += ["--set", "threads=1", "--set", "eval.workers=1"]
         _timed(times, f"evaluate-{ds}", lambda: _cli(cmd, log=out / "logs" / f"evaluate-{ds}.log"))
 
     with ThreadPoolExecutor(min(max(1, args.jobs), len(DATASETS))) as pool:
