@@ -61,8 +61,9 @@ def _timed(times: dict, key: str, fn) -> None:
     times[key] = time.perf_counter() - t0
 
 
-def policies(out: Path, search: Path | None, preset: str, seed: int) -> dict[str, Path]:
-    """Policy JSON files of the three generated sets (searched, random, full-range)."""
+def policies(out: Path, search: Path | None, preset: str, seed: int) -> tuple[dict[str, Path], dict]:
+    """Policy JSON files of the three generated sets (searched, random, full-range), and the
+    search's best_policy.json (policy and fitness; experiments/table7_finetune.py reads it)."""
     from autosynth import seeding
     from autosynth.policy import Policy
 
@@ -81,7 +82,7 @@ def policies(out: Path, search: Path | None, preset: str, seed: int) -> dict[str
     for name, pol in pols.items():
         paths[name] = pol_dir / f"{name}.json"
         pol.save(paths[name])
-    return paths
+    return paths, best
 
 
 def main(argv=None) -> None:
@@ -108,7 +109,7 @@ def main(argv=None) -> None:
     out = Path(args.out)
     times: dict[str, float] = {}
     t_all = time.perf_counter()
-    pols = policies(out, Path(args.search) if args.search else None, args.preset, args.seed)
+    pols, best = policies(out, Path(args.search) if args.search else None, args.preset, args.seed)
     data = {"designed": str(resolve_data_path(args.designed))}
     for name, pol in pols.items():
         h5 = out / "data" / f"{name}.h5"
@@ -163,7 +164,7 @@ def main(argv=None) -> None:
     with ThreadPoolExecutor(min(max(1, args.jobs), len(DATASETS))) as pool:
         list(pool.map(evaluate, list(DATASETS)))
 
-    report(args, out, runs, pols, m, times, time.perf_counter() - t_all)
+    report(args, out, runs, pols, best, m, times, time.perf_counter() - t_all)
 
 
 def _num_shapes(preset: str) -> int:
@@ -191,8 +192,9 @@ def _values(rows: dict[tuple, dict], keys: list[tuple], metric: str) -> np.ndarr
     return np.array([one(rows[k]) for k in keys])
 
 
-def report(args, out: Path, runs: dict, pols: dict, m: dict, times: dict, secs: float) -> None:
+def report(args, out: Path, runs: dict, pols: dict, best: dict, m: dict, times: dict, secs: float) -> None:
     res = {"machine": m, "preset": args.preset, "net": args.net, "seeds": args.seeds, "seconds": secs,
+           "best_policy": best,
            "stage_seconds": times, "policies": {k: json.loads(Path(p).read_text()) for k, p in pols.items()},
            "datasets": {}}
     # wall time per training from its metrics.json; a run resumed after an interruption is
