@@ -95,11 +95,19 @@ def spearman(a: Sequence[float], b: Sequence[float]) -> float:
     return float(spearmanr(a, b).statistic)
 
 
-def run_cli(*args: str) -> None:
-    """Run an autosynth command, streaming its output; raise on failure."""
+def run_cli(*args: str, log: Path | None = None) -> None:
+    """Run an autosynth command, streaming its output (or writing it to ``log``, for commands
+    run side by side); raise on failure."""
     cmd = [sys.executable, "-m", "autosynth", *args]
     print("$", "autosynth", *args, flush=True)
-    subprocess.run(cmd, check=True)
+    if log is None:
+        subprocess.run(cmd, check=True)
+        return
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as fh:
+        r = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT)
+    if r.returncode:
+        raise SystemExit(f"autosynth {' '.join(args)} failed ({r.returncode}); see {log}")
 
 
 def summary_of(report_dir: Path) -> dict[str, Any]:

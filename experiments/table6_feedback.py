@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -34,25 +33,12 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, machine_line, md_table, save_json, seeds_bootstrap, write_section  # noqa: E402
+from _common import machine, machine_line, md_table, run_cli, save_json, seeds_bootstrap, write_section  # noqa: E402
 
 SETS = [("searched", "surrogate-guided search (AutoSynth)"), ("random", "no-feedback (random policy)"),
         ("full-range", "full-range"), ("designed", "designed meshes (MN40 stand-in)")]
 DATASETS = {"lmo": "data:bop_lmo/models", "tudl": "data:bop_tudl/models"}
 METRICS = ("R@5deg", "R@10deg", "t@5cm", "AR")
-
-
-def _cli(args: list[str], log: Path | None = None) -> None:
-    cmd = [sys.executable, "-m", "autosynth", *args]
-    print("$ autosynth", " ".join(args), flush=True)
-    if log is None:
-        subprocess.run(cmd, check=True)
-        return
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "w") as fh:
-        r = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT)
-    if r.returncode:
-        raise SystemExit(f"autosynth {' '.join(args)} failed ({r.returncode}); see {log}")
 
 
 def _timed(times: dict, key: str, fn) -> None:
@@ -72,7 +58,7 @@ def policies(out: Path, search: Path | None, preset: str, seed: int) -> tuple[di
     if search is None:
         search = out / "search"
         if not (search / "best_policy.json").exists():
-            _cli(["search", "--preset", preset, "--out", str(search), "--seed", str(seed)]
+            run_cli(*["search", "--preset", preset, "--out", str(search), "--seed", str(seed)]
                  + (["--resume"] if (search / "journal.jsonl").exists() else []))
     best = json.loads((search / "best_policy.json").read_text())
     pols = {"searched": Policy.from_dict(best["policy"]), "full-range": Policy.full_range(),
@@ -111,14 +97,15 @@ def main(argv=None) -> None:
     t_all = time.perf_counter()
     pols, best = policies(out, Path(args.search) if args.search else None, args.preset, args.seed)
     data = {"designed": str(resolve_data_path(args.designed))}
+    n_shapes = _num_shapes(args.preset)
     for name, pol in pols.items():
         h5 = out / "data" / f"{name}.h5"
         data[name] = str(h5)
         if not h5.exists():
             ds_seed = seeding.derive_int(args.seed, "data", name) % (2**31)
-            _timed(times, f"data-{name}", lambda pol=pol, h5=h5, s=ds_seed: _cli(
-                ["generate", "--policy", str(pol), "--seed", str(s), "--out", str(h5), "--preset", args.preset,
-                 "--num-shapes", str(_num_shapes(args.preset))]))
+            _timed(times, f"data-{name}", lambda pol=pol, h5=h5, s=ds_seed: run_cli(
+                *["generate", "--policy", str(pol), "--seed", str(s), "--out", str(h5), "--preset", args.preset,
+                 "--num-shapes", str(n_shapes)]))
 
     # trainings, --jobs at a time; a finished run (metrics.json) is kept, a started one resumed
     # seed-major order: after any number of rounds every set has the same number of seeds done
@@ -134,7 +121,7 @@ def main(argv=None) -> None:
             cmd += ["--set", "threads=1"]
         if (run / "last.pt").exists():
             cmd.append("--resume")
-        _timed(times, f"train-{s}-seed{k}", lambda: _cli(cmd, log=out / "logs" / f"train-{s}-seed{k}.log"))
+        _timed(times, f"train-{s}-seed{k}", lambda: run_cli(*cmd, log=out / "logs" / f"train-{s}-seed{k}.log"))
 
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
         list(pool.map(train, list(runs)))
@@ -143,8 +130,8 @@ def main(argv=None) -> None:
     bop = out / "bop"
     for ds, models in DATASETS.items():
         if not (bop / ds / "test").exists():
-            _timed(times, f"render-{ds}", lambda ds=ds, models=models: _cli(
-                ["render-bop", "--out", str(bop), "--models", str(resolve_data_path(models)), "--dataset", ds,
+            _timed(times, f"render-{ds}", lambda ds=ds, models=models: run_cli(
+                *["render-bop", "--out", str(bop), "--models", str(resolve_data_path(models)), "--dataset", ds,
                  "--scenes", str(args.scenes), "--images-per-scene", str(args.images_per_scene),
                  "--seed", str(args.render_seed), "--preset", args.preset]))
 
@@ -159,7 +146,7 @@ def main(argv=None) -> None:
             cmd += ["--method", f"{args.net}:{run}"]
         if args.jobs > 1:  # the two datasets side by side, one process each
             cmd += ["--set", "threads=1", "--set", "eval.workers=1"]
-        _timed(times, f"evaluate-{ds}", lambda: _cli(cmd, log=out / "logs" / f"evaluate-{ds}.log"))
+        _timed(times, f"evaluate-{ds}", lambda: run_cli(*cmd, log=out / "logs" / f"evaluate-{ds}.log"))
 
     with ThreadPoolExecutor(min(max(1, args.jobs), len(DATASETS))) as pool:
         list(pool.map(evaluate, list(DATASETS)))

@@ -25,6 +25,14 @@ def pick_device(name: str | None = "auto") -> str:
     raise InputError(f"unknown device {name!r}: expected auto, cpu, cuda or cuda:N")
 
 
+def available_cores() -> int:
+    """Cores this process may run on (its CPU set; all cores where there is none)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return os.cpu_count() or 1
+
+
 def set_threads(threads: int | None = 0) -> int:
     """Set torch's intra-op thread count. 0/None = all cores of this process's CPU set.
 
@@ -33,12 +41,7 @@ def set_threads(threads: int | None = 0) -> int:
     """
     import torch
 
-    if not threads:
-        try:
-            threads = len(os.sched_getaffinity(0))
-        except AttributeError:  # pragma: no cover - non-Linux
-            threads = os.cpu_count() or 1
-    threads = max(1, int(threads))
+    threads = max(1, int(threads or available_cores()))
     if torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
     return threads

@@ -64,10 +64,9 @@ def trial_threads(config: Mapping[str, Any]) -> int:
         raise InputError(f"threads must be >= 0, got {want}")
     if want > 0:
         return want
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - non-Linux
-        cores = os.cpu_count() or 1
+    from .device import available_cores
+
+    cores = available_cores()
     env = os.environ.get("AUTOSYNTH_PARALLEL_TRIALS", "")
     if env.strip():
         try:

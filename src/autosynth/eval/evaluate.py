@@ -166,11 +166,9 @@ def eval_workers(ecfg: dict, n_methods: int) -> int:
     w = int(ecfg.get("workers", 1) or 0)
     if w < 0:
         raise InputError(f"eval.workers must be >= 0, got {w}")
-    return max(1, min(w or _cores(), n_methods))
+    from ..device import available_cores
 
-
-def _cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(w or available_cores(), n_methods))
 
 
 def _worker_init(threads: int) -> None:
@@ -195,8 +193,10 @@ def _register_in_workers(reg_specs, instances, ecfg, workers: int):
     terminates the pool."""
     import multiprocessing as mp
 
+    from ..device import available_cores
+
     tasks = [(spec, instances, method_kwargs(spec, ecfg)) for spec, _ in reg_specs]
-    with mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(max(1, _cores() // workers),)) as pool:
+    with mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(max(1, available_cores() // workers),)) as pool:
         for (_, lab), (done, secs) in zip(reg_specs, pool.imap(_register_task, tasks)):
             yield lab, done, secs
 

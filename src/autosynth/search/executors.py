@@ -204,11 +204,9 @@ class LocalExecutor(Executor):
         if int(workers) < 1:
             raise InputError(f"--workers must be at least 1, got {workers}")
         self.capacity = int(workers)
-        try:
-            cores = len(os.sched_getaffinity(0))
-        except AttributeError:  # pragma: no cover
-            cores = os.cpu_count() or 1
-        self.threads = max(1, cores // self.capacity)
+        from ..device import available_cores
+
+        self.threads = max(1, available_cores() // self.capacity)
         self._pool: cf.ProcessPoolExecutor | None = None
         self._futures: dict[cf.Future, Hashable] = {}
         self.rebuilds = 0

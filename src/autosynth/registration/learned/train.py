@@ -223,7 +223,7 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     import torch
     import yaml
 
-    from ...device import pick_device, set_threads
+    from ...device import available_cores, pick_device, set_threads
     from ...io import check_writable, dumps_json, provenance, write_json, write_text
 
     spec = models.get_net(net)
@@ -238,7 +238,7 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         # the DataLoader workers render pairs on cores of their own: torch's threads on every core
         # as well oversubscribe them, and each op waits for its slowest thread (2 cores, 1 worker:
         # 0.47-0.51 s per quick BPNet step with 1 thread, 0.65 s with 2; docs/registration.md)
-        threads = max(1, set_threads(0) - int(tcfg["workers"]))
+        threads = max(1, available_cores() - int(tcfg["workers"]))
     set_threads(threads)
 
     out = Path(out)
