@@ -44,7 +44,7 @@ fitness:              # one trial
 search:               # Algorithm 1
   strategy: evolution # evolution | random | full-range
   population: 6     # k: individuals in the population (>= 2)
-  trials: 12        # M: individuals evaluated in all, initial population included (sized for make demo)
+  trials: 12        # M: individuals evaluated in all, initial population included (quick: 8, sized for make demo)
   removal: loser      # loser (Algorithm 1) | worst | oldest (regularized evolution)
   reevaluate: false   # true: re-evaluate both contestants of each tournament (noisy fitness)
   rungs: null        # multi-fidelity: ascending fitness.iterations budgets, e.g. [500, 2000, 8000]; null = one

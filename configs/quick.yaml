@@ -40,8 +40,8 @@ fitness:              # one trial
 
 search:               # Algorithm 1
   strategy: evolution # evolution | random | full-range
-  population: 6     # k: individuals in the population (>= 2)
-  trials: 12        # M: individuals evaluated in all, initial population included (sized for make demo)
+  population: 4     # k: individuals in the population (>= 2)
+  trials: 8         # M: individuals evaluated in all, initial population included (make demo: about 2.5 min)
   removal: loser      # loser (Algorithm 1) | worst | oldest (regularized evolution)
   reevaluate: false   # true: re-evaluate both contestants of each tournament (noisy fitness)
   rungs: null        # multi-fidelity: ascending fitness.iterations budgets, e.g. [500, 2000, 8000]; null = one
@@ -111,7 +111,7 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     icp_distance: 0.1
   train:
     num_shapes: 256      # meshes taken from --data
-    iterations: 300       # training steps (the budget; raise it for ablation-grade runs)
+    iterations: 200       # training steps (make demo: BPNet about 1.7 min; `cpu`: 1000)
     batch_size: 8
     lr: 0.001
     weight_decay: 0.0001
