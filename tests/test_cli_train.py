@@ -177,3 +177,33 @@ def test_train_resumes_after_kill(mesh_dir, tmp_path):
     assert m["steps"] == iters and m["steps_this_run"] == iters - step
     r = run_cli("train", *args[1:])  # the folder is not empty: refuses without --resume
     assert r.returncode == 2 and "--resume" in r.stderr
+
+
+@pytest.mark.slow
+def test_train_group_sigterm_is_a_clean_interruption(mesh_dir, tmp_path):
+    """`kill -- -PGID` (a scheduler's SIGTERM to the job) reaches the DataLoader worker too:
+    the run must end as terminated (143, one line), not with torch's worker-death traceback."""
+    out = tmp_path / "termed"
+    iters = 400
+    args = ["train", "bpnet", "--data", str(mesh_dir), "--out", str(out), "--preset", "smoke", "--quiet",
+            "--set", f"registration.train.iterations={iters}", "--set", "registration.train.checkpoint_every=1",
+            "--set", "registration.train.val_every=100", "--set", "registration.train.val_pairs=2",
+            "--set", "registration.train.workers=1", "--set", "threads=1"]
+    env = dict(os.environ)
+    env.pop("AUTOSYNTH_DEBUG", None)
+    proc = subprocess.Popen([sys.executable, "-m", "autosynth", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env=env, start_new_session=True)
+    deadline = time.time() + 300
+    while not (out / "last.pt").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    time.sleep(0.5)
+    assert proc.poll() is None, "training ended before it could be terminated"
+    os.killpg(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    err = err.decode()
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err and "killed by signal" not in err, err
+    assert "terminated" in err
+    r = run_cli("train", *args[1:], "--resume")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "metrics.json").read_text())["steps"] == iters

@@ -87,3 +87,43 @@ def test_early_sigint_works_when_started_with_sigint_ignored(tmp_path):
     _, err = _finish(p)
     assert p.returncode == 130, err[-3000:]
     assert "interrupted" in err and "Traceback" not in err, err[-3000:]
+
+
+class _SlowItems:
+    """A dataset whose worker is busy when the signal lands (module level: picklable)."""
+
+    def __len__(self):
+        return 10_000
+
+    def __getitem__(self, i):
+        time.sleep(0.02)
+        return i
+
+
+@pytest.mark.parametrize("quiet", [True, False])
+def test_training_dataloader_worker_ends_cleanly_on_sigterm(quiet):
+    """The training DataLoader's worker_init_fn turns SIGTERM into torch's quiet worker exit
+    (exit code 0). Without it a worker killed by a group SIGTERM exits by signal (-15) and
+    the main process may report `DataLoader worker ... killed by signal` (exit 1) instead of
+    the interruption (143). The second case shows what the test tells apart."""
+    import torch
+
+    from autosynth.registration.learned.train import _worker_quiet_sigterm
+
+    loader = torch.utils.data.DataLoader(_SlowItems(), batch_size=1, num_workers=1,
+                                         worker_init_fn=_worker_quiet_sigterm if quiet else None)
+    it = iter(loader)
+    next(it)
+    (worker,) = it._workers  # torch's worker processes (multiprocessing.Process)
+    # from another process, as `kill -- -PGID` or a scheduler sends it: torch's own worker
+    # handler exits quietly only on a SIGTERM from the worker's parent
+    errors = []
+    try:
+        subprocess.run(["kill", "-TERM", str(worker.pid)], check=True)
+        worker.join(timeout=30)
+    except RuntimeError as e:  # torch's SIGCHLD handler in this process: a worker died by a signal
+        errors.append(str(e))
+        worker.join(timeout=30)
+    assert worker.exitcode == (0 if quiet else -signal.SIGTERM)
+    assert not errors if quiet else all("killed by signal" in e for e in errors)
+    del it

@@ -158,6 +158,20 @@ def _batch_to_device(batch: dict, device: str):
     return src, tgt, pose
 
 
+def _worker_quiet_sigterm(_worker_id: int) -> None:
+    """DataLoader worker init: SIGTERM ends a worker the way Ctrl-C does (torch's worker loop
+    exits quietly on KeyboardInterrupt). A SIGTERM sent to the whole process group (``kill --
+    -PGID``, a batch scheduler) otherwise kills the workers by signal before the main process
+    has stopped, and torch reports their death (a traceback) instead of the interruption.
+    The DataLoader's own ``terminate()`` of a stuck worker still ends it."""
+    import signal
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+
+
 def _write_csv(path: Path, rows: list[dict]) -> None:
     from ...io import write_text
 
@@ -350,6 +364,7 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         train_ds, batch_size=B, sampler=range(step * B, iterations * B), num_workers=int(tcfg["workers"]),
         persistent_workers=False, prefetch_factor=2 if int(tcfg["workers"]) else None,
         generator=seeding.torch_generator(seed, "loader"),  # its workers' base seed: not from the global RNG
+        worker_init_fn=_worker_quiet_sigterm if int(tcfg["workers"]) else None,
     )
     model.train()
     losses: list[float] = []
