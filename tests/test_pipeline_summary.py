@@ -32,8 +32,8 @@ def test_corrupt_training_log_is_named_in_a_warning(tmp_path):
     with pytest.warns(UserWarning, match="skipped a training log") as rec:
         report = _write(out).read_text()
     assert str(bad) in str(rec[0].message) and "malformed training log" in str(rec[0].message)
-    assert "| train idam-searched | 12.5 |" in report  # the readable log is still used
-    assert "train bpnet-searched" not in report
+    assert "| train-idam-searched | 12.5 |" in report  # the readable log is still used
+    assert "train-bpnet-searched" not in report
 
 
 def test_malformed_journal_lines_are_counted_in_a_warning(tmp_path):
@@ -48,4 +48,15 @@ def test_malformed_journal_lines_are_counted_in_a_warning(tmp_path):
 
 def test_readable_inputs_give_no_warning(tmp_path, recwarn):
     report = _write(_run(tmp_path)).read_text()
-    assert "| train idam-searched | 12.5 |" in report and not [w for w in recwarn if "skipped" in str(w.message)]
+    assert "| train-idam-searched | 12.5 |" in report and not [w for w in recwarn if "skipped" in str(w.message)]
+
+
+def test_cost_has_one_row_per_training_and_says_when_it_was_resumed(tmp_path):
+    out = _run(tmp_path)
+    (out / "models" / "bpnet-searched" / "metrics.json").write_text(
+        json.dumps({"seconds": 408.6, "steps": 1000, "steps_this_run": 600}))
+    (out / "stages" / "train-bpnet-searched.json").write_text(json.dumps({"seconds": 413.9}))
+    report = _write(out).read_text()
+    rows = [r for r in report.splitlines() if r.startswith("| train")]
+    assert rows == ["| train-bpnet-searched | 413.9 | resumed: this part ran 600 of 1000 steps (408.6 s in the loop) |",
+                    "| train-idam-searched | 12.5 | training loop only |"]

@@ -89,19 +89,26 @@ def _journal_stats(journal: Path) -> dict[str, Any]:
     }
 
 
-def _train_seconds(run_dir: Path) -> float | None:
-    for name in ("metrics.json", "summary.json"):
-        p = run_dir / name
-        if p.exists():
-            try:
-                d = aio.read_json(p, "training log")
-            except InputError as e:  # corrupt or unreadable: the cost table goes without this row's source
-                warnings.warn(f"report.md: skipped a training log: {e}", stacklevel=2)
-                continue
-            for k in ("seconds", "train_seconds", "wall_seconds"):
-                if isinstance(d, dict) and isinstance(d.get(k), (int, float)):
-                    return float(d[k])
-    return None
+def _train_log(run_dir: Path) -> dict | None:
+    """A training run's metrics.json (seconds, steps, steps_this_run), None if missing or unreadable."""
+    p = run_dir / "metrics.json"
+    if not p.exists():
+        return None
+    try:
+        d = aio.read_json(p, "training log")
+    except InputError as e:  # corrupt or unreadable: the cost table goes without this row's source
+        warnings.warn(f"report.md: skipped a training log: {e}", stacklevel=2)
+        return None
+    return d if isinstance(d, dict) and isinstance(d.get("seconds"), (int, float)) else None
+
+
+def _train_note(log: dict | None) -> str:
+    if log is None:
+        return ""
+    steps, part = log.get("steps"), log.get("steps_this_run")
+    if isinstance(steps, int) and isinstance(part, int) and part < steps:
+        return f"resumed: this part ran {part} of {steps} steps ({log['seconds']:.1f} s in the loop)"
+    return f"{steps} steps" if isinstance(steps, int) else ""
 
 
 def write_report(cfg, opts, out: Path, sets: list[str], specs: dict[str, str], datasets) -> Path:
@@ -166,15 +173,19 @@ def write_report(cfg, opts, out: Path, sets: list[str], specs: dict[str, str], d
         if g.exists():
             lines += [f"**{s}**", "", f"![{s}](figures/{g.name})", ""]
 
-    lines += ["## Cost", "", "| stage | seconds |", "|---|---:|"]
+    # one row per stage, as its marker timed it (the part of the stage this process ran);
+    # a training says its steps and whether it was resumed, from its own metrics.json
+    lines += ["## Cost", "", "| stage | seconds | note |", "|---|---:|---|"]
+    marked = set()
     for p in sorted((out / "stages").glob("*.json")):
         d = aio.read_json(p, "stage marker")
         if isinstance(d.get("seconds"), (int, float)):
-            lines.append(f"| {p.stem} | {d['seconds']:.1f} |")
-    for net in ("bpnet", "idam"):
+            note = _train_note(_train_log(out / "models" / p.stem[6:])) if p.stem.startswith("train-") else ""
+            lines.append(f"| {p.stem} | {d['seconds']:.1f} | {note} |")
+            marked.add(p.stem)
+    for net in ("bpnet", "idam"):  # finished trainings whose stage marker is missing (killed in between)
         for s in sets:
-            t = _train_seconds(out / "models" / f"{net}-{s}")
-            if t is not None:
-                lines.append(f"| train {net}-{s} | {t:.1f} |")
+            if f"train-{net}-{s}" not in marked and (log := _train_log(out / "models" / f"{net}-{s}")):
+                lines.append(f"| train-{net}-{s} | {log['seconds']:.1f} | {'; '.join(filter(None, [_train_note(log), 'training loop only']))} |")
     lines += ["", "Provenance: " + json.dumps(aio.provenance()), ""]
     return aio.write_text(out / "report.md", "\n".join(lines))
