@@ -156,3 +156,58 @@ def seeds_bootstrap(cells: dict[str, Any], reference: str | None = None, n: int 
                                      "ci": [float(x) for x in np.quantile(d, q)],
                                      "p_not_better": float((d <= 0).mean())}
     return out
+
+
+def spearman_permutation_p(x: Sequence[float], y: Sequence[float]) -> float:
+    """One-sided exact permutation p of a negative Spearman rho: the fraction of the n!
+    orderings of ``y`` whose rho with ``x`` is at most the observed one (n <= 9). It asks
+    whether the sets' order could be chance, which the instance bootstrap does not."""
+    import itertools
+
+    import numpy as np
+
+    if len(x) != len(y) or not 3 <= len(x) <= 9:
+        raise ValueError(f"need 3 to 9 paired values, got {len(x)} and {len(y)}")
+    from scipy.stats import rankdata
+
+    rx, ry = rankdata(x), rankdata(y)  # Spearman = Pearson of the (average) ranks
+    rx = (rx - rx.mean()) / np.linalg.norm(rx - rx.mean())
+    perms = np.array(list(itertools.permutations(ry - ry.mean())))
+    rhos = perms @ rx / np.linalg.norm(perms[0])
+    return float(np.mean(rhos <= spearman(x, y) + 1e-12))
+
+
+def spearman_bootstrap(x: Sequence[float], cells: Sequence[Any], n: int = 4000, seed: int = 0,
+                       level: float = 0.95) -> dict[str, Any]:
+    """Spearman rho between ``x`` (one value per set) and the sets' mean scores, with a
+    percentile bootstrap interval.
+
+    ``cells[j]`` is the (S_j, I) score array of set j (training seeds x instances, the same
+    instances in every set). Each draw resamples the instances (shared by all sets) and,
+    per set, its seeds, then correlates ``x`` with the resampled means. ``p_not_negative``
+    is the fraction of draws with rho >= 0; draws where the means are all equal (rho
+    undefined) count as not negative.
+    """
+    import numpy as np
+
+    arrs = [np.asarray(c, dtype=float) for c in cells]
+    if len(arrs) != len(x) or len(arrs) < 3:
+        raise ValueError(f"need one cell per x value and at least 3 sets, got {len(x)} values, {len(arrs)} cells")
+    if len({a.shape[1] for a in arrs}) != 1 or any(a.ndim != 2 or a.shape[0] < 1 for a in arrs):
+        raise ValueError(f"cells must be (seeds, instances) arrays over the same instances, got "
+                         f"{[a.shape for a in arrs]}")
+    n_inst = arrs[0].shape[1]
+    rng = np.random.default_rng(seed)
+    rhos = np.empty(n)
+    for b in range(n):
+        ii = rng.integers(0, n_inst, n_inst)
+        means = [a[rng.integers(0, a.shape[0], a.shape[0])][:, ii].mean() for a in arrs]
+        rhos[b] = spearman(x, means) if np.ptp(means) > 0 else np.nan
+    q = [(1 - level) / 2, (1 + level) / 2]
+    ok = rhos[~np.isnan(rhos)]
+    means = [a.mean() for a in arrs]
+    rho = spearman(x, means) if np.ptp(means) > 0 else float("nan")
+    return {"rho": rho, "p_permutation": spearman_permutation_p(x, means) if np.ptp(means) > 0 else float("nan"),
+            "ci": [float(v) for v in np.quantile(ok, q)] if len(ok) else [float("nan")] * 2,
+            "p_not_negative": float(np.mean(np.nan_to_num(rhos, nan=1.0) >= 0)),
+            "sets": len(arrs), "instances": n_inst, "draws": n, "undefined_draws": int(n - len(ok)), "level": level}

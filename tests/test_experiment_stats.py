@@ -10,7 +10,7 @@ import pytest
 from autosynth.paths import REPO_ROOT
 
 sys.path.insert(0, str(REPO_ROOT / "experiments"))
-from _common import seeds_bootstrap  # noqa: E402
+from _common import seeds_bootstrap, spearman_bootstrap  # noqa: E402
 
 
 def test_one_seed_interval_matches_the_normal_approximation():
@@ -43,3 +43,56 @@ def test_same_seed_gives_the_same_intervals_and_bad_shapes_are_refused():
     assert seeds_bootstrap({"a": x}, seed=5, n=500) == seeds_bootstrap({"a": x}, seed=5, n=500)
     with pytest.raises(ValueError, match="same instances"):
         seeds_bootstrap({"a": x, "b": x[:, :40]})
+
+
+def test_spearman_bootstrap_of_well_separated_sets_is_minus_one():
+    """Set means 0.2 / 0.4 / 0.6 / 0.8 with instance noise far below their spacing: every draw
+    keeps the order, so rho = -1 against an increasing x in every draw (p = 0)."""
+    rng = np.random.default_rng(0)
+    cells = [m + 0.01 * rng.standard_normal((2, 200)) for m in (0.2, 0.4, 0.6, 0.8)]
+    r = spearman_bootstrap([1.0, 2.0, 3.0, 4.0], cells, n=500)
+    assert r["rho"] == 1.0 and r["ci"] == [1.0, 1.0] and r["p_not_negative"] == 1.0
+    r = spearman_bootstrap([4.0, 3.0, 2.0, 1.0], cells, n=500)
+    assert r["rho"] == -1.0 and r["ci"] == [-1.0, -1.0] and r["p_not_negative"] == 0.0
+    assert r["sets"] == 4 and r["instances"] == 200 and r["undefined_draws"] == 0
+
+
+def test_spearman_bootstrap_of_indistinguishable_sets_straddles_zero():
+    """Four sets drawn from the same Bernoulli(0.5): the interval covers 0 and p is far from 0."""
+    rng = np.random.default_rng(3)
+    cells = [(rng.random((3, 150)) < 0.5).astype(float) for _ in range(4)]
+    r = spearman_bootstrap([1.0, 2.0, 3.0, 4.0], cells, n=1000, seed=2)
+    assert r["ci"][0] < 0 < r["ci"][1] and 0.1 < r["p_not_negative"] < 0.9
+
+
+def test_spearman_bootstrap_counts_draws_with_equal_means_as_undefined():
+    same = np.ones((1, 10))
+    r = spearman_bootstrap([1.0, 2.0, 3.0], [same, same, same], n=50)
+    assert r["undefined_draws"] == 50 and r["p_not_negative"] == 1.0
+    assert np.isnan(r["rho"]) and np.isnan(r["ci"]).all()
+
+
+def test_spearman_bootstrap_refuses_mismatched_cells():
+    with pytest.raises(ValueError, match="one cell per x value"):
+        spearman_bootstrap([1.0, 2.0], [np.ones((1, 5))] * 2)
+    with pytest.raises(ValueError, match="same instances"):
+        spearman_bootstrap([1.0, 2.0, 3.0], [np.ones((1, 5)), np.ones((1, 5)), np.ones((1, 6))])
+
+
+def test_spearman_permutation_p_is_exact():
+    from _common import spearman_permutation_p
+
+    x = [1, 2, 3, 4, 5, 6]
+    assert spearman_permutation_p(x, [6, 5, 4, 3, 2, 1]) == pytest.approx(1 / 720)  # only itself
+    assert spearman_permutation_p(x, [1, 2, 3, 4, 5, 6]) == 1.0  # every ordering has rho <= +1
+    # rho = -0.6 (sum d^2 = 56): count the orderings at or below it by brute force
+    import itertools
+
+    from scipy.stats import spearmanr
+
+    y = [5, 6, 4, 2, 3, 1]
+    obs = spearmanr(x, y).statistic
+    want = np.mean([spearmanr(x, p).statistic <= obs + 1e-12 for p in itertools.permutations(y)])
+    assert spearman_permutation_p(x, y) == pytest.approx(want)
+    with pytest.raises(ValueError):
+        spearman_permutation_p([1, 2], [2, 1])
