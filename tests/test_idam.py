@@ -33,9 +33,18 @@ def test_training_losses_and_gradients_reach_every_parameter():
     for k in ("sig", "match0", "match2", "weight0", "weight2"):
         assert np.isfinite(stats[k]), k
     loss.backward()
+    # The similarity head's output bias adds one constant to every logit of a row, and the
+    # logits reach the loss only through log_softmax over that row (and an argmax): its
+    # gradient is exactly 0 in exact arithmetic, rounding noise otherwise (0.0 with one
+    # thread). It is kept for the reference architecture and its checkpoints.
+    shift_invariant = {f"sim2.{i}.lins.{len(net.sim2[i].lins) - 1}.bias" for i in range(len(net.sim2))}
+    scale = max(float(p.grad.abs().max()) for _, p in net.named_parameters())
     for name, p in net.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all(), name
-        assert p.grad.abs().sum() > 0, name
+        if name in shift_invariant:
+            assert float(p.grad.abs().max()) <= 1e-5 * scale, name
+        else:
+            assert p.grad.abs().sum() > 0, name
 
 
 def test_training_sampling_is_seeded_and_needs_ground_truth():
