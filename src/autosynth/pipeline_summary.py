@@ -180,7 +180,7 @@ def write_report(cfg, opts, out: Path, sets: list[str], specs: dict[str, str], d
     for p in sorted((out / "stages").glob("*.json")):
         d = aio.read_json(p, "stage marker")
         if isinstance(d.get("seconds"), (int, float)):
-            note = _train_note(_train_log(out / "models" / p.stem[6:])) if p.stem.startswith("train-") else ""
+            note = _train_note(_train_log(out / "models" / p.stem.removeprefix("train-"))) if p.stem.startswith("train-") else ""
             lines.append(f"| {p.stem} | {d['seconds']:.1f} | {note} |")
             marked.add(p.stem)
     for net in ("bpnet", "idam"):  # finished trainings whose stage marker is missing (killed in between)
