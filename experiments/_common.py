@@ -165,10 +165,10 @@ def spearman_permutation_p(x: Sequence[float], y: Sequence[float]) -> float:
     import itertools
 
     import numpy as np
+    from scipy.stats import rankdata
 
     if len(x) != len(y) or not 3 <= len(x) <= 9:
         raise ValueError(f"need 3 to 9 paired values, got {len(x)} and {len(y)}")
-    from scipy.stats import rankdata
 
     rx, ry = rankdata(x), rankdata(y)  # Spearman = Pearson of the (average) ranks
     rx = (rx - rx.mean()) / np.linalg.norm(rx - rx.mean())

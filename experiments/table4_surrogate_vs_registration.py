@@ -17,8 +17,10 @@ rendered LM-O and TUD-L instances. For every set:
 
 The Spearman correlation between the Chamfer column and each accuracy column over the
 sets is reported with a 95% bootstrap interval (instances resampled, shared by all sets;
-training seeds resampled per set) and p = the fraction of draws with rho >= 0 (the paper's
-claim is rho < 0: lower Chamfer, better registration).
+training seeds resampled per set), p(bootstrap) = the fraction of draws with rho >= 0, and
+p(order) = the exact permutation test over the orderings of the sets (with few sets, a
+negative rho can arise by chance). The paper's claim is rho < 0: lower Chamfer, better
+registration.
 
     python experiments/table6_feedback.py --preset cpu --seeds 3 --search runs/demo   # first (--seeds 1 will do)
     python experiments/table4_surrogate_vs_registration.py --preset cpu --seeds 2 [--table6 runs/exp-table6]
@@ -102,9 +104,8 @@ def surrogate_chamfer(kind: str, source: str, preset: str, seed: int, num_clouds
     return float(evaluate_chamfer(model, d_tgt, int(f.get("eval_batch", 25))).mean() * SCALE)
 
 
-def designed_subsets(folder: Path, out: Path, sizes: list[int], seed: int) -> dict[str, Path]:
-    """Nested subsets of the designed meshes (a seeded order), as folders of links to the files."""
-    from autosynth import seeding
+def triangle_mesh_files(folder) -> list[Path]:
+    """The mesh files below ``folder`` that hold a triangle mesh (training skips point clouds)."""
     from autosynth.errors import InputError
     from autosynth.registration.pairs.meshes import load_mesh_file, mesh_files
 
@@ -115,6 +116,14 @@ def designed_subsets(folder: Path, out: Path, sizes: list[int], seed: int) -> di
         except InputError:  # a point cloud without faces is not a training mesh
             continue
         files.append(f)
+    return files
+
+
+def designed_subsets(folder: Path, out: Path, sizes: list[int], seed: int) -> dict[str, Path]:
+    """Nested subsets of the designed meshes (a seeded order), as folders of links to the files."""
+    from autosynth import seeding
+
+    files = triangle_mesh_files(folder)
     order = seeding.rng(seed, "table4", "designed").permutation(len(files))
     subsets = {}
     for k in sizes:
@@ -242,22 +251,10 @@ def table6_specs(summary: dict, net: str) -> dict[str, list[str]]:
 def report(args, out, t6, t6_res, net, runs, subsets, chamfer, m, times, secs) -> None:
     names = [s for s, _ in SETS] + list(subsets)
     meshes = {s: None for s, _ in SETS if s != "designed"}
-    from autosynth.errors import InputError
     from autosynth.paths import resolve_data_path
-    from autosynth.registration.pairs.meshes import load_mesh_file, mesh_files
 
-    def n_meshes(folder) -> int:  # triangle meshes only: training skips point clouds
-        n = 0
-        for f in mesh_files(folder):
-            try:
-                load_mesh_file(f)
-                n += 1
-            except InputError:
-                pass
-        return n
-
-    meshes["designed"] = n_meshes(resolve_data_path("data:common_meshes"))
-    meshes.update({s: n_meshes(d) for s, d in subsets.items()})
+    meshes["designed"] = len(triangle_mesh_files(resolve_data_path("data:common_meshes")))
+    meshes.update({s: len(triangle_mesh_files(d)) for s, d in subsets.items()})
     ch = {s: float(np.mean(list(chamfer[s].values()))) for s in names}
     t6_seeds = len(table6_specs(_instances(t6 / "eval" / next(iter(DATASETS)))[0], net)["searched"])
     res = {"machine": m, "preset": args.preset, "net": net, "seconds": secs, "stage_seconds": times,
