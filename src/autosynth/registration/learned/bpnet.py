@@ -52,8 +52,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from ... import seeding
 from ...errors import InputError
 from ...shapes import check_shape
+from .. import ransac
 from ..base import register_method
 from ..svd import weighted_procrustes
 from . import models
@@ -604,30 +606,23 @@ def ransac_from_correspondences(src: np.ndarray, tgt: np.ndarray, weight: np.nda
                                 iterations: int, seed: int = 0, min_keep: int = 3) -> tuple[np.ndarray, int]:
     """Robust rigid fit to putative correspondences ``src[i] <-> tgt[i]`` (P, 3) each.
 
-    Open3D's correspondence RANSAC (3-point samples, inliers closer than ``distance``
-    after the fit, at most ``iterations`` hypotheses, confidence 0.999) over the
-    correspondences with positive ``weight``, seeded for repeatability; the pose is then
-    re-fitted to all inliers. Returns the 4x4 pose (``tgt ~= R src + t``) and the inlier
+    `autosynth.registration.ransac.ransac_rigid` (3-point samples, inliers closer than
+    ``distance``, at most ``iterations`` hypotheses, confidence 0.999, the best pose
+    re-fitted to its inliers) over the correspondences with positive ``weight``, its
+    samples drawn from ``seed`` alone: the same inputs and seed give the same pose with
+    any number of threads. Returns the 4x4 pose (``tgt ~= R src + t``) and the inlier
     count (0 when fewer than ``min_keep`` correspondences are usable: identity pose).
     """
     dims = check_shape(src, "P 3", "src")
     check_shape(tgt, "P 3", "tgt", dims)
     check_shape(weight, "P", "weight", dims)
-    from ..._o3d import o3d
 
     keep = np.flatnonzero(np.asarray(weight) > 0)
     if len(keep) < max(3, int(min_keep)):
         return np.eye(4), 0
-    reg = o3d.pipelines.registration
-    s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(src, dtype=np.float64)))
-    t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(tgt, dtype=np.float64)))
-    corr = o3d.utility.Vector2iVector(np.stack([keep, keep], axis=1).astype(np.int32))
-    o3d.utility.random.seed(int(seed))
-    res = reg.registration_ransac_based_on_correspondence(
-        s, t, corr, float(distance), reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnDistance(float(distance))],
-        reg.RANSACConvergenceCriteria(int(iterations), 0.999))
-    return np.asarray(res.transformation, dtype=np.float64), len(res.correspondence_set)
+    res = ransac.ransac_rigid(np.asarray(src, dtype=np.float64)[keep], np.asarray(tgt, dtype=np.float64)[keep],
+                              float(distance), int(iterations), seeding.rng(int(seed), "pose-ransac"))
+    return res.pose, res.inliers
 
 
 def pose_ransac(log_p, src, tgt, min_confidence: float, distance: float, iterations: int, fraction: float = 0.5):

@@ -1,0 +1,83 @@
+"""Correspondence RANSAC of the learned pose heads: the vectorised search equals its loop
+reference, recovers poses through outliers, and gives the same pose for any thread count."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy import stats
+from scipy.spatial.transform import Rotation
+
+from autosynth.registration import ransac
+
+
+def _case(n, outliers, seed, noise=0.002):
+    rng = np.random.default_rng(seed)
+    src = rng.uniform(-1, 1, size=(n, 3))
+    R = Rotation.random(random_state=seed).as_matrix()
+    t = rng.normal(0, 0.5, 3)
+    tgt = src @ R.T + t + rng.normal(0, noise, size=src.shape)
+    bad = rng.permutation(n)[: int(outliers * n)]
+    tgt[bad] = rng.uniform(-2, 2, size=(len(bad), 3))
+    return src, tgt, R, t
+
+
+@pytest.mark.parametrize("n,outliers,iterations", [(5, 0.0, 40), (12, 0.4, 700), (60, 0.7, 1500), (200, 0.5, 600)])
+def test_vectorised_search_equals_the_loop_reference(n, outliers, iterations):
+    src, tgt, _, _ = _case(n, outliers, seed=n)
+    fast = ransac.ransac_rigid(src, tgt, 0.05, iterations, np.random.default_rng(11))
+    slow = ransac.ransac_rigid_naive(src, tgt, 0.05, iterations, np.random.default_rng(11))
+    assert fast.inliers == slow.inliers and fast.hypotheses == slow.hypotheses
+    np.testing.assert_allclose(fast.pose, slow.pose, atol=1e-12)
+
+
+def test_recovers_the_pose_through_half_outliers_and_stops_early():
+    src, tgt, R, t = _case(300, 0.5, seed=4)
+    res = ransac.ransac_rigid(src, tgt, 0.02, 20000, np.random.default_rng(0))
+    assert np.degrees(Rotation.from_matrix(res.pose[:3, :3] @ R.T).magnitude()) < 0.5
+    assert np.linalg.norm(res.pose[:3, 3] - t) < 0.005
+    assert 140 <= res.inliers <= 160
+    # 50% inliers need log(0.001) / log(1 - 0.5^3) = 52 samples at 0.999: one chunk, not 20000
+    assert res.hypotheses == ransac.CHUNK
+    again = ransac.ransac_rigid(src, tgt, 0.02, 20000, np.random.default_rng(0))
+    np.testing.assert_array_equal(again.pose, res.pose)
+
+
+def test_too_few_or_no_consistent_correspondences_give_the_identity():
+    src, tgt, _, _ = _case(2, 0.0, seed=1)
+    assert ransac.ransac_rigid(src, tgt, 0.05, 100, np.random.default_rng(0)).inliers == 0
+    rng = np.random.default_rng(2)
+    a, b = rng.uniform(-1, 1, (6, 3)), rng.uniform(-50, 50, (6, 3))  # no triple fits within 1e-6
+    res = ransac.ransac_rigid(a, b, 1e-6, 64, np.random.default_rng(0))
+    assert res.inliers == 0 and np.array_equal(res.pose, np.eye(4)) and res.hypotheses == 64
+    with pytest.raises(ValueError, match="distance"):
+        ransac.ransac_rigid(a, b, 0.0, 10, np.random.default_rng(0))
+
+
+def test_triples_are_distinct_and_uniform_over_ordered_triples():
+    n = 5
+    tri = ransac.draw_triples(np.random.default_rng(0), n, 60000)
+    assert ((tri[:, 0] != tri[:, 1]) & (tri[:, 0] != tri[:, 2]) & (tri[:, 1] != tri[:, 2])).all()
+    assert tri.min() == 0 and tri.max() == n - 1
+    code = (tri[:, 0] * n + tri[:, 1]) * n + tri[:, 2]
+    counts = np.unique(code, return_counts=True)[1]
+    assert len(counts) == n * (n - 1) * (n - 2)  # every ordered triple occurs
+    assert stats.chisquare(counts).pvalue > 1e-3
+
+
+def test_learned_registration_gives_identical_poses_with_one_and_two_threads():
+    """BPNet (dense FPFH, learned path on, RANSAC pose head, Open3D ICP) on real LM-O model
+    views: the poses' bytes agree between a 1-thread and a 2-thread process. With Open3D's
+    multi-threaded correspondence RANSAC they did not."""
+    digests = []
+    for threads in (1, 2):
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+        out = subprocess.run([sys.executable, "-m", "tests.support.thread_poses", str(threads)], env=env,
+                             capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, out.stderr[-2000:]
+        digests.append(out.stdout.split()[-1])
+    assert digests[0] == digests[1]
