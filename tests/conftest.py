@@ -70,7 +70,7 @@ def run_cli(*args: str, cwd: str | os.PathLike | None = None, timeout: float = 6
 def bop_scenes(tmp_path_factory, data_dir):
     """A BOP root holding ``lmo``: 1 scene x 2 images, 320 x 240, exact depth, one occluder."""
     from autosynth.eval.bop_writer import SceneOptions, named_camera, write_scenes
-    from autosynth.eval.noise import NoiseModel
+    from autosynth.geometry.sensor import NoiseModel
 
     root = tmp_path_factory.mktemp("bop")
     write_scenes(root, "lmo", data_dir / "bop_lmo" / "models", 1, 2, seed=3, noise=NoiseModel.none(),

@@ -171,7 +171,7 @@ def test_symmetric_object_posed_at_its_symmetry(tmp_path):
     import trimesh
 
     from autosynth.eval.bop_writer import SceneOptions, named_camera, write_scenes
-    from autosynth.eval.noise import NoiseModel
+    from autosynth.geometry.sensor import NoiseModel
 
     src = tmp_path / "src" / "models"
     src.mkdir(parents=True)

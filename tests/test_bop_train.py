@@ -13,7 +13,7 @@ from autosynth.bop import BopDataset
 from autosynth.config import load_preset
 from autosynth.errors import InputError
 from autosynth.eval.bop_writer import SceneOptions, named_camera, write_scenes
-from autosynth.eval.noise import NoiseModel
+from autosynth.geometry.sensor import NoiseModel
 from autosynth.io import sha256_file
 from autosynth.registration.learned import models
 from autosynth.registration.learned.train import train

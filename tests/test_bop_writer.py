@@ -10,9 +10,9 @@ from autosynth import seeding
 from autosynth.bop import BopDataset, load_ply_mesh
 from autosynth.errors import InputError
 from autosynth.eval.bop_writer import SceneOptions, dataset_name_for, named_camera, write_scenes
-from autosynth.eval.noise import NoiseModel
 from autosynth.geometry.raycast import ModelRenderer
 from autosynth.geometry.render import Camera
+from autosynth.geometry.sensor import NoiseModel
 
 
 def test_layout_and_json(bop_scenes):

@@ -1,4 +1,5 @@
-"""A documented, seeded sensor-like noise model for rendered depth images.
+"""The sensor model shared by evaluation scenes (`render-bop`) and training views
+(`registration.pairs`): seeded, documented depth noise for rendered depth images.
 
 Applied to a clean ray-cast z-depth image (metres, 0 = no return), in this order:
 
@@ -11,9 +12,10 @@ Applied to a clean ray-cast z-depth image (metres, 0 = no return), in this order
    probability ``edge_dropout``: the shadows and flying pixels at silhouettes.
 3. **Random dropout**: any pixel loses its return with probability ``dropout``.
 
-Quantisation happens when the writer stores the image as a uint16 PNG with
-``depth_scale`` (mm per unit). Occluders and clutter are scene content, not noise: see
-`autosynth.eval.bop_writer.SceneOptions`.
+Quantisation (`quantise`) rounds depth to multiples of ``depth_scale`` mm, as a uint16
+PNG with that unit stores it. Occluders and clutter are scene content, not noise: see
+`autosynth.eval.bop_writer.SceneOptions` and `autosynth.registration.pairs.make`.
+Calibration against a real capture: docs/sensor.md.
 """
 
 from __future__ import annotations
@@ -34,6 +36,23 @@ class NoiseModel:
     dropout: float = 0.0
 
     @classmethod
+    def from_config(cls, section: dict | None, defaults: NoiseModel | None = None) -> NoiseModel:
+        """From a preset section holding ``noise_std_mm``, ``edge_dropout``, ``dropout`` (and
+        optionally ``edge_jump_mm``): ``eval.render`` for evaluation scenes and
+        ``registration.pairs`` for training views use the same keys and this one reader.
+        Missing keys take ``defaults`` (the class defaults when None)."""
+        d = defaults or cls()
+        s = dict(section or {})
+        return cls(depth_std_mm=float(s.get("noise_std_mm", d.depth_std_mm)), ref_distance_m=d.ref_distance_m,
+                   edge_dropout=float(s.get("edge_dropout", d.edge_dropout)),
+                   edge_jump_mm=float(s.get("edge_jump_mm", d.edge_jump_mm)), dropout=float(s.get("dropout", d.dropout)))
+
+    @property
+    def active(self) -> bool:
+        """Does `apply` change anything?"""
+        return self.depth_std_mm > 0 or self.edge_dropout > 0 or self.dropout > 0
+
+    @classmethod
     def none(cls) -> NoiseModel:
         """No noise at all (exact depth up to the PNG quantisation)."""
         return cls(0.0, 1.0, 0.0, 20.0, 0.0)
@@ -43,6 +62,8 @@ class NoiseModel:
 
     def apply(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Noisy copy of ``depth`` ((H, W) float, metres, 0 = no return)."""
+        if not (self.depth_std_mm >= 0 and 0 <= self.edge_dropout <= 1 and 0 <= self.dropout <= 1):
+            raise ValueError(f"noise model out of range: {self.to_dict()}")
         d = np.asarray(depth, dtype=np.float64).copy()
         valid = d > 0
         if self.depth_std_mm > 0:
@@ -65,3 +86,12 @@ class NoiseModel:
         if self.dropout > 0:
             d[rng.random(d.shape) < self.dropout] = 0.0
         return d.astype(np.float32)
+
+
+def quantise(depth: np.ndarray, depth_scale_mm: float) -> np.ndarray:
+    """``depth`` (metres) rounded to multiples of ``depth_scale_mm`` millimetres (0 = unchanged),
+    as storing it in a uint16 depth PNG with that ``depth_scale`` does."""
+    if not depth_scale_mm > 0:
+        return depth
+    q = float(depth_scale_mm) * 1e-3
+    return (np.round(np.asarray(depth, dtype=np.float64) / q) * q).astype(np.float32)

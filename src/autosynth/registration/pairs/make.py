@@ -18,6 +18,14 @@ model, normalised by `meshes.normalise_mesh`) the way BPNet makes its training d
   downsampling, subsampling to ``target_points``, and optional outliers (a fraction
   ``outlier_ratio`` of the target points replaced by uniform points in the target's
   bounding box enlarged by 20%);
+* **the sensor of the evaluation scenes** (`autosynth.geometry.sensor`, the keys and
+  code `render-bop` uses, calibrated in docs/sensor.md), when any of its keys is set:
+  ``occluders`` random boxes (sides 0.2-0.5 of the object diameter) between the camera and
+  the object, hiding part of it; depth noise growing with z^2 (``noise_std_mm`` at 1 m),
+  dropout at depth edges (``edge_dropout``) and anywhere (``dropout``), quantisation to
+  ``depth_scale`` mm; and a segmentation mask that is the object's visible pixels grown
+  or shrunk by up to ``mask_error_px`` pixels (a grown mask takes in occluder and
+  flying-pixel depth, as real masks rendered from slightly wrong poses do);
 * **pose** = ``T_target_from_source`` = ``T_cam_from_obj`` (4x4 float64, metres).
 
 Intrinsics: a square ``image_size`` x ``image_size`` image (default 320 x 320 as in
@@ -40,6 +48,7 @@ import numpy as np
 from ...errors import InputError
 from ...geometry.render import Camera, backproject, render_depth
 from ...geometry.rotations import random_rotation
+from ...geometry.sensor import NoiseModel, quantise
 from ..base import dataclass_from_kwargs
 from ..sampling import subsample, voxel_downsample
 
@@ -65,6 +74,12 @@ class PairConfig:
             (BOP pairs: instances with fewer observed points are skipped).
         min_visib_fract: BOP pairs only: instances less visible than this
             (``visib_fract`` of ``scene_gt_info.json``) are skipped.
+        noise_std_mm, edge_dropout, dropout: the depth sensor model
+            (`autosynth.geometry.sensor.NoiseModel`, the keys of ``eval.render``); 0 = off.
+        depth_scale: depth quantisation step, mm (0 = off; BOP's LM/TUD-L PNGs: 1.0 / 0.1).
+        occluders: random boxes between the camera and the object.
+        mask_error_px: the object mask is dilated or eroded (equally likely) by a uniform
+            0..mask_error_px pixels before back-projection.
     """
 
     source_points: int = 1024
@@ -80,6 +95,12 @@ class PairConfig:
     outlier_ratio: float = 0.0
     min_visible: int = 64
     min_visib_fract: float = 0.1
+    noise_std_mm: float = 0.0
+    edge_dropout: float = 0.0
+    dropout: float = 0.0
+    depth_scale: float = 0.0
+    occluders: int = 0
+    mask_error_px: int = 0
 
     def __post_init__(self) -> None:
         for name in ("source_points", "target_points", "image_size", "source_dense", "min_visible"):
@@ -97,6 +118,10 @@ class PairConfig:
             raise InputError("registration.pairs: need 0 <= outlier_ratio < 1, noise_std >= 0, voxel >= 0")
         if not (0 <= self.min_visib_fract <= 1):
             raise InputError(f"registration.pairs.min_visib_fract must be in [0, 1], got {self.min_visib_fract}")
+        if not (self.noise_std_mm >= 0 and 0 <= self.edge_dropout <= 1 and 0 <= self.dropout < 1
+                and self.depth_scale >= 0 and int(self.occluders) >= 0 and int(self.mask_error_px) >= 0):
+            raise InputError("registration.pairs sensor keys: need noise_std_mm >= 0, 0 <= edge_dropout <= 1, "
+                             "0 <= dropout < 1, depth_scale >= 0, occluders >= 0, mask_error_px >= 0")
         if not (0 <= self.max_rotation_deg <= 180):
             raise InputError(f"registration.pairs.max_rotation_deg must be in [0, 180], got {self.max_rotation_deg}")
 
@@ -114,6 +139,15 @@ class PairConfig:
 
     def camera(self) -> Camera:
         return Camera.from_fov(self.image_size, self.image_size, self.fov_deg)
+
+    @property
+    def noise(self) -> NoiseModel:
+        return NoiseModel.from_config(vars(self), NoiseModel.none())
+
+    @property
+    def sensor(self) -> bool:
+        """Is any part of the sensor model on? (Off, pairs are made exactly as before it existed.)"""
+        return self.noise.active or self.depth_scale > 0 or int(self.occluders) > 0 or int(self.mask_error_px) > 0
 
 
 @dataclasses.dataclass
@@ -149,6 +183,48 @@ def sample_source(mesh, n: int, dense: int, voxel: float, rng: np.random.Generat
     return (out, pts) if with_dense else out
 
 
+def _occluder_boxes(T: np.ndarray, r: float, count: int, rng: np.random.Generator):
+    """``count`` boxes (sides 0.2-0.5 of the diameter 2r, random orientation) between the camera
+    and the object at ``T``: each centred 0.1-0.5 of the object's distance in front of its
+    near side, laterally within 1.2 r of its centre line, so it hides part of the view."""
+    import trimesh
+
+    boxes, poses = [], []
+    z = float(T[2, 3])
+    for _ in range(count):
+        side = rng.uniform(0.2, 0.5, 3) * 2.0 * r
+        gap = rng.uniform(0.1, 0.5) * max(z - r, 1e-3)
+        zc = max(z - r - gap, 0.5 * (z - r))  # never behind the object's near side nor at the camera
+        P = np.eye(4)
+        P[:3, :3] = random_rotation(rng)
+        P[:3, 3] = [T[0, 3] * zc / z + rng.uniform(-1.2, 1.2) * r, T[1, 3] * zc / z + rng.uniform(-1.2, 1.2) * r, zc]
+        boxes.append(trimesh.creation.box(extents=side))
+        poses.append(P)
+    return boxes, poses
+
+
+def _grow_or_shrink(mask: np.ndarray, px: int, rng: np.random.Generator) -> np.ndarray:
+    """``mask`` dilated or eroded (equally likely) by a uniform 0..px pixels (square structuring element)."""
+    from scipy import ndimage
+
+    k = int(rng.integers(0, px + 1)) if px > 0 else 0
+    grow = bool(rng.random() < 0.5)
+    if k == 0:
+        return mask
+    op = ndimage.binary_dilation if grow else ndimage.binary_erosion
+    return op(mask, structure=np.ones((3, 3), bool), iterations=k)
+
+
+def _sensed_view(scaled, T: np.ndarray, r: float, cam: Camera, cfg: PairConfig, rng: np.random.Generator) -> np.ndarray:
+    """Observed points of the object at ``T`` through the sensor model: occluders, noise,
+    edge and random dropout, quantisation, an imperfect mask (see the module docstring)."""
+    boxes, poses = _occluder_boxes(T, r, int(cfg.occluders), rng)
+    depth, ids = render_depth([scaled, *boxes], [T, *poses], cam)
+    depth = quantise(cfg.noise.apply(depth, rng), cfg.depth_scale)
+    mask = _grow_or_shrink(ids == 0, int(cfg.mask_error_px), rng)
+    return backproject(depth, cam, mask & (depth > 0))
+
+
 def make_pair(mesh, rng: np.random.Generator, cfg: PairConfig, max_tries: int = 20, mesh_index: int = -1,
               features=None) -> Pair:
     """One pair (full source, rendered partial target, pose) from a unit-sphere mesh.
@@ -182,8 +258,11 @@ def make_pair(mesh, rng: np.random.Generator, cfg: PairConfig, max_tries: int = 
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = [xy[0], xy[1], z]
-        depth, _ = render_depth([scaled], [T], cam)
-        pts = backproject(depth, cam)
+        if cfg.sensor:
+            pts = _sensed_view(scaled, T, r, cam, cfg, rng)
+        else:
+            depth, _ = render_depth([scaled], [T], cam)
+            pts = backproject(depth, cam)
         if len(pts) >= cfg.min_visible:
             break
     else:
