@@ -79,10 +79,18 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     max_rotation_deg: 180.0   # 180 = uniform on SO(3): BOP poses are arbitrary
     voxel: 0.08           # voxel downsampling, fraction of the object radius
     source_dense: 1024     # surface samples before downsampling the source
-    noise_std: 0.001      # Gaussian sensor noise on target points, metres (depth sensors: ~1 mm)
+    noise_std: 0.0        # isotropic Gaussian noise on target points, metres (the sensor model below replaces it)
     outlier_ratio: 0.0    # fraction of target points replaced by outliers
     min_visible: 32       # fewest visible pixels; otherwise the view is redrawn
     min_visib_fract: 0.1  # BOP training splits (bop:...): instances at least this visible
+    # the sensor of the evaluation scenes (geometry.sensor, eval.render's keys), calibrated on the real
+    # YCB-V frame (docs/sensor.md: python experiments/calibrate_sensor.py); 0 = off
+    noise_std_mm: 3.6     # depth noise std at 1 m, grows with z^2 (measured 3.57 [3.53, 3.62] at 0.5-0.7 m)
+    edge_dropout: 0.27    # probability of losing a pixel at a depth discontinuity (measured 0.27 [0.25, 0.30])
+    dropout: 0.07         # probability of losing any pixel (measured 0.072 [0.070, 0.074])
+    depth_scale: 1.0      # depth quantisation step, mm (0 = none; the frame stores whole mm)
+    occluders: 1          # random boxes between the camera and the object
+    mask_error_px: 1      # object mask grown or shrunk by up to this many pixels (measured offset 0.08 px)
   bpnet:
     k: 10
     widths: [32, 32, 64, 128]
@@ -121,6 +129,11 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     val_pairs: 32
     val_every: 250
     val_fraction: 0.1     # meshes held out for validation (when >= 5)
+    val_data: data:common_meshes   # checkpoint choice on BOP-format scenes of other objects (a mesh / BOP models folder, rendered
+                  # into RUN/val_scenes, or bop:ROOT/DATASET/SPLIT); null = on held-out training-data pairs
+    val_instances: 64     # validation-scene instances scored (seeded subset)
+    val_scenes: 3         # val_data scenes rendered ...
+    val_images: 4         # ... with this many images each
     checkpoint_every: 100
     log_every: 10
     workers: 1            # DataLoader processes making pairs

@@ -80,6 +80,13 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     outlier_ratio: 0.0    # fraction of target points replaced by outliers
     min_visible: 32       # fewest visible pixels; otherwise the view is redrawn
     min_visib_fract: 0.1  # BOP training splits (bop:...): instances at least this visible
+    # the sensor of the evaluation scenes (geometry.sensor, eval.render's keys; docs/sensor.md); 0 = off
+    noise_std_mm: 0.0     # depth noise std at 1 m, grows with z^2
+    edge_dropout: 0.0     # probability of losing a pixel at a depth discontinuity
+    dropout: 0.0          # probability of losing any pixel
+    depth_scale: 0.0      # depth quantisation step, mm (0 = none)
+    occluders: 0          # random boxes between the camera and the object
+    mask_error_px: 0      # object mask grown or shrunk by up to this many pixels
   bpnet:
     k: 20
     widths: [64, 64, 128, 256]
@@ -118,6 +125,11 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     val_pairs: 256
     val_every: 1000
     val_fraction: 0.1     # meshes held out for validation (when >= 5)
+    val_data: null   # checkpoint choice on BOP-format scenes of other objects (a mesh / BOP models folder, rendered
+                  # into RUN/val_scenes, or bop:ROOT/DATASET/SPLIT); null = on held-out training-data pairs
+    val_instances: 64     # validation-scene instances scored (seeded subset)
+    val_scenes: 3         # val_data scenes rendered ...
+    val_images: 4         # ... with this many images each
     checkpoint_every: 1000
     log_every: 50
     workers: 4            # DataLoader processes making pairs

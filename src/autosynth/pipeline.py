@@ -280,6 +280,7 @@ def _stage_data(cfg, opts, out, stages, sets, log) -> None:
 
 def _stage_train(cfg, opts, out, stages, sets, log) -> None:
     from . import seeding
+    from .eval.bop_writer import validation_scene_renderer
     from .registration.learned.train import train
 
     for s in sets:
@@ -295,7 +296,8 @@ def _stage_train(cfg, opts, out, stages, sets, log) -> None:
             resume = (run_dir / "last.pt").exists()
             if run_dir.exists() and not resume:  # killed before its first checkpoint
                 shutil.rmtree(run_dir)
-            train(net, data, cfg, run_dir, seed=seed, resume=resume)
+            train(net, data, cfg, run_dir, seed=seed, resume=resume,
+                  val_scenes=validation_scene_renderer(cfg, seed, progress=False))
             stages.mark(key, run=str(run_dir), data=str(data), seconds=time.perf_counter() - t0)
 
 

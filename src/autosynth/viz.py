@@ -126,3 +126,26 @@ def gallery(points_or_meshes: Sequence, out_png: str | os.PathLike, title: str |
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return Path(out_png)
+
+
+def learning_curve(history: Sequence[dict], out_png: str | os.PathLike, title: str | None = None) -> Path:
+    """R@10deg against training step: held-out D_syn pairs, and (when measured) the BOP-format
+    validation scenes (``scenes_R@10deg``), from a training run's validation ``history``."""
+    plt = _mpl()
+    steps = [int(h["step"]) for h in history]
+    fig, ax = plt.subplots(figsize=(5.2, 3.4), dpi=110)
+    ax.plot(steps, [h.get("R@10deg") for h in history], "o-", label="held-out training-data pairs")
+    if any("scenes_R@10deg" in h for h in history):
+        ax.plot(steps, [h.get("scenes_R@10deg") for h in history], "s-", label="validation scenes (other objects)")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("R@10deg")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    out = Path(out_png)
+    fig.savefig(out)
+    plt.close(fig)
+    return out

@@ -57,8 +57,11 @@ def train_cmd(
         if not data.exists():
             raise InputError("training data not found (expected D.h5, a mesh folder, POLICY.json or "
                              "bop:ROOT/DATASET/SPLIT)", data)
-    run = train(net, data, cfg, out, seed=int(cfg.get("seed", 0) if seed is None else seed), resume=resume,
-                progress=not quiet, init=init)
+    from ..eval.bop_writer import validation_scene_renderer
+
+    run_seed = int(cfg.get("seed", 0) if seed is None else seed)
+    run = train(net, data, cfg, out, seed=run_seed, resume=resume, progress=not quiet, init=init,
+                val_scenes=validation_scene_renderer(cfg, run_seed, progress=not quiet))
     import json
 
     m = json.loads((run / "metrics.json").read_text())

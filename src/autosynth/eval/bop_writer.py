@@ -3,7 +3,7 @@
 Each scene is a fixed arrangement of objects resting on a table (world frame, z up),
 optionally with box occluders; each image of the scene is a camera on a sphere around
 the arrangement looking at its centre. Depth is ray-cast (Open3D), the noise model of
-`autosynth.eval.noise` is applied, and the image is stored as a uint16 PNG with
+`autosynth.geometry.sensor` is applied, and the image is stored as a uint16 PNG with
 ``depth_scale`` (mm per unit). Masks come from the per-pixel object ids of the render.
 
 Output (``out_root/dataset_name``), the official BOP layout::
@@ -54,8 +54,8 @@ from ..bop import MM, load_ply_mesh, read_models_info
 from ..errors import InputError
 from ..geometry.render import Camera, render_depth
 from ..geometry.rotations import random_rotation
+from ..geometry.sensor import NoiseModel
 from ..io import dumps_json, provenance, write_text
-from .noise import NoiseModel
 
 #: LM / LM-O intrinsics (BOP camera.json), 640 x 480.
 LM_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
@@ -371,6 +371,61 @@ def _write_split(split_dir, split, available, info, meshes, num_scenes, images_p
     return targets
 
 
+#: object diameters (metres) given to meshes of arbitrary units turned into BOP models (BOP objects: 0.05-0.3 m)
+MESH_DIAMETER_M = (0.08, 0.25)
+
+
+def models_from_meshes(mesh_dir: str | os.PathLike, out_dir: str | os.PathLike, seed: int,
+                       diameter_m: tuple[float, float] = MESH_DIAMETER_M) -> Path:
+    """A BOP ``models/`` folder made from a folder of meshes in arbitrary units.
+
+    Each mesh file below ``mesh_dir`` that holds a triangle mesh (sorted order; point clouds
+    are skipped with a warning) is read by the training loader (`load_mesh_file`: centred,
+    unit sphere, decimated to 20,000 faces), scaled to a diameter drawn uniformly from
+    ``diameter_m`` (seeded by ``seed`` and its position), and written as
+    ``obj_{i:06d}.ply`` in millimetres with a ``models_info.json`` (``diameter`` = largest
+    vertex distance, bounding box) and ``source_files.json`` (obj id -> file name), so
+    `render-bop` can render validation scenes of any shape set, e.g. the shared common meshes.
+    """
+    import warnings
+
+    from scipy.spatial import ConvexHull
+    from scipy.spatial.distance import pdist
+
+    from ..registration.pairs.meshes import load_mesh_file, mesh_files
+
+    files = mesh_files(mesh_dir)
+    if not files:
+        raise InputError("no models_info.json and no mesh files (.off .obj .ply .stl) in this folder", mesh_dir)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    info, names, skipped = {}, {}, []
+    for f in files:
+        try:
+            m = load_mesh_file(f)
+        except InputError as e:
+            skipped.append(str(e))
+            continue
+        oid = len(info) + 1
+        d_mm = 1000.0 * seeding.rng(seed, "mesh-model", oid).uniform(*diameter_m)
+        v = np.asarray(m.vertices, dtype=np.float64)
+        hull = v[ConvexHull(v).vertices] if len(v) > 4 else v
+        v = v * (d_mm / float(pdist(hull).max()))
+        m.vertices = v
+        m.export(out / f"obj_{oid:06d}.ply", encoding="ascii")
+        lo, hi = v.min(0), v.max(0)
+        info[str(oid)] = {"diameter": d_mm, "min_x": lo[0], "min_y": lo[1], "min_z": lo[2],
+                          "size_x": hi[0] - lo[0], "size_y": hi[1] - lo[1], "size_z": hi[2] - lo[2]}
+        names[str(oid)] = f.name
+    if skipped:
+        warnings.warn(f"skipped {len(skipped)} files without a triangle mesh: " + "; ".join(skipped[:5]), stacklevel=2)
+    if not info:
+        raise InputError("none of the mesh files in this folder holds a triangle mesh", mesh_dir)
+    (out / "models_info.json").write_text(json.dumps(info, indent=2) + "\n")
+    (out / "source_files.json").write_text(json.dumps(names, indent=2) + "\n")
+    return out
+
+
 def dataset_name_for(models_dir: str | os.PathLike) -> str:
     """Dataset name from a models folder: ``.../bop_lmo/models`` -> ``lmo``."""
     parent = Path(models_dir).resolve().parent.name if Path(models_dir).name in ("models", "models_eval") else Path(models_dir).name
@@ -380,8 +435,7 @@ def dataset_name_for(models_dir: str | os.PathLike) -> str:
 def scene_kwargs(cfg: dict, dataset_name: str) -> dict:
     """``noise``, ``camera`` and ``options`` for `write_scenes` from the preset's ``eval.render``."""
     rc = dict(cfg.get("eval", {}).get("render", {}) or {})
-    noise = NoiseModel(depth_std_mm=float(rc.get("noise_std_mm", 1.0)),
-                       edge_dropout=float(rc.get("edge_dropout", 0.5)), dropout=float(rc.get("dropout", 0.0)))
+    noise = NoiseModel.from_config(rc)
     opt = SceneOptions(objects_per_scene=rc.get("objects_per_scene"), occluders=int(rc.get("occluders", 0)),
                        table=bool(rc.get("table", True)), depth_scale=float(rc.get("depth_scale", 0.1)),
                        min_visib_fract=float(rc.get("min_visib_fract", 0.1)))
@@ -414,6 +468,13 @@ def render_from_config(cfg: dict, out_root, models=None, dataset=None, scenes=No
     out = []
     for f in folders:
         name = dataset or dataset_name_for(f)
+        made = None
+        if not (f / "models_info.json").is_file() and f.is_dir():
+            # a folder of meshes in arbitrary units (not a BOP models/ folder): BOP models first, in a
+            # temporary folder (seeded: the same bytes every time, so a later split can be added)
+            Path(out_root).mkdir(parents=True, exist_ok=True)
+            made = Path(tempfile.mkdtemp(prefix=f".models-{name}.", dir=out_root))
+            f = models_from_meshes(f, made, seed)
         n_sc = int(rc.get("scenes", 2) if scenes is None else scenes)
         n_im = int(rc.get("images_per_scene", 4) if images_per_scene is None else images_per_scene)
         bar = None
@@ -430,4 +491,43 @@ def render_from_config(cfg: dict, out_root, models=None, dataset=None, scenes=No
         finally:
             if bar:
                 bar.stop()
+            if made is not None:
+                shutil.rmtree(made, ignore_errors=True)
     return out
+
+
+def evaluation_model_folders(cfg: dict) -> list[Path]:
+    """The object folders a preset evaluates on (``eval.render.objects`` and ``pipeline.render``)."""
+    from ..paths import resolve_data_path
+
+    folders = list((cfg.get("eval", {}).get("render", {}) or {}).get("objects", []) or [])
+    folders += list(((cfg.get("pipeline", {}) or {}).get("render", {}) or {}).values())
+    return [resolve_data_path(f).resolve() for f in folders if f]
+
+
+def validation_scene_renderer(cfg: dict, seed: int, progress: bool = True):
+    """The ``val_scenes`` callable of `registration.learned.train.train`: renders
+    ``registration.train.val_scenes`` x ``val_images`` BOP-format scenes of the objects of
+    ``val_data`` (a mesh folder such as ``data:common_meshes``, or a BOP models folder) with
+    the preset's ``eval.render`` sensor into ``FOLDER/val/test`` (once; a resumed run reuses
+    them) and returns ``bop:FOLDER/val/test``. Validation objects must not be evaluation
+    objects: a ``val_data`` that is one of the preset's evaluation model folders is refused."""
+    from ..paths import resolve_data_path
+
+    tc = (cfg.get("registration", {}) or {}).get("train", {}) or {}
+
+    def render(folder: Path, val_data) -> str:
+        src = resolve_data_path(str(val_data)).resolve()
+        if not src.is_dir():
+            raise InputError("registration.train.val_data: not a folder of meshes or BOP models", src)
+        if src in evaluation_model_folders(cfg) or (src.name == "models" and src.parent / "models" in evaluation_model_folders(cfg)):
+            raise InputError("registration.train.val_data names the evaluation objects: the checkpoint would be chosen "
+                             "on the objects it is tested on; use other shapes (e.g. data:common_meshes)", src)
+        split = Path(folder) / "val" / "test"
+        if not (split.is_dir() and any(split.iterdir())):
+            render_from_config(cfg, folder, models=src, dataset="val", scenes=int(tc.get("val_scenes", 3)),
+                               images_per_scene=int(tc.get("val_images", 4)),
+                               seed=seeding.derive_int(int(seed), "val-scenes"), progress=progress)
+        return f"bop:{split}"
+
+    return render

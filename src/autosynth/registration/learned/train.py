@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import os
 import time
 from pathlib import Path
@@ -63,8 +64,13 @@ TRAIN_DEFAULTS: dict[str, Any] = {
     "checkpoint_every": 200,
     "log_every": 10,
     "workers": 1,
+    "val_data": None,
+    "val_instances": 64,
+    "val_scenes": 3,
+    "val_images": 4,
 }
-CSV_FIELDS = ["step", "loss", "seconds", "R@5deg", "R@10deg", "R@20deg", "rot_median_deg", "trans_median_rel"]
+CSV_FIELDS = ["step", "loss", "seconds", "R@5deg", "R@10deg", "R@20deg", "rot_median_deg", "trans_median_rel",
+              "scenes_R@10deg", "scenes_rot_median_deg"]
 
 
 def train_config(section: dict | None) -> dict:
@@ -73,7 +79,8 @@ def train_config(section: dict | None) -> dict:
         if k not in cfg:
             raise InputError(f"registration.train: unknown key {k!r}; valid: {', '.join(sorted(cfg))}")
         cfg[k] = v
-    for k in ("iterations", "batch_size", "val_pairs", "val_every", "checkpoint_every", "log_every", "num_shapes"):
+    for k in ("iterations", "batch_size", "val_pairs", "val_every", "checkpoint_every", "log_every", "num_shapes",
+              "val_instances", "val_scenes", "val_images"):
         if int(cfg[k]) <= 0:
             raise InputError(f"registration.train.{k} must be positive, got {cfg[k]}")
     if int(cfg["workers"]) < 0 or not (0 <= float(cfg["val_fraction"]) < 1):
@@ -132,11 +139,32 @@ def evaluate_pairs(spec, model, pairs: list[Pair], device: str = "cpu", batch_si
     return pose_metrics(pred, gt, scale), pred
 
 
-def _better(a: dict | None, b: dict) -> bool:
-    """Is validation result b better than a (R@10deg, then lower median rotation error)?"""
+#: prefix of the validation metrics measured on the BOP-format validation split (``val_data``)
+BOP_VAL = "scenes_"
+
+
+def bop_val_pairs(val_data: str, pcfg: PairConfig, seed: int, count: int, dense, progress: bool = False) -> list[Pair]:
+    """The first ``count`` pairs (seeded order) of every usable instance of the BOP split
+    ``val_data`` (``bop:ROOT/DATASET/SPLIT``), made as `BopPairDataset` makes them: the
+    observed depth crop and model points resampled exactly as the Registrar does at test
+    time, with the dense features when the network takes them."""
+    split = parse_bop_split(val_data)
+    if split is None:
+        raise InputError("registration.train.val_data must name a BOP split bop:ROOT/DATASET/SPLIT "
+                         "(`autosynth train` renders one from a mesh folder such as data:common_meshes)", str(val_data))
+    items, model_pts = load_bop_items(split, pcfg, seed, progress=progress)
+    order = sorted(seeding.rng(seed, "scenes-val").permutation(len(items))[: int(count)])
+    ds = BopPairDataset([items[i] for i in order], model_pts, pcfg, seed, split="scenes-val", features=dense)
+    return [ds.pair(i) for i in range(len(order))]
+
+
+def _better(a: dict | None, b: dict, prefix: str = "") -> bool:
+    """Is validation result b better than a (R@10deg, then lower median rotation error), on
+    the metrics named ``prefix + key`` (``scenes_``: the BOP-format validation split)?"""
     if not a:
         return True
-    return (b["R@10deg"], -b["rot_median_deg"]) > (a["R@10deg"], -a["rot_median_deg"])
+    r, med = prefix + "R@10deg", prefix + "rot_median_deg"
+    return (b[r], -b[med]) > (a.get(r, -1.0), -a.get(med, math.inf))
 
 
 # -------------------------------------------------------------------------- train
@@ -217,7 +245,8 @@ def _read_init(init: str | os.PathLike, net: str, ncfg: dict) -> tuple[dict, dic
 
 
 def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLike, seed: int = 0, resume: bool = False,
-          progress: bool = True, meshes: list | None = None, init: str | os.PathLike | None = None) -> Path:
+          progress: bool = True, meshes: list | None = None, init: str | os.PathLike | None = None,
+          val_scenes=None) -> Path:
     """Train network ``net`` (``bpnet`` | ``idam``) on pairs from ``data``; returns the run folder.
 
     Args:
@@ -233,6 +262,17 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         meshes: already loaded unit-sphere meshes (skips loading ``data``; for library use).
         init: fine-tune: start from this checkpoint's (or run folder's best.pt) weights with
             a fresh optimizer; same network and network config required; not with ``resume``.
+        val_scenes: callable ``(folder, val_data) -> "bop:..."`` that renders validation
+            scenes of ``registration.train.val_data`` (a mesh or BOP models folder) into
+            ``folder`` (``RUN/val_scenes``) and names their split; given by the CLI and the
+            pipeline, which may use the scene renderer. Not needed when ``val_data`` is
+            already a ``bop:`` split or null.
+
+    Checkpoint choice: with ``registration.train.val_data`` set, ``best.pt`` is the
+    checkpoint with the best R@10deg on that BOP-format validation split (scenes of
+    objects that are not evaluation objects, scored with the test-time pose head; metrics
+    prefixed ``scenes_`` in the history and log), else on the held-out D_syn pairs. Both
+    curves are logged and drawn in ``learning_curve.png``.
     """
     import torch
     import yaml
@@ -327,6 +367,22 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
                       **({"init": init_info} if init_info else {}))
     write_text(out / "config.yaml", "# " + dumps_json(prov, indent=None) + "\n" + yaml.safe_dump(full_cfg, sort_keys=False))
 
+    val_data = tcfg.get("val_data")
+    scene_pairs: list[Pair] = []
+    if val_data:
+        if not str(val_data).startswith("bop:") and parse_bop_split(val_data) is None:
+            if val_scenes is None:
+                raise InputError("registration.train.val_data names no BOP split (bop:ROOT/DATASET/SPLIT) and no "
+                                 "renderer was given to make one from it", str(val_data))
+            val_data = val_scenes(out / "val_scenes", val_data)
+        scene_file = out / "scenes_val_pairs.h5"
+        if scene_file.is_file():
+            scene_pairs = read_pairs(scene_file)
+        else:
+            scene_pairs = bop_val_pairs(val_data, pcfg, seed, int(tcfg["val_instances"]), dense, progress)
+            write_pairs(scene_file, scene_pairs, {"seed": int(seed), "data": str(val_data)})
+        sizes["scenes_val_instances"] = len(scene_pairs)
+
     val_file = out / "val_pairs.h5"
     if val_file.is_file():
         val_pairs = read_pairs(val_file)
@@ -347,9 +403,11 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     def validate() -> dict:
         nonlocal best
         m, _ = evaluate_pairs(spec, model, val_pairs, device)
+        if scene_pairs:
+            m |= {BOP_VAL + k: v for k, v in evaluate_pairs(spec, model, scene_pairs, device)[0].items()}
         m["step"] = step
         history.append(m)
-        if step > 0 and _better(best, m):
+        if step > 0 and _better(best, m, BOP_VAL if scene_pairs else ""):
             best = dict(m)
             save(out / models.BEST, with_opt=False)
         return m
@@ -442,4 +500,7 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         "provenance": prov,
     }
     write_json(out / "metrics.json", summary)
+    from ...viz import learning_curve
+
+    learning_curve(history, out / "learning_curve.png", title=f"{net} on {Path(str(data)).name}")
     return out
