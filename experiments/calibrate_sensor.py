@@ -1,4 +1,4 @@
-"""Calibrate the depth-sensor model (`autosynth.eval.noise.NoiseModel`) on the real YCB-Video frame.
+"""Calibrate the depth-sensor model (`autosynth.geometry.sensor.NoiseModel`) on the real YCB-Video frame.
 
 Reads ``data:ycbv/data/000001-{depth,label}.png``, ``000001-meta.mat`` and the objects'
 ``models/*/points.xyz`` from the shared data folder, measures the axial residual, the

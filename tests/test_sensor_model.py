@@ -1,4 +1,4 @@
-"""The depth-sensor model's statistics (`autosynth.eval.noise.NoiseModel`) and its calibration.
+"""The depth-sensor model's statistics (`autosynth.geometry.sensor.NoiseModel`) and its calibration.
 
 Noise tests use exact sampling distributions: chi-square for a variance with known mean,
 F for a ratio of two variances, binomial for dropout counts, each at 99.9% two-sided, and
@@ -18,8 +18,8 @@ from scipy import stats
 
 from autosynth.errors import InputError
 from autosynth.eval import sensor_calibration as sc
-from autosynth.eval.noise import NoiseModel
 from autosynth.geometry.render import Camera, render_depth
+from autosynth.geometry.sensor import NoiseModel
 
 ALPHA = 1e-3  # 99.9% intervals
 

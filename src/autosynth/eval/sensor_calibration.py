@@ -1,4 +1,4 @@
-"""Calibrate the parameters of `autosynth.eval.noise.NoiseModel` against a real depth frame.
+"""Calibrate the parameters of `autosynth.geometry.sensor.NoiseModel` against a real depth frame.
 
 The estimators work on plain arrays, so the same code runs on the real YCB-Video frame and
 on a synthetic frame made by ``NoiseModel.apply`` with known parameters (the tests check
@@ -51,7 +51,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
-from .noise import NoiseModel
+from ..geometry.sensor import NoiseModel
 
 #: 1.4826 * MAD estimates the standard deviation of a Gaussian
 MAD_TO_SIGMA = 1.482602218505602
