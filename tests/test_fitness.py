@@ -329,3 +329,34 @@ def test_resume_rejects_a_foreign_or_broken_checkpoint(data_dir, tmp_path):
         run_trial(POLICY, None, _smoke("fitness.iterations=8"), seed=2, resume=bad)
     with pytest.raises(InputError, match="not found"):
         run_trial(POLICY, None, _smoke("fitness.iterations=8"), seed=2, resume=tmp_path / "none.ckpt")
+
+
+class _Payload:
+    """Unpickling this calls ``os.system(cmd)``: what a crafted checkpoint would run."""
+
+    def __init__(self, cmd: str):
+        self.cmd = cmd
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (self.cmd,))
+
+
+def test_a_malicious_fitness_checkpoint_is_refused_without_running_its_code(tmp_path):
+    """A pickle that runs a shell command on load, placed where a rung checkpoint goes:
+    the old ``torch.load(weights_only=False)`` ran it (the marker file appeared) before the
+    format check; now the load refuses it (InputError naming the file) and nothing runs."""
+    import torch
+
+    from autosynth.fitness import load_checkpoint
+
+    marker = tmp_path / "pwned"
+    bad = tmp_path / "3-r0.ckpt"
+    torch.save({"format": "autosynth-fitness-checkpoint-1", "key": "k", "iteration": 1,
+                "model": _Payload(f"touch {marker}")}, bad)
+    with pytest.raises(InputError, match="3-r0.ckpt"):
+        load_checkpoint(bad, "k")
+    with pytest.raises(InputError, match="3-r0.ckpt"):
+        run_trial(POLICY, None, _smoke("fitness.iterations=4"), seed=2, resume=bad)
+    assert not marker.exists(), "the checkpoint's code ran on load"

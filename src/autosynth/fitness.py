@@ -204,18 +204,22 @@ def save_checkpoint(path, *, key: str, iteration: int, model, optimizer_state, d
     tmp = f"{path}.tmp{os.getpid()}"
     torch.save({"format": "autosynth-fitness-checkpoint-1", "key": key, "iteration": int(iteration),
                 "model": model.state_dict(), "optimizer": optimizer_state,
-                "d_syn": np.ascontiguousarray(d_syn)}, tmp)
+                "d_syn": torch.from_numpy(np.ascontiguousarray(d_syn))}, tmp)  # a tensor: loadable with weights_only
     os.replace(tmp, path)
 
 
 def load_checkpoint(path, key: str) -> dict[str, Any]:
     """Read a checkpoint written by `save_checkpoint`; InputError naming the file if it
-    is unreadable or belongs to another (policy, seed, config)."""
+    is unreadable or belongs to another (policy, seed, config).
+
+    Loaded with ``weights_only=True`` (tensors and plain containers only): a checkpoint
+    may come from someone else's run folder, and a pickle that names any other callable
+    is refused before anything in it runs."""
     import torch
 
     path = os.fspath(path)
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
+        ck = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise InputError(f"{path}: checkpoint not found") from None
     except Exception as e:  # noqa: BLE001 - any unreadable file is bad input
