@@ -16,7 +16,6 @@ import signal
 import sys
 import threading
 
-import click
 import typer
 
 from ..errors import InputError
@@ -67,6 +66,31 @@ def _load_commands() -> None:
             importlib.import_module(f"{__name__}.{name}")
         _loaded = True
 
+
+def _exception_classes(name: str) -> tuple[type[BaseException], ...]:
+    """Every class called ``name`` among click's exceptions and typer's own copies of them.
+
+    typer >= 0.17 ships its own copy of click (``typer._click``): its parser raises
+    ``typer._click.exceptions.UsageError``, which is not click's, so catching only
+    ``click.exceptions.UsageError`` let an unknown option or a missing argument fall
+    through to the generic handler (exit 1 instead of the contract's 2).
+    """
+    found: list[type[BaseException]] = []
+    for mod_name in ("click.exceptions", "typer._click.exceptions", "typer.exceptions"):
+        try:
+            mod = importlib.import_module(mod_name)
+        except ImportError:  # pragma: no cover - a typer without its own click copy
+            continue
+        cls = getattr(mod, name, None)
+        if isinstance(cls, type) and issubclass(cls, BaseException) and cls not in found:
+            found.append(cls)
+    return tuple(found)
+
+
+_USAGE_ERRORS = _exception_classes("UsageError")
+_EXITS = _exception_classes("Exit")
+_ABORTS = _exception_classes("Abort")
+_CLICK_ERRORS = _exception_classes("ClickException")
 
 _terminated = False
 
@@ -129,21 +153,28 @@ def _main(argv: list[str] | None) -> int:
                 _interrupted_exit()
             sys.exit(rv)
     except InputError as e:
+        if _terminated:  # see below: an error made of the SIGTERM's unwinding is still the SIGTERM
+            _interrupted_exit()
         if debug:
             raise
         typer.echo(f"error: {e}", err=True)
         sys.exit(2)
-    except click.exceptions.UsageError as e:
+    except _USAGE_ERRORS as e:  # unknown option or command, missing argument: exit 2
         e.show()
         sys.exit(2)
-    except click.exceptions.Exit as e:
+    except _EXITS as e:
         sys.exit(e.exit_code)
-    except (click.exceptions.Abort, KeyboardInterrupt):
+    except (*_ABORTS, KeyboardInterrupt):
         _interrupted_exit()
-    except click.exceptions.ClickException as e:
+    except _CLICK_ERRORS as e:
         e.show()
         sys.exit(e.exit_code)
     except Exception as e:  # a bug or an environment failure
+        if _terminated:
+            # the SIGTERM's KeyboardInterrupt was turned into another error on its way out: a C
+            # extension's module init (pybind11, e.g. Open3D's) reports any exception raised
+            # while it imports as "ImportError: initialization failed". Still exit 143.
+            _interrupted_exit()
         if debug:
             raise
         typer.echo(f"error: {type(e).__name__}: {e}", err=True)
