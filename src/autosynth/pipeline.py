@@ -96,7 +96,13 @@ def prepare_run_folder(cfg: dict[str, Any], opts: PipelineOptions) -> dict[str, 
     meta_path = out / "pipeline.json"
     if out.exists() and not out.is_dir():
         raise InputError("output path exists and is not a folder", out)
+    from .runfolder import KINDS, MARKER, folder_kind, write_marker
+
     if out.is_dir() and any(out.iterdir()):
+        kind = folder_kind(out)
+        if kind not in (None, "pipeline"):  # --force clears pipeline runs only, never a search or a training
+            raise InputError(f"output folder is a {KINDS.get(kind, kind)} written by `autosynth {kind}`, not a "
+                             "pipeline run; choose another --out", out)
         if opts.force:
             shutil.rmtree(out)
         elif not meta_path.exists():
@@ -126,6 +132,8 @@ def prepare_run_folder(cfg: dict[str, Any], opts: PipelineOptions) -> dict[str, 
             if old_ident.get("ablations") and not opts.ablations:
                 ident["ablations"] = True  # never forget stages an earlier run asked for
     out.mkdir(parents=True, exist_ok=True)
+    if not (out / MARKER).exists():
+        write_marker(out, "pipeline")
     aio.write_json(meta_path, {"identity": ident, "config_hash": config_hash(ident), "provenance": aio.provenance()})
     return ident
 
@@ -174,6 +182,9 @@ def run_pipeline(
     from .geometry.meshio import load_object
 
     load_object(target)
+    from .target import check_target
+
+    check_target(target)  # a flat or collinear target would fail every search trial
     if opts.bop_root is not None:
         from .bop import check_bop_root
 
@@ -183,6 +194,16 @@ def run_pipeline(
         raise InputError("designed mesh folder not found", designed)
     opts = dataclasses.replace(opts, designed=designed)
 
+    from .runfolder import RunLock
+
+    # one writer at a time; a lock left by a killed pipeline is taken over by --resume (and
+    # the locks of its stages' folders with it: they are below this one)
+    with RunLock(opts.out, "pipeline", takeover=opts.resume):
+        return _run_stages(cfg, opts, log)
+
+
+def _run_stages(cfg: dict[str, Any], opts: PipelineOptions, log: Callable[[str], None]) -> Path:
+    """`run_pipeline` once the run folder is locked."""
     ident = prepare_run_folder(cfg, opts)
     opts = dataclasses.replace(opts, ablations=ident["ablations"])
     out = Path(opts.out)

@@ -57,8 +57,17 @@ def train_cmd(
         if not data.exists():
             raise InputError("training data not found (expected D.h5, a mesh folder, POLICY.json or "
                              "bop:ROOT/DATASET/SPLIT)", data)
-    run = train(net, data, cfg, out, seed=int(cfg.get("seed", 0) if seed is None else seed), resume=resume,
-                progress=not quiet, init=init)
+    from ..runfolder import owned_folder, write_marker
+
+    with owned_folder(out, "train", resume=resume):  # one writer; refused: a search run or a report
+        if resume:
+            check_resume_data(out, data)
+        try:
+            run = train(net, data, cfg, out, seed=int(cfg.get("seed", 0) if seed is None else seed), resume=resume,
+                        progress=not quiet, init=init)
+        finally:
+            if out.is_dir() and any(out.iterdir()):  # what made it, for the next command given this folder
+                write_marker(out, "train")
     import json
 
     m = json.loads((run / "metrics.json").read_text())
@@ -67,3 +76,51 @@ def train_cmd(
     typer.echo(f"steps {m['steps']}, {m['iters_per_s'] or 0:.2f} it/s; validation R@10deg untrained "
                f"{u.get('R@10deg', float('nan')):.3f} -> best {b.get('R@10deg', float('nan')):.3f}, median rotation error "
                f"{u.get('rot_median_deg', float('nan')):.1f} -> {b.get('rot_median_deg', float('nan')):.1f} deg")
+
+
+def _data_key(data) -> str:
+    """``--data`` as compared on ``--resume``: an absolute path (``bop:`` kept as a prefix)."""
+    import os
+
+    from ..registration.pairs.bop_items import BOP_PREFIX
+
+    text = os.fspath(data)
+    if text.startswith(BOP_PREFIX):
+        return BOP_PREFIX + os.path.abspath(text[len(BOP_PREFIX):]).rstrip("/")
+    return os.path.abspath(text).rstrip("/")
+
+
+def saved_data(out: Path) -> str | None:
+    """The ``--data`` a training run folder was made with (``config.yaml``'s provenance line,
+    else ``metrics.json``); None when the folder records none."""
+    import json
+
+    cfg = out / "config.yaml"
+    if cfg.is_file():
+        try:
+            first = cfg.read_text().splitlines()[:1]
+            if first and first[0].startswith("# "):
+                prov = json.loads(first[0][2:])
+                if isinstance(prov, dict) and isinstance(prov.get("data"), str):
+                    return prov["data"]
+        except (OSError, UnicodeDecodeError, ValueError):
+            pass
+    m = out / "metrics.json"
+    if m.is_file():
+        try:
+            d = json.loads(m.read_text()).get("data")
+            return d if isinstance(d, str) else None
+        except (OSError, UnicodeDecodeError, ValueError, AttributeError):
+            return None
+    return None
+
+
+def check_resume_data(out: Path, data) -> None:
+    """``--resume`` continues the weights trained on the run's data: refuse other ``--data``
+    (its ``metrics.json`` and ``config.yaml`` would name data the weights never saw)."""
+    from ..errors import InputError
+
+    old = saved_data(out)
+    if old is not None and _data_key(old) != _data_key(data):
+        raise InputError(f"--resume: the run was trained on --data {old}, not {data}; resume with the same "
+                         f"--data or train into another --out", out)

@@ -26,12 +26,14 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
 from ..bop import BopDataset, GroundTruth, Instance
 from ..errors import InputError
 from ..io import check_writable, provenance
+from ..runfolder import owned_folder
 from .results_csv import Estimate, read_results_csv
 from .run import eval_config, method_kwargs, method_label, run_registration
 from .score import score
@@ -68,6 +70,21 @@ def evaluate(
         as not found; each is named in ``report.json`` ``skipped`` and in a warning),
         ``seconds_per_instance``, ``dataset``, ``split``, ``provenance``.
     """
+    if out is None:
+        return _evaluate(methods, bop_root, dataset, split, None, max_instances, config, seed, progress)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError("report output must be a folder", out)
+    # one writer at a time; only a report folder is replaced (the report is replaced whole,
+    # so a lock left by a killed evaluation is taken over)
+    with owned_folder(out, "evaluate", takeover=True):
+        return _evaluate(methods, bop_root, dataset, split, out, max_instances, config, seed, progress)
+
+
+def _evaluate(methods, bop_root, dataset, split, out, max_instances, config, seed, progress) -> dict:
+    """`evaluate` once the report folder is locked and checked."""
+    if max_instances is not None and int(max_instances) < 0:
+        raise InputError(f"--max-instances must be >= 0 (0 = all), got {max_instances}")
     if not methods:
         raise InputError("give at least one --method")
     ecfg = eval_config(config)
@@ -89,11 +106,7 @@ def evaluate(
                     max_observed=int(ecfg.get("observed_points", 2048)), seed=seed,
                     targets=str(ecfg.get("targets", "auto")), masks=str(ecfg.get("masks", "file")))
     if out is not None:
-        out = Path(out)
-        if out.exists() and not out.is_dir():
-            raise InputError("report output must be a folder", out)
-        if not out.exists():
-            check_writable(out)  # creates the parent only; the report folder comes at the end
+        check_writable(out.parent / f".{out.name}.probe")  # the report is staged in the parent, beside it
     inst_count = {(s, im, o): n for s, im, o, n in ds.targets}
     selected: dict[tuple[int, int], list[GroundTruth]] = {}
     count = 0
@@ -126,7 +139,15 @@ def evaluate(
         t_methods = {}
         keys = {(s, im) for s, im in selected}
         for lab in csv_inputs:
-            estimates[lab] = [e for e in csv_inputs[lab] if (e.scene_id, e.im_id) in keys]
+            known = [e for e in csv_inputs[lab] if e.obj_id in ds.models_info]
+            unknown = [e for e in csv_inputs[lab] if e.obj_id not in ds.models_info]
+            if unknown:  # the toolkit cannot score them either: said, not silently dropped
+                first = unknown[0]
+                ids = sorted({e.obj_id for e in unknown})
+                warnings.warn(f"{methods[labels.index(lab)][5:]}: {len(unknown)} row(s) name objects that {dataset} "
+                              f"does not have (obj_id {', '.join(map(str, ids[:10]))}{', ...' if len(ids) > 10 else ''}; "
+                              f"first on line {first.line}); they are left out", stacklevel=2)
+            estimates[lab] = [e for e in known if (e.scene_id, e.im_id) in keys]
         workers = eval_workers(ecfg, len(reg_specs))
         if workers > 1:
             for lab, done, secs in _register_in_workers(reg_specs, instances, ecfg, workers):

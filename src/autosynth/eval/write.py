@@ -5,11 +5,14 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
 
-from ..io import write_json, write_text
+from ..io import current_umask, write_json, write_text
+from ..runfolder import replace_folder, staging_folder, write_marker
 from . import metrics as M
 from .results_csv import Estimate, results_file_name, write_results_csv
 from .score import SUMMARY_KEYS
@@ -103,14 +106,23 @@ def write_report(out: Path, dataset: str, split: str, estimates: dict[str, list[
         estimates, summary, curves: per method label; rows: per (method, instance) (`score`).
         meta: what ``report.json`` holds; result: what ``summary.json`` holds.
     """
-    out.mkdir(parents=True, exist_ok=True)
-    for lab in estimates:
-        write_results_csv(out / "results" / results_file_name(lab, dataset, split), estimates[lab])
-    md, tcsv = table_text(summary, f"{dataset}/{split}")
-    write_text(out / "table.md", md)
-    write_text(out / "table.csv", tcsv)
-    write_text(out / "instances.csv", instances_csv(rows))
-    recall_plots(out, curves, f"{dataset}/{split}")
-    write_json(out / "report.json", meta)
-    write_json(out / "summary.json", result)  # last: its presence marks a complete report
+    # assembled beside ``out`` and renamed into place: an interrupted, failed or repeated
+    # evaluation leaves the previous report or the new one, never a mix or a part
+    staged = staging_folder(out)
+    try:
+        for lab in estimates:
+            write_results_csv(staged / "results" / results_file_name(lab, dataset, split), estimates[lab])
+        md, tcsv = table_text(summary, f"{dataset}/{split}")
+        write_text(staged / "table.md", md)
+        write_text(staged / "table.csv", tcsv)
+        write_text(staged / "instances.csv", instances_csv(rows))
+        recall_plots(staged, curves, f"{dataset}/{split}")
+        write_json(staged / "report.json", meta)
+        write_json(staged / "summary.json", result)  # last: its presence marks a complete report
+        write_marker(staged, "evaluate")
+        os.chmod(staged, 0o777 & ~current_umask())  # mkdtemp's 0700 -> what mkdir would give
+        replace_folder(staged, out)
+    except BaseException:
+        shutil.rmtree(staged, ignore_errors=True)
+        raise
     return out

@@ -42,6 +42,7 @@ from ..config import diff_configs
 from ..errors import InputError
 from ..io import provenance, write_json, write_text
 from ..paths import require_data_path, resolve_data_path
+from ..runfolder import owned_folder, write_marker
 from .evolution import Job, as_label_space
 from .executors import Executor, make_executor, resolve_fitness
 from .journal import JOURNAL_NAME, Journal, read_journal
@@ -257,8 +258,21 @@ def run_search(config: dict[str, Any], target: str | os.PathLike | None = None, 
     ex_obj = executor if isinstance(executor, Executor) else None
     cfg = prepare_config(config, target, strategy, None if ex_obj else executor, workers, trials, population,
                          seed, ray_address, fitness_fn)
-    s = cfg["search"]
     out = Path(out)
+    tpath = (cfg.get("target") or {}).get("path")
+    if tpath is not None:  # a NaN or flat target would fail every trial: refuse it before the first
+        from ..target import check_target
+
+        check_target(tpath)
+    # one writer at a time (a stale lock is taken over by --resume), and only a search run folder
+    with owned_folder(out, "search", resume=resume):
+        return _run_search(cfg, out, resume, ex_obj, progress)
+
+
+def _run_search(cfg: dict[str, Any], out: Path, resume: bool, ex_obj: Executor | None,
+                progress: Callable[[dict[str, Any]], None] | None) -> SearchResult:
+    """`run_search` once the run folder is locked and checked."""
+    s = cfg["search"]
     _check_out(out, cfg, resume)
     space = _search_space(cfg)
     run_seed = int(cfg.get("seed", 0))
@@ -276,6 +290,7 @@ def run_search(config: dict[str, Any], target: str | os.PathLike | None = None, 
     ex = ex_obj or make_executor(s["executor"], int(s.get("workers", 1)), s.get("ray_address"), **opts)
     try:
         out.mkdir(parents=True, exist_ok=True)
+        write_marker(out, "search")
         if not (out / "config.yaml").exists() or not resume:
             write_text(out / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))
         write_json(out / "run.json", provenance(pid=os.getpid(), executor=ex.name, workers=ex.capacity,

@@ -43,6 +43,13 @@ def summarize(run: str | os.PathLike, top: int = 5) -> dict[str, Any]:
     folder = Path(run)
     if not folder.is_dir():
         raise InputError("run folder not found", folder)
+    from ..runfolder import KINDS, folder_kind
+
+    kind = folder_kind(folder)
+    if kind not in (None, "search"):  # a training run also has a config.yaml
+        hint = f"; its search run is {folder / 'search'}" if kind == "pipeline" and (folder / "search").is_dir() else ""
+        raise InputError(f"not a search run folder: it is a {KINDS.get(kind, kind)} written by `autosynth {kind}`"
+                         f"{hint}", folder)
     jpath = folder / JOURNAL_NAME
     cfg_path = folder / "config.yaml"
     if not jpath.exists() and not cfg_path.exists():
