@@ -409,7 +409,9 @@ class BopDataset:
             K = _finite_list(v["cam_K"], 9, f"image {k}: cam_K", p).reshape(3, 3)
             if K[0, 0] <= 0 or K[1, 1] <= 0:
                 raise InputError(f"image {k}: cam_K focal lengths must be positive", p)
-            ds = v.get("depth_scale", 1.0)
+            if "depth_scale" not in v:  # no silent default: a wrong scale scores every depth wrong
+                raise InputError(f"image {k}: missing depth_scale (mm per unit of the depth PNG, as BOP writes it)", p)
+            ds = v["depth_scale"]
             if isinstance(ds, bool) or not isinstance(ds, (int, float)) or not math.isfinite(ds) or ds <= 0:
                 raise InputError(f"image {k}: depth_scale must be a positive number, got {ds!r}", p)
             T = None
@@ -607,8 +609,9 @@ class BopDataset:
                     raise InputError(f"target {i}: inst_count must be at least 1, got {n}", p)
                 if key in out:
                     raise InputError(f"target {i}: scene {key[0]}, image {key[1]}, object {key[2]} is listed twice", p)
-                if key[0] in scenes:
-                    out[key] = n
+                if key[0] not in scenes:  # a missing image of an existing scene is an error too
+                    raise InputError(f"target {i}: scene {key[0]} has no folder {self.split_dir / f'{key[0]:06d}'}", p)
+                out[key] = n
             return sorted((s, im, o, n) for (s, im, o), n in out.items())
         counts: dict[tuple[int, int, int], int] = {}
         for s in self.scene_ids:

@@ -11,8 +11,16 @@ rules are those of its ``inout.load_bop_results`` / ``eval_bop19_pose.py`` /
 ``METHOD_DATASET-SPLIT-TYPE.csv`` for a split folder ``SPLIT_TYPE`` such as
 ``test_primesense``), split at the one ``_`` into the method and the dataset part, the
 dataset part at ``-``; so METHOD has no ``_`` and DATASET neither ``_`` nor ``-``
-(`results_file_name`). Line 1 is the header; every other line splits at ``,`` into 7
-fields; ``time`` of all estimates of one image agree to 1 ms.
+(`results_file_name`). Line 1 is the header (a UTF-8 byte-order mark before it is
+accepted, as Python's ``csv`` in the toolkit accepts it); every other line splits at ``,``
+into 7 fields; unless some ``time`` is negative (unknown), the times of all estimates of
+one image agree to 1 ms (the toolkit refuses the file otherwise, and so does
+`read_results_csv`). A row whose ``R``, ``t`` or
+``score`` is not finite (published files write ``nan nan nan`` as ``t`` for a failed
+estimate) is a failed estimate: the toolkit's errors of it are infinite, so it matches no
+ground truth and is scored as a miss; `read_results_csv` leaves it out and warns once
+with the count and the first line. Rows of objects the dataset does not have are
+reported by `autosynth.eval.evaluate` (one warning, the count and the first line).
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ import io
 import math
 import os
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +60,7 @@ class Estimate:
     gt_id: int | None = None
     seconds: float = float("nan")
     failed: bool = False
+    line: int | None = None  # line of the results CSV it was read from
 
 
 def results_file_name(method: str, dataset: str, split: str) -> str:
@@ -96,19 +106,35 @@ def write_results_csv(path: str | os.PathLike, estimates: list[Estimate]) -> Pat
     return Path(path)
 
 
+#: per-image ``time`` values of a results CSV may differ by this much (seconds), as in the toolkit
+TIME_TOL = 1e-3
+
+
 def read_results_csv(path: str | os.PathLike) -> list[Estimate]:
-    """Parse a BOP'19 results CSV; `InputError` naming the file and line when malformed."""
+    """Parse a BOP'19 results CSV; `InputError` naming the file and line when malformed.
+
+    Follows the toolkit's rules (module docstring): a byte-order mark is accepted; rows
+    with a non-finite ``R``, ``t`` or ``score`` are failed estimates, left out (scored as
+    misses) with one warning giving their count and first line; ``time`` values of one
+    image that differ by more than `TIME_TOL` are an error naming both lines (unless some
+    time in the file is negative: then no time is known, as in the toolkit).
+    """
     p = Path(path)
     if not p.is_file():
         raise InputError("results CSV not found", p)
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8-sig")  # a leading byte-order mark is not part of the header
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"cannot read results CSV: {e}", p) from None
-    rows = list(csv.reader(io.StringIO(text)))
+    try:
+        rows = list(csv.reader(io.StringIO(text)))
+    except csv.Error as e:
+        raise InputError(f"malformed results CSV: {e}", p) from None
     if not rows or [c.strip() for c in rows[0]] != HEADER:
         raise InputError(f"results CSV must start with the header {','.join(HEADER)}", p)
     out = []
+    failed: list[int] = []
+    all_times: list[tuple[int, int, float, int]] = []
     for i, row in enumerate(rows[1:], start=2):
         if not row or all(not c.strip() for c in row):
             continue
@@ -124,11 +150,24 @@ def read_results_csv(path: str | os.PathLike) -> list[Estimate]:
             raise InputError(f"line {i}: {e}", p) from None
         if R.size != 9 or t.size != 3:
             raise InputError(f"line {i}: R needs 9 numbers and t 3, got {R.size} and {t.size}", p)
+        all_times.append((sid, iid, tm, i))
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and math.isfinite(score)):
-            raise InputError(f"line {i}: non-finite R, t or score", p)
+            failed.append(i)  # a failed estimate: scored as a miss
+            continue
         R = rotation_from_file(R, f"line {i}: R", p)  # rounded as BOP files are: projected onto SO(3)
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = t / 1000.0
-        out.append(Estimate(sid, iid, oid, score, T, tm))
+        out.append(Estimate(sid, iid, oid, score, T, tm, line=i))
+    if all(tm >= 0 for *_, tm, _ in all_times):  # the toolkit's rule: checked unless some time is unknown (< 0)
+        times: dict[tuple[int, int], tuple[float, int]] = {}
+        for sid, iid, tm, i in all_times:
+            seen = times.setdefault((sid, iid), (tm, i))
+            if abs(seen[0] - tm) > TIME_TOL:
+                raise InputError(f"line {i}: time {tm:g} differs from {seen[0]:g} on line {seen[1]} for scene {sid}, "
+                                 f"image {iid}; a BOP'19 results file gives one time per image (the BOP toolkit "
+                                 f"refuses it too)", p)
+    if failed:
+        warnings.warn(f"{p}: {len(failed)} row(s) with non-finite R, t or score (failed estimates, first on line "
+                      f"{failed[0]}) are scored as misses", stacklevel=2)
     return out
