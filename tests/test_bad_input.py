@@ -289,3 +289,91 @@ def test_current_umask_reads_without_changing_it():
         before = os.umask(0o022)
         os.umask(before)
         assert aio.current_umask() == before
+
+
+# ---- issue 25: the contract's exit codes and checks before the work ---------------------------
+
+@pytest.mark.parametrize("argv", [["search", "--bogus"], ["nocmd"], ["status"], ["register", "--source"]])
+def test_usage_errors_exit_2(argv):
+    """Old code: exit 1 and "error: NoSuchOption" (typer's own copy of click raises its own
+    UsageError, which the entry point did not catch)."""
+    r = run_cli(*argv)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert "Error:" in r.stderr and "Traceback" not in r.stderr
+
+
+def _collinear(path):
+    t = np.linspace(-0.05, 0.05, 40)
+    np.savetxt(path, np.stack([t, 2 * t, -t], axis=1))  # a line: no pose is determined
+    return path
+
+
+def test_register_refuses_a_collinear_cloud(tmp_path, capsys):
+    """Old code printed an arbitrary pose with exit 0 (fitness refused the same file)."""
+    line = _collinear(tmp_path / "line.xyz")
+    good = tmp_path / "ok.xyz"
+    np.savetxt(good, np.random.default_rng(0).normal(size=(60, 3)) * 0.05)
+    code, out, err = cli(capsys, "register", "--method", "icp", "--source", str(line), "--target", str(good))
+    assert code == 2 and "line.xyz" in err and "collinear" in err and out == ""
+
+
+@pytest.mark.parametrize("kind", ["collinear", "nan"])
+def test_search_checks_the_target_before_the_first_trial(tmp_path, kind):
+    """Old code ran every trial and left a run folder (with the real fitness every trial
+    failed, exit 1; the toy fitness ignores the target, so old code even exited 0)."""
+    tgt = _collinear(tmp_path / "t.xyz") if kind == "collinear" else tmp_path / "t.xyz"
+    if kind == "nan":
+        pts = np.random.default_rng(1).normal(size=(50, 3))
+        pts[7, 1] = np.nan
+        np.savetxt(tgt, pts)
+    out = tmp_path / "run"
+    r = run_cli("search", "--preset", "smoke", "--target", str(tgt), "--fitness", "tests.support.toy:fitness",
+                "--trials", "4", "--population", "2", "--out", str(out))
+    assert r.returncode == 2 and "t.xyz" in r.stderr, r.stderr
+    assert not out.exists()
+
+
+def test_negative_max_instances_names_the_option(tmp_path, bop_scenes):
+    """Old code: "no target instances to evaluate", without naming the option."""
+    r = run_cli("evaluate", "--method", "icp", "--bop-root", str(bop_scenes), "--dataset", "lmo",
+                "--max-instances", "-1", "--out", str(tmp_path / "rep"), "--no-progress", "--preset", "smoke")
+    assert r.returncode == 2 and "--max-instances" in r.stderr, r.stderr
+    assert not (tmp_path / "rep").exists()
+
+
+_SIGTERM_IN_IMPORT = r'''
+import importlib.abc, os, signal, sys, time
+
+from autosynth import cli
+
+class Pybind11Init(importlib.abc.MetaPathFinder):
+    """Open3D's extension module as pybind11 builds it: an exception raised while its init
+    runs (here the SIGTERM's KeyboardInterrupt, delivered by the real handler) comes out of
+    the import as "ImportError: initialization failed" (PYBIND11_MODULE's raise_from)."""
+    def find_spec(self, name, path=None, target=None):
+        if name == "open3d":
+            try:
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(10)
+            except KeyboardInterrupt as e:
+                raise ImportError("initialization failed") from e
+        return None
+
+sys.meta_path.insert(0, Pybind11Init())
+sys.exit(cli.main(sys.argv[1:]))
+'''
+
+
+def test_sigterm_while_open3d_is_imported_exits_143(tmp_path):
+    """Old code: exit 1 and "error: ImportError: initialization failed"."""
+    import subprocess
+    import sys
+
+    cloud = tmp_path / "c.xyz"
+    np.savetxt(cloud, np.random.default_rng(0).normal(size=(60, 3)) * 0.05)
+    env = dict(os.environ)
+    env.pop("AUTOSYNTH_DEBUG", None)
+    r = subprocess.run([sys.executable, "-c", _SIGTERM_IN_IMPORT, "register", "--method", "icp", "--source",
+                        str(cloud), "--target", str(cloud)], capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 143, (r.returncode, r.stderr)
+    assert "terminated" in r.stderr and "ImportError" not in r.stderr

@@ -125,6 +125,22 @@ def _make_target_cached(path: str, stamp, rotations: int, points: int, seed: int
     return out
 
 
+def check_target(path: str | os.PathLike) -> None:
+    """Load the target object (or every object of a target folder) and refuse a
+    non-finite or degenerate one (`InputError` naming the file), without sampling D_tgt:
+    what a search checks before its first trial."""
+    p = resolve_data_path(path)
+    if Path(p).is_dir():
+        files = object_files(p)
+        if not files:
+            raise InputError("target folder holds no mesh or point-cloud file", p)
+    else:
+        files = [Path(p)]
+    for f in files:
+        obj = load_object(f, normalise=True)
+        check_not_degenerate(obj.points if obj.mesh is None else obj.mesh.vertices, obj.path)
+
+
 def clear_cache() -> None:
     """Forget cached target datasets (tests, long-lived processes)."""
     _make_target_cached.cache_clear()

@@ -20,15 +20,19 @@ def read_cloud(path: Path, what: str) -> np.ndarray:
     Read by the one validated loader (`autosynth.geometry.meshio.load_object`, not
     normalised), so a missing file, a folder, a symbolic-link loop, an empty or truncated
     file and NaN coordinates get the same messages as everywhere else; fewer than
-    `MIN_POINTS` points is an `InputError` naming the file.
+    `MIN_POINTS` points, or a degenerate cloud (all points equal, collinear or coplanar:
+    `autosynth.target.check_not_degenerate`), is an `InputError` naming the file.
     """
     from ..errors import InputError
     from ..geometry.meshio import load_object
+    from ..target import check_not_degenerate
 
     obj = load_object(path, normalise=False)
     pts = np.asarray(obj.points, dtype=np.float64)
     if len(pts) < MIN_POINTS:
         raise InputError(f"{what} has {len(pts)} points, at least {MIN_POINTS} needed", obj.path)
+    # all equal, collinear or flat: no pose is determined (`fitness` and `search` refuse it too)
+    check_not_degenerate(pts, obj.path)
     return pts
 
 
