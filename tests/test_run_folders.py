@@ -246,3 +246,38 @@ def test_a_failed_report_write_keeps_the_previous_report(tmp_path, bop_scenes, m
     assert after == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["rep"]
     assert np.all([not p.name.startswith(".") for p in tmp_path.iterdir()])
+
+
+def test_train_resume_with_another_seed_is_refused(train_run, mesh_dir):
+    """Sibling: --resume with another --seed changed the pair stream mid-run and recorded the new seed."""
+    before = (train_run / "last.pt").read_bytes()
+    r = run_cli("train", "bpnet", "--data", str(mesh_dir), "--out", str(train_run), "--resume", "--seed", "2", *TRAIN)
+    assert r.returncode == 2 and "--seed 1" in r.stderr, r.stderr
+    assert (train_run / "last.pt").read_bytes() == before
+
+
+def test_evaluate_out_onto_a_training_run_is_refused(train_run, bop_scenes):
+    """Sibling: old code wrote the report's files (results/, table.*, summary.json) into the training run."""
+    names = sorted(p.name for p in train_run.iterdir())
+    r = run_cli(*_evaluate_args(bop_scenes, train_run, "icp"), "--max-instances", "1")
+    assert r.returncode == 2 and "training run" in r.stderr, r.stderr
+    assert sorted(p.name for p in train_run.iterdir()) == names
+
+
+def test_pipeline_force_never_clears_a_search_run(tmp_path):
+    """Sibling: old `pipeline --force` removed any folder it was given, a search run included."""
+    run = tmp_path / "search"
+    assert run_cli(*search_args(run, trials=4, work=1000)).returncode == 0
+    journal = (run / "journal.jsonl").read_bytes()
+    r = run_cli("pipeline", "--preset", "smoke", "--target", str(BUNNY_SMALL), "--out", str(run), "--force")
+    assert r.returncode == 2 and "search run" in r.stderr, r.stderr
+    assert (run / "journal.jsonl").read_bytes() == journal
+
+
+def test_a_json_file_with_a_byte_order_mark_is_read(tmp_path):
+    """Sibling of the results CSV's BOM: JSON inputs (policies, BOP annotations) too."""
+    from autosynth.io import read_json
+
+    p = tmp_path / "p.json"
+    p.write_bytes(b"\xef\xbb\xbf" + json.dumps({"rotation": 2}).encode())
+    assert read_json(p) == {"rotation": 2}

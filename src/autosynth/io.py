@@ -193,7 +193,7 @@ def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
     if p.is_dir():
         raise InputError(f"{what} expected, found a folder", p)
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8-sig")  # a byte-order mark (Windows editors write one) is not JSON
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"cannot read {what}: {e}", p) from None
     try:

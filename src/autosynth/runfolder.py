@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import fcntl
 import json
 import os
 import shutil
@@ -118,6 +117,8 @@ class RunLock:
         return any(h == me or h in me.parents for h in _HELD)
 
     def acquire(self) -> RunLock:
+        import fcntl  # POSIX (the package's platform); imported here so the module imports anywhere
+
         parent = self.path.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
@@ -125,6 +126,8 @@ class RunLock:
             raise InputError(f"cannot create output folder {parent}: {e.strerror}", self.folder) from None
         if not os.access(parent, os.W_OK):
             raise InputError(f"output folder {parent} is not writable", self.folder)
+        if self.folder.is_dir() and not os.access(self.folder, os.W_OK | os.X_OK):  # before any work starts
+            raise InputError(f"{self.option} folder is not writable", self.folder)
         while True:
             try:
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)

@@ -60,10 +60,11 @@ def train_cmd(
     from ..runfolder import owned_folder, write_marker
 
     with owned_folder(out, "train", resume=resume):  # one writer; refused: a search run or a report
+        run_seed = int(cfg.get("seed", 0) if seed is None else seed)
         if resume:
-            check_resume_data(out, data)
+            check_resume_data(out, data, run_seed)
         try:
-            run = train(net, data, cfg, out, seed=int(cfg.get("seed", 0) if seed is None else seed), resume=resume,
+            run = train(net, data, cfg, out, seed=run_seed, resume=resume,
                         progress=not quiet, init=init)
         finally:
             if out.is_dir() and any(out.iterdir()):  # what made it, for the next command given this folder
@@ -90,9 +91,9 @@ def _data_key(data) -> str:
     return os.path.abspath(text).rstrip("/")
 
 
-def saved_data(out: Path) -> str | None:
-    """The ``--data`` a training run folder was made with (``config.yaml``'s provenance line,
-    else ``metrics.json``); None when the folder records none."""
+def saved_provenance(out: Path) -> dict:
+    """What a training run folder records of how it was made (``config.yaml``'s provenance
+    line, else ``metrics.json``): ``data``, ``seed``, ... ({} when it records nothing)."""
     import json
 
     cfg = out / "config.yaml"
@@ -101,26 +102,32 @@ def saved_data(out: Path) -> str | None:
             first = cfg.read_text().splitlines()[:1]
             if first and first[0].startswith("# "):
                 prov = json.loads(first[0][2:])
-                if isinstance(prov, dict) and isinstance(prov.get("data"), str):
-                    return prov["data"]
+                if isinstance(prov, dict):
+                    return prov
         except (OSError, UnicodeDecodeError, ValueError):
             pass
     m = out / "metrics.json"
     if m.is_file():
         try:
-            d = json.loads(m.read_text()).get("data")
-            return d if isinstance(d, str) else None
-        except (OSError, UnicodeDecodeError, ValueError, AttributeError):
-            return None
-    return None
+            d = json.loads(m.read_text())
+            return d if isinstance(d, dict) else {}
+        except (OSError, UnicodeDecodeError, ValueError):
+            return {}
+    return {}
 
 
-def check_resume_data(out: Path, data) -> None:
-    """``--resume`` continues the weights trained on the run's data: refuse other ``--data``
-    (its ``metrics.json`` and ``config.yaml`` would name data the weights never saw)."""
+def check_resume_data(out: Path, data, seed: int) -> None:
+    """``--resume`` continues weights trained on the run's data with the run's seed (the pair
+    stream is a function of it): refuse another ``--data`` or ``--seed`` (``metrics.json`` and
+    ``config.yaml`` would name data or a seed the weights were not trained with)."""
     from ..errors import InputError
 
-    old = saved_data(out)
-    if old is not None and _data_key(old) != _data_key(data):
+    prov = saved_provenance(out)
+    old = prov.get("data")
+    if isinstance(old, str) and _data_key(old) != _data_key(data):
         raise InputError(f"--resume: the run was trained on --data {old}, not {data}; resume with the same "
                          f"--data or train into another --out", out)
+    old_seed = prov.get("seed")
+    if isinstance(old_seed, int) and not isinstance(old_seed, bool) and old_seed != int(seed):
+        raise InputError(f"--resume: the run was trained with --seed {old_seed}, not {seed}; resume with the same "
+                         f"--seed or train into another --out", out)
