@@ -45,7 +45,7 @@ def _few_threads():
 #: the files whose tests take longest (end-to-end runs): collected first, so that with
 #: `pytest -n 2 --dist loadfile` they start at once instead of forming the tail of the run
 SLOW_FILES = ("test_pipeline.py", "test_cli_train.py", "test_bop_train.py", "test_bpnet_fast.py", "test_search_cli.py",
-              "test_surrogate.py")
+              "test_surrogate.py", "test_run_folders.py")
 
 
 def pytest_collection_modifyitems(config, items):

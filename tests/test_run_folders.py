@@ -113,6 +113,26 @@ def test_lock_refuses_a_second_holder_in_process_and_cleans_up(tmp_path):
     assert not lock_path(folder).exists() and not folder.exists(), "a lock alone creates no run folder"
 
 
+def test_stale_lock_rules_in_process(tmp_path):
+    """A lock file naming a dead PID (nobody holds its flock): taken over when the folder is
+    absent or empty, refused over a non-empty folder unless takeover (--resume)."""
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    folder = tmp_path / "run"
+    stale = json.dumps({"pid": dead.pid, "host": os.uname().nodename, "command": "search"})
+    lock_path(folder).write_text(stale)
+    with RunLock(folder, "search") as lk:  # no folder: nothing to protect
+        assert lk.took_over["pid"] == dead.pid
+    folder.mkdir()
+    (folder / "journal.jsonl").write_text("")
+    lock_path(folder).write_text(stale)
+    with pytest.raises(InputError, match=f"stale lock.*PID {dead.pid}.*--resume"):
+        RunLock(folder, "search").acquire()
+    with RunLock(folder, "search", takeover=True) as lk:
+        assert lk.took_over["pid"] == dead.pid
+    assert not lock_path(folder).exists()
+
+
 # ---- ownership -----------------------------------------------------------------------------
 
 def test_search_out_onto_a_training_run_is_refused(train_run):

@@ -7,11 +7,11 @@ goes through this module:
   with ``flock`` for the whole command and holding the writer's PID, host, command and
   start time (JSON). A second process asking for the same folder gets an `InputError`
   (exit 2) naming the holder's PID. The kernel releases the ``flock`` when its holder
-  dies, so a lock file left by a killed process is recognised as stale (it is not
-  locked, or its PID no longer runs on this host); it is taken over only by a command
-  that continues the folder (``--resume``), or by one that replaces the folder whole
-  (``evaluate``), or under a lock this process holds on a folder above (a resumed
-  pipeline's stages). The lock sits beside the folder, not inside it, so the folder
+  dies, so a lock file left by a killed process is recognised as stale (it can be
+  locked but still names a PID); it is taken over only by a command that continues the
+  folder (``--resume``), or by one that replaces the folder whole (``evaluate``), or under
+  a lock this process holds on a folder above (a resumed pipeline's stages), or when the
+  killed writer left no folder or an empty one (nothing to protect). The lock sits beside the folder, not inside it, so the folder
   itself can be renamed into place (`replace_folder`) while it is held.
 * **Ownership marker** (``NAME/.autosynth-run.json``: ``command``, version, creation
   time): says which command made the folder. `check_owner` refuses a folder made by
@@ -151,7 +151,9 @@ class RunLock:
                 continue
             break
         old = _read_holder_fd(fd)
-        if old.get("pid") is not None and not (self.takeover or self._under_held()):
+        # a stale lock guards nothing when its writer died before writing the folder
+        nothing = not self.folder.is_dir() or not _contents(self.folder)
+        if old.get("pid") is not None and not (self.takeover or nothing or self._under_held()):
             alive = old.get("host") == socket.gethostname() and _pid_alive(int(old["pid"]))
             os.close(fd)
             state = "held by a process that no longer holds it" if alive else "left by a killed process"
