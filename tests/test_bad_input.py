@@ -341,7 +341,7 @@ def test_negative_max_instances_names_the_option(tmp_path, bop_scenes):
     assert not (tmp_path / "rep").exists()
 
 
-_SIGTERM_IN_IMPORT = r'''
+_SIGNAL_IN_IMPORT = r'''
 import importlib.abc, os, signal, sys, time
 
 from autosynth import cli
@@ -353,7 +353,7 @@ class Pybind11Init(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
         if name == "open3d":
             try:
-                os.kill(os.getpid(), signal.SIGTERM)
+                os.kill(os.getpid(), int(os.environ["SIG"]))
                 time.sleep(10)
             except KeyboardInterrupt as e:
                 raise ImportError("initialization failed") from e
@@ -364,8 +364,9 @@ sys.exit(cli.main(sys.argv[1:]))
 '''
 
 
-def test_sigterm_while_open3d_is_imported_exits_143(tmp_path):
-    """Old code: exit 1 and "error: ImportError: initialization failed"."""
+@pytest.mark.parametrize("sig, code, word", [(15, 143, "terminated"), (2, 130, "interrupted")])
+def test_a_signal_while_open3d_is_imported_keeps_its_exit_status(tmp_path, sig, code, word):
+    """Old code: exit 1 and "error: ImportError: initialization failed" (SIGTERM; SIGINT alike)."""
     import subprocess
     import sys
 
@@ -373,7 +374,8 @@ def test_sigterm_while_open3d_is_imported_exits_143(tmp_path):
     np.savetxt(cloud, np.random.default_rng(0).normal(size=(60, 3)) * 0.05)
     env = dict(os.environ)
     env.pop("AUTOSYNTH_DEBUG", None)
-    r = subprocess.run([sys.executable, "-c", _SIGTERM_IN_IMPORT, "register", "--method", "icp", "--source",
+    env["SIG"] = str(sig)
+    r = subprocess.run([sys.executable, "-c", _SIGNAL_IN_IMPORT, "register", "--method", "icp", "--source",
                         str(cloud), "--target", str(cloud)], capture_output=True, text=True, timeout=120, env=env)
-    assert r.returncode == 143, (r.returncode, r.stderr)
-    assert "terminated" in r.stderr and "ImportError" not in r.stderr
+    assert r.returncode == code, (r.returncode, r.stderr)
+    assert word in r.stderr and "ImportError" not in r.stderr

@@ -104,18 +104,28 @@ def _on_sigterm(signum, frame) -> None:
     raise KeyboardInterrupt("terminated (SIGTERM)")
 
 
+_interrupted = False
+
+
+def _on_sigint(signum, frame) -> None:
+    """SIGINT: `KeyboardInterrupt`, as Python's default handler, noted (see `_main`)."""
+    global _interrupted
+    _interrupted = True
+    raise KeyboardInterrupt
+
+
 def install_signal_handlers() -> dict:
     """SIGTERM -> `KeyboardInterrupt` (exit 143), and SIGINT -> `KeyboardInterrupt` (exit
     130) even when this process was started with SIGINT ignored (``cmd &`` in a shell
     script does that), so ``kill -INT`` stops a search at any moment, not only after
     a library happens to install a handler. Returns the previous handlers."""
-    global _terminated
-    _terminated = False
+    global _terminated, _interrupted
+    _terminated = _interrupted = False
     if sys.platform == "win32" or threading.current_thread() is not threading.main_thread():  # pragma: no cover
         return {}
     old = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
     signal.signal(signal.SIGTERM, _on_sigterm)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGINT, _on_sigint)
     return old
 
 
@@ -153,7 +163,7 @@ def _main(argv: list[str] | None) -> int:
                 _interrupted_exit()
             sys.exit(rv)
     except InputError as e:
-        if _terminated:  # see below: an error made of the SIGTERM's unwinding is still the SIGTERM
+        if _terminated or _interrupted:  # see below: an error made of a signal's unwinding is still the signal
             _interrupted_exit()
         if debug:
             raise
@@ -170,10 +180,10 @@ def _main(argv: list[str] | None) -> int:
         e.show()
         sys.exit(e.exit_code)
     except Exception as e:  # a bug or an environment failure
-        if _terminated:
-            # the SIGTERM's KeyboardInterrupt was turned into another error on its way out: a C
+        if _terminated or _interrupted:
+            # the signal's KeyboardInterrupt was turned into another error on its way out: a C
             # extension's module init (pybind11, e.g. Open3D's) reports any exception raised
-            # while it imports as "ImportError: initialization failed". Still exit 143.
+            # while it imports as "ImportError: initialization failed". Still exit 143 (130).
             _interrupted_exit()
         if debug:
             raise
