@@ -113,6 +113,21 @@ def test_lock_refuses_a_second_holder_in_process_and_cleans_up(tmp_path):
     assert not lock_path(folder).exists() and not folder.exists(), "a lock alone creates no run folder"
 
 
+@pytest.mark.parametrize("command", ["search", "train", "evaluate", "pipeline"])
+def test_every_folder_command_honours_the_lock(tmp_path, command, mesh_dir, bop_scenes):
+    """The folder is held (by this test process): each command exits 2 naming this PID and
+    writes nothing. Old code took no lock: each went on writing into the held folder."""
+    out = tmp_path / "held"
+    argv = {"search": search_args(out, trials=4, work=1000),
+            "train": ["train", "bpnet", "--data", str(mesh_dir), "--out", str(out), *TRAIN],
+            "evaluate": _evaluate_args(bop_scenes, out, "icp") + ["--max-instances", "1"],
+            "pipeline": ["pipeline", "--preset", "smoke", "--target", str(BUNNY_SMALL), "--out", str(out)]}[command]
+    with RunLock(out, "test"):
+        r = run_cli(*argv)
+    assert r.returncode == 2 and f"in use by PID {os.getpid()}" in r.stderr, r.stderr[-800:]
+    assert not out.exists()
+
+
 def test_stale_lock_rules_in_process(tmp_path):
     """A lock file naming a dead PID (nobody holds its flock): taken over when the folder is
     absent or empty, refused over a non-empty folder unless takeover (--resume)."""
