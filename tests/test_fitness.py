@@ -355,8 +355,24 @@ def test_a_malicious_fitness_checkpoint_is_refused_without_running_its_code(tmp_
     bad = tmp_path / "3-r0.ckpt"
     torch.save({"format": "autosynth-fitness-checkpoint-1", "key": "k", "iteration": 1,
                 "model": _Payload(f"touch {marker}")}, bad)
-    with pytest.raises(InputError, match="3-r0.ckpt"):
+    with pytest.raises(InputError, match="3-r0.ckpt.*objects other than tensors") as ei:
         load_checkpoint(bad, "k")
+    assert "weights_only=False" not in str(ei.value)  # not torch's advice to run the file's code
     with pytest.raises(InputError, match="3-r0.ckpt"):
         run_trial(POLICY, None, _smoke("fitness.iterations=4"), seed=2, resume=bad)
     assert not marker.exists(), "the checkpoint's code ran on load"
+
+
+def test_a_checkpoint_from_before_d_syn_was_a_tensor_still_resumes(data_dir, tmp_path):
+    """Checkpoints written by earlier versions hold D_syn as a NumPy array: they still load
+    (the array's reconstruction is allowed, nothing else) and resume bitwise as before."""
+    import torch
+
+    ck = tmp_path / "t.ckpt"
+    run_trial(POLICY, None, _smoke("fitness.iterations=4"), seed=2, checkpoint=ck)
+    state = torch.load(ck, weights_only=True)
+    state["d_syn"] = state["d_syn"].numpy()  # the old format
+    torch.save(state, ck)
+    cont = run_trial(POLICY, None, _smoke("fitness.iterations=7"), seed=2, resume=ck)
+    assert cont["resumed_from"] == 4
+    assert cont["fitness"] == run_trial(POLICY, None, _smoke("fitness.iterations=7"), seed=2)["fitness"]

@@ -208,6 +208,17 @@ def save_checkpoint(path, *, key: str, iteration: int, model, optimizer_state, d
     os.replace(tmp, path)
 
 
+def _legacy_array_globals() -> list:
+    """What unpickling a plain float NumPy array needs (``_reconstruct``, ``ndarray``, the
+    float dtypes): allowed in `load_checkpoint` for checkpoints written before D_syn was a tensor."""
+    try:
+        from numpy._core.multiarray import _reconstruct
+    except ImportError:  # pragma: no cover - NumPy 1.x
+        from numpy.core.multiarray import _reconstruct
+    dtypes = [getattr(np.dtypes, n) for n in ("Float32DType", "Float64DType") if hasattr(np, "dtypes")]
+    return [_reconstruct, np.ndarray, np.dtype, *dtypes]
+
+
 def load_checkpoint(path, key: str) -> dict[str, Any]:
     """Read a checkpoint written by `save_checkpoint`; InputError naming the file if it
     is unreadable or belongs to another (policy, seed, config).
@@ -215,15 +226,27 @@ def load_checkpoint(path, key: str) -> dict[str, Any]:
     Loaded with ``weights_only=True`` (tensors and plain containers only): a checkpoint
     may come from someone else's run folder, and a pickle that names any other callable
     is refused before anything in it runs."""
+    import pickle
+
     import torch
 
     path = os.fspath(path)
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        # checkpoints of earlier versions hold D_syn as a NumPy float array: its reconstruction
+        # (no code of the file's choosing) is allowed; anything else that is not a tensor is not
+        with torch.serialization.safe_globals(_legacy_array_globals()):
+            ck = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise InputError(f"{path}: checkpoint not found") from None
     except Exception as e:  # noqa: BLE001 - any unreadable file is bad input
-        raise InputError(f"{path}: not a readable fitness checkpoint ({type(e).__name__}: {e})") from None
+        text = str(e)
+        if isinstance(e, pickle.UnpicklingError) and "unsupported global" in text.lower():
+            # torch's text advises weights_only=False, i.e. running the file's code: not our advice
+            raise InputError(f"{path}: refused: the file contains objects other than tensors (unsafe to load)") from None
+        if "WeightsUnpickler error:" in text:
+            text = text.split("WeightsUnpickler error:", 1)[1].strip()
+        msg = text.splitlines()[0].strip()[:200] if text.strip() else ""
+        raise InputError(f"{path}: not a readable fitness checkpoint ({type(e).__name__}: {msg})") from None
     if not isinstance(ck, dict) or ck.get("format") != "autosynth-fitness-checkpoint-1":
         raise InputError(f"{path}: not a fitness checkpoint")
     if ck.get("key") != key:
