@@ -316,3 +316,11 @@ def test_a_json_file_with_a_byte_order_mark_is_read(tmp_path):
     p = tmp_path / "p.json"
     p.write_bytes(b"\xef\xbb\xbf" + json.dumps({"rotation": 2}).encode())
     assert read_json(p) == {"rotation": 2}
+
+
+def test_render_bop_out_onto_a_training_run_is_refused(train_run):
+    """Sibling: old code wrote a BOP dataset folder (lmo/) into the training run."""
+    names = sorted(p.name for p in train_run.iterdir())
+    r = run_cli("render-bop", "--preset", "smoke", "--out", str(train_run), "--scenes", "1", "--images-per-scene", "1")
+    assert r.returncode == 2 and "training run" in r.stderr, r.stderr
+    assert sorted(p.name for p in train_run.iterdir()) == names

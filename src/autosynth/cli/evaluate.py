@@ -75,8 +75,14 @@ def render_bop_cmd(
     test_targets_bop19.json (test split only) and the models, under OUT/DATASET/SPLIT
     (mm, as BOP). A training split feeds `autosynth train NET --data bop:OUT/DATASET/SPLIT`.
     """
+    from ..errors import InputError
     from ..eval.bop_writer import render_from_config
+    from ..runfolder import KINDS, folder_kind
 
+    kind = folder_kind(out)
+    if kind is not None:  # a BOP root is no command's run folder: never write scenes into one
+        raise InputError(f"--out is a {KINDS.get(kind, kind)} written by `autosynth {kind}`, not a BOP root; "
+                         "choose another --out", out)
     cfg = load_config(preset, sets)
     paths = render_from_config(cfg, out, models=models, dataset=dataset, scenes=scenes,
                                images_per_scene=images_per_scene, seed=seed, overwrite=overwrite, split=split)
