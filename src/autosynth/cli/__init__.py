@@ -16,7 +16,6 @@ import signal
 import sys
 import threading
 
-import click
 import typer
 
 from ..errors import InputError
@@ -68,6 +67,31 @@ def _load_commands() -> None:
         _loaded = True
 
 
+def _exception_classes(name: str) -> tuple[type[BaseException], ...]:
+    """Every class called ``name`` among click's exceptions and typer's own copies of them.
+
+    typer >= 0.17 ships its own copy of click (``typer._click``): its parser raises
+    ``typer._click.exceptions.UsageError``, which is not click's, so catching only
+    ``click.exceptions.UsageError`` let an unknown option or a missing argument fall
+    through to the generic handler (exit 1 instead of the contract's 2).
+    """
+    found: list[type[BaseException]] = []
+    for mod_name in ("click.exceptions", "typer._click.exceptions", "typer.exceptions"):
+        try:
+            mod = importlib.import_module(mod_name)
+        except ImportError:  # pragma: no cover - a typer without its own click copy
+            continue
+        cls = getattr(mod, name, None)
+        if isinstance(cls, type) and issubclass(cls, BaseException) and cls not in found:
+            found.append(cls)
+    return tuple(found)
+
+
+_USAGE_ERRORS = _exception_classes("UsageError")
+_EXITS = _exception_classes("Exit")
+_ABORTS = _exception_classes("Abort")
+_CLICK_ERRORS = _exception_classes("ClickException")
+
 _terminated = False
 
 
@@ -80,18 +104,28 @@ def _on_sigterm(signum, frame) -> None:
     raise KeyboardInterrupt("terminated (SIGTERM)")
 
 
+_interrupted = False
+
+
+def _on_sigint(signum, frame) -> None:
+    """SIGINT: `KeyboardInterrupt`, as Python's default handler, noted (see `_main`)."""
+    global _interrupted
+    _interrupted = True
+    raise KeyboardInterrupt
+
+
 def install_signal_handlers() -> dict:
     """SIGTERM -> `KeyboardInterrupt` (exit 143), and SIGINT -> `KeyboardInterrupt` (exit
     130) even when this process was started with SIGINT ignored (``cmd &`` in a shell
     script does that), so ``kill -INT`` stops a search at any moment, not only after
     a library happens to install a handler. Returns the previous handlers."""
-    global _terminated
-    _terminated = False
+    global _terminated, _interrupted
+    _terminated = _interrupted = False
     if sys.platform == "win32" or threading.current_thread() is not threading.main_thread():  # pragma: no cover
         return {}
     old = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
     signal.signal(signal.SIGTERM, _on_sigterm)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGINT, _on_sigint)
     return old
 
 
@@ -129,21 +163,28 @@ def _main(argv: list[str] | None) -> int:
                 _interrupted_exit()
             sys.exit(rv)
     except InputError as e:
+        if _terminated or _interrupted:  # see below: an error made of a signal's unwinding is still the signal
+            _interrupted_exit()
         if debug:
             raise
         typer.echo(f"error: {e}", err=True)
         sys.exit(2)
-    except click.exceptions.UsageError as e:
+    except _USAGE_ERRORS as e:  # unknown option or command, missing argument: exit 2
         e.show()
         sys.exit(2)
-    except click.exceptions.Exit as e:
+    except _EXITS as e:
         sys.exit(e.exit_code)
-    except (click.exceptions.Abort, KeyboardInterrupt):
+    except (*_ABORTS, KeyboardInterrupt):
         _interrupted_exit()
-    except click.exceptions.ClickException as e:
+    except _CLICK_ERRORS as e:
         e.show()
         sys.exit(e.exit_code)
     except Exception as e:  # a bug or an environment failure
+        if _terminated or _interrupted:
+            # the signal's KeyboardInterrupt was turned into another error on its way out: a C
+            # extension's module init (pybind11, e.g. Open3D's) reports any exception raised
+            # while it imports as "ImportError: initialization failed". Still exit 143 (130).
+            _interrupted_exit()
         if debug:
             raise
         typer.echo(f"error: {type(e).__name__}: {e}", err=True)

@@ -58,10 +58,18 @@ def train_cmd(
             raise InputError("training data not found (expected D.h5, a mesh folder, POLICY.json or "
                              "bop:ROOT/DATASET/SPLIT)", data)
     from ..eval.bop_writer import validation_scene_renderer
+    from ..runfolder import owned_folder, write_marker
 
-    run_seed = int(cfg.get("seed", 0) if seed is None else seed)
-    run = train(net, data, cfg, out, seed=run_seed, resume=resume, progress=not quiet, init=init,
-                val_scenes=validation_scene_renderer(cfg, run_seed, progress=not quiet))
+    with owned_folder(out, "train", resume=resume):  # one writer; refused: a search run or a report
+        run_seed = int(cfg.get("seed", 0) if seed is None else seed)
+        if resume:
+            check_resume_data(out, data, run_seed)
+        try:
+            run = train(net, data, cfg, out, seed=run_seed, resume=resume, progress=not quiet, init=init,
+                        val_scenes=validation_scene_renderer(cfg, run_seed, progress=not quiet))
+        finally:
+            if out.is_dir() and any(out.iterdir()):  # what made it, for the next command given this folder
+                write_marker(out, "train")
     import json
 
     m = json.loads((run / "metrics.json").read_text())
@@ -70,3 +78,57 @@ def train_cmd(
     typer.echo(f"steps {m['steps']}, {m['iters_per_s'] or 0:.2f} it/s; validation R@10deg untrained "
                f"{u.get('R@10deg', float('nan')):.3f} -> best {b.get('R@10deg', float('nan')):.3f}, median rotation error "
                f"{u.get('rot_median_deg', float('nan')):.1f} -> {b.get('rot_median_deg', float('nan')):.1f} deg")
+
+
+def _data_key(data) -> str:
+    """``--data`` as compared on ``--resume``: an absolute path (``bop:`` kept as a prefix)."""
+    import os
+
+    from ..registration.pairs.bop_items import BOP_PREFIX
+
+    text = os.fspath(data)
+    if text.startswith(BOP_PREFIX):
+        return BOP_PREFIX + os.path.abspath(text[len(BOP_PREFIX):]).rstrip("/")
+    return os.path.abspath(text).rstrip("/")
+
+
+def saved_provenance(out: Path) -> dict:
+    """What a training run folder records of how it was made (``config.yaml``'s provenance
+    line, else ``metrics.json``): ``data``, ``seed``, ... ({} when it records nothing)."""
+    import json
+
+    cfg = out / "config.yaml"
+    if cfg.is_file():
+        try:
+            first = cfg.read_text().splitlines()[:1]
+            if first and first[0].startswith("# "):
+                prov = json.loads(first[0][2:])
+                if isinstance(prov, dict):
+                    return prov
+        except (OSError, UnicodeDecodeError, ValueError):
+            pass
+    m = out / "metrics.json"
+    if m.is_file():
+        try:
+            d = json.loads(m.read_text())
+            return d if isinstance(d, dict) else {}
+        except (OSError, UnicodeDecodeError, ValueError):
+            return {}
+    return {}
+
+
+def check_resume_data(out: Path, data, seed: int) -> None:
+    """``--resume`` continues weights trained on the run's data with the run's seed (the pair
+    stream is a function of it): refuse another ``--data`` or ``--seed`` (``metrics.json`` and
+    ``config.yaml`` would name data or a seed the weights were not trained with)."""
+    from ..errors import InputError
+
+    prov = saved_provenance(out)
+    old = prov.get("data")
+    if isinstance(old, str) and _data_key(old) != _data_key(data):
+        raise InputError(f"--resume: the run was trained on --data {old}, not {data}; resume with the same "
+                         f"--data or train into another --out", out)
+    old_seed = prov.get("seed")
+    if isinstance(old_seed, int) and not isinstance(old_seed, bool) and old_seed != int(seed):
+        raise InputError(f"--resume: the run was trained with --seed {old_seed}, not {seed}; resume with the same "
+                         f"--seed or train into another --out", out)
