@@ -99,9 +99,10 @@ def main(argv=None):
         for label, v in rows.items():
             print(f"{setting:<9}{label:<15}{v['success']:>8.2f}{v['median_rot_err_deg']:>13.2f}°"
                   f"{v['seconds_per_pair']:>10.3f}{v['time_vs_icp']:>8.1f}")
+    from machine_limit import matmul_reference  # the machine's own matmul rate, this run
     write_json(a.out, relative_paths({"results": results, "objects": list(OBJECTS), "pairs_per_object": a.pairs,
                        "success": "rotation < 5 deg and translation < 1 cm",
-                       "provenance": provenance(benchmark="bench_baselines", argv=sys.argv[1:])}))
+                       "machine_limit": matmul_reference(), "provenance": provenance(benchmark="bench_baselines", argv=sys.argv[1:])}))
     print(f"wrote {a.out}")
 
 

@@ -112,9 +112,10 @@ def main(argv=None):
     for k, v in t.items():
         print(f"{k:<28}{v * 1e3:>14.2f}")
     print(f"VSD batching speed-up: {ratio:.1f}x (max |VSD batched - per-pose| = {diff:.2g})")
+    from machine_limit import matmul_reference  # the machine's own matmul rate, this run
     write_json(a.out, relative_paths({"seconds_per_instance": t, "vsd_speedup": ratio, "vsd_max_abs_diff": diff, "vsd_agree": same,
                        "pairs": n_inst, "images": a.images, "estimates_per_instance": a.methods,
-                       "provenance": provenance(benchmark="bench_eval", argv=sys.argv[1:])}))
+                       "machine_limit": matmul_reference(), "provenance": provenance(benchmark="bench_eval", argv=sys.argv[1:])}))
     print(f"wrote {a.out}")
 
 

@@ -526,6 +526,7 @@ def main(argv=None) -> int:
     def write(stage_records):
         records = merge_stages(stage_records)
         summary = summarise(records, list(pols), seeds, budgets, pb)
+        from machine_limit import matmul_reference  # the machine's own matmul rate, this run
         res = {
             "preset": preset, "overrides": sets, "points_overrides": pts_sets, "target": "bunny (preset target.path)",
             "policies": pols, "seeds": seeds, "budgets": budgets, "stages": ends, "points_budget": pb,
@@ -537,7 +538,7 @@ def main(argv=None) -> int:
             **summary,
             "chosen_budget": choose_budget(summary),
             "trials": sorted(records, key=lambda r: (r["arm"], r["policy"], r["seed"])),
-            "provenance": provenance(kind="bench_fidelity"),
+            "machine_limit": matmul_reference(), "provenance": provenance(kind="bench_fidelity"),
         }
         write_json(out, relative_paths(res))
         try:

@@ -157,8 +157,9 @@ def main(argv=None):
         res = super4pcs_scaling(tuple(int(x) for x in a.sizes.split(",")), a.pairs, a.brute_max)
         out = a.out if a.out != ap.get_default("out") else str(REPO_ROOT / "benchmarks" / "results"
                                                                / "global_super4pcs.json")
+        from machine_limit import matmul_reference  # the machine's own matmul rate, this run
         write_json(out, relative_paths({**res, "object": "bop_lmo obj_000001 (ape)",
-                                        "provenance": provenance(benchmark="bench_global", argv=sys.argv[1:])}))
+                                        "machine_limit": matmul_reference(), "provenance": provenance(benchmark="bench_global", argv=sys.argv[1:])}))
         print(f"wrote {out}")
         return
     res = {"timing": timing(a.pairs)}
@@ -176,9 +177,10 @@ def main(argv=None):
             for label, v in rows.items():
                 print(f"{setting:<24}{label:<16}{v['success']:>8.2f}{v.get('flagged_failed', float('nan')):>8.2f}"
                       f"{v.get('silent_wrong', float('nan')):>8.2f}{v['seconds_per_pair']:>10.3f}")
+    from machine_limit import matmul_reference  # the machine's own matmul rate, this run
     write_json(a.out, relative_paths({**res, "object": "bop_lmo obj_000001 (ape)",
                        "success": "rotation < 2 deg and translation < 1% of the diameter, not flagged failed",
-                       "provenance": provenance(benchmark="bench_global", argv=sys.argv[1:])}))
+                       "machine_limit": matmul_reference(), "provenance": provenance(benchmark="bench_global", argv=sys.argv[1:])}))
     print(f"wrote {a.out}")
 
 

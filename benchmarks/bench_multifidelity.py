@@ -227,12 +227,13 @@ def main(argv=None) -> int:
     from autosynth.io import provenance, relative_paths, write_json
 
     out = Path(args.out) if args.out else RESULTS / f"{name}.json"
+    from machine_limit import matmul_reference  # the machine's own matmul rate, this run
     write_json(out, relative_paths({
         "preset": preset, "overrides": common, "rungs": rungs, "eta": args.eta, "seeds": seeds,
         "eval_iterations": eval_it, "eval_seeds": eval_seeds, "workers": args.workers, "threads_per_trial": 1,
         "target": "bunny (preset target.path)", "rows": rows, "summary": summary,
         "wall_seconds_this_invocation": time.perf_counter() - t0, "load_average_now": list(os.getloadavg()),
-        "provenance": provenance(kind="bench_multifidelity"),
+        "machine_limit": matmul_reference(), "provenance": provenance(kind="bench_multifidelity"),
     }))
     print(f"\n{'seed':>4} | {'plain best':>24} {'fit':>6} | {'multi-fidelity best':>24} {'fit':>6} | diff")
     for r in rows:

@@ -5,11 +5,17 @@
 
 Measures, in one process and one run (so the ratios compare like with like):
 
+* the machine's dense float32 matmul rate with one thread and with all cores, before and
+  after the steps (`machine_limit`, ``machine_limit`` / ``machine_limit_end``), and for
+  every training step its FLOPs (``torch.utils.flop_counter``) and the achieved GFLOP/s
+  as a fraction of that rate (``achieved``);
+
 * BPNet and IDAM training iterations/s at the preset's sizes, BPNet's next to its
   reference twin (``set_naive(True)``: the layers as the public code writes them,
   separate Match Normalization and BatchNorm passes, log-domain Sinkhorn) on the same
   batches, steps interleaved, with the ratio and the largest output / gradient
-  difference of the two forms on the same weights (float32 and float64); (batch, points, widths),
+  difference of the two forms on the same weights (float32 and float64; with ``features:
+  fpfh_dense`` the pairs carry their dense-cloud FPFH, as in training); (batch, points, widths),
   inference ms per pair (batch 1, eval mode, through the `Registrar`, resampling
   included), pair generation rate, peak RSS after each phase;
 * one surrogate training step (the DGCNN autoencoder of `autosynth.nn.surrogate`, the
@@ -40,6 +46,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from machine_limit import achieved, count_flops, describe, matmul_reference  # noqa: E402
 
 
 def _rss_mb() -> float:
@@ -71,13 +80,14 @@ def bench_net(name: str, cfg: dict, steps: int, seed: int = 0) -> dict:
     torch.manual_seed(seed)
     model = spec.build(ncfg)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    ds = PairDataset(_meshes(), pcfg, seed)
+    # features: fpfh_dense: the FPFH of the dense clouds is made with each pair, as in training
+    ds = PairDataset(_meshes(), pcfg, seed, features=models.dense_features_for(ncfg))
     ds[10**6]  # warm-up (Open3D import, first ray cast)
     t0 = time.perf_counter()
     items = [ds[i] for i in range(B * (steps + 1))]
     pair_s = (time.perf_counter() - t0) / len(items)
     batches = [
-        {k: torch.stack([it[k] for it in items[s * B:(s + 1) * B]]) for k in ("source", "target", "pose")}
+        {k: torch.stack([it[k] for it in items[s * B:(s + 1) * B]]) for k in BATCH_KEYS if k in items[0]}
         for s in range(steps + 1)
     ]
     import copy
@@ -94,7 +104,8 @@ def bench_net(name: str, cfg: dict, steps: int, seed: int = 0) -> dict:
         src, tgt, pose = b["source"].float(), b["target"].float(), b["pose"].float()
         n = models.normalise(src, tgt)
         R = pose[:, :3, :3]
-        loss, _ = spec.loss(net, n.src, n.tgt, R, models.normalise_pose(R, pose[:, :3, 3], n), seeding.torch_generator(seed, s))
+        loss, _ = spec.loss(net, n.src, n.tgt, R, models.normalise_pose(R, pose[:, :3, 3], n), seeding.torch_generator(seed, s),
+                            **_features(b, torch.float32))
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -110,6 +121,8 @@ def bench_net(name: str, cfg: dict, steps: int, seed: int = 0) -> dict:
             if dr is not None:
                 ref_times.append(dr)
     rss_train = _rss_mb()
+    flop_net = copy.deepcopy(model)
+    flops = count_flops(lambda: one_step(flop_net, torch.optim.Adam(flop_net.parameters(), lr=1e-3), 0, batches[0]))
     ckpt = {"net_config": ncfg, "pair_config": {"source_points": pcfg.source_points, "target_points": pcfg.target_points,
                                                  "voxel": pcfg.voxel}}
     registrar = models.LearnedRegistrar(spec, model.eval(), ckpt)
@@ -133,11 +146,23 @@ def bench_net(name: str, cfg: dict, steps: int, seed: int = 0) -> dict:
         "reference_step_s": float(np.median(ref_times)) if ref_times else None,
         "reference_step_s_range": [float(np.min(ref_times)), float(np.max(ref_times))] if ref_times else None,
         "speedup_vs_reference": float(np.median(ref_times) / np.median(times)) if ref_times else None,
+        "flops_per_step": flops,
         "agreement": agree,
         "inference_ms_per_pair": float(1000 * np.median(inf)),
         "pair_ms": float(1000 * pair_s),
         "peak_rss_mb_after": max(rss_train, _rss_mb()),
     }
+
+
+#: what a benchmark batch holds (the features only with ``features: fpfh_dense``)
+BATCH_KEYS = ("source", "target", "pose", "source_features", "target_features")
+
+
+def _features(batch: dict, dtype) -> dict:
+    """``features=`` keyword of `NetSpec.loss` / the forward for a batch, {} without features."""
+    if "source_features" not in batch:
+        return {}
+    return {"features": (batch["source_features"].to(dtype), batch["target_features"].to(dtype))}
 
 
 def _agreement(model, spec, batch, seed: int) -> dict:
@@ -160,9 +185,10 @@ def _agreement(model, spec, batch, seed: int) -> dict:
             src, tgt, pose = (batch[k].to(dtype) for k in ("source", "target", "pose"))
             n = models.normalise(src, tgt)
             R = pose[:, :3, :3]
-            log_p = net(n.src, n.tgt)
+            feats = _features(batch, dtype)
+            log_p = net(n.src, n.tgt, **feats)
             loss, _ = spec.loss(net, n.src, n.tgt, R, models.normalise_pose(R, pose[:, :3, 3], n),
-                                seeding.torch_generator(seed, 0))
+                                seeding.torch_generator(seed, 0), **feats)
             loss.backward()
             res.append((float(loss), log_p.detach(), {k: p.grad for k, p in net.named_parameters()}))
         (l1, o1, g1), (l2, o2, g2) = res
@@ -173,6 +199,8 @@ def _agreement(model, spec, batch, seed: int) -> dict:
 
 
 def bench_surrogate(cfg: dict, steps: int, seed: int = 0) -> dict | None:
+    """Seconds of one surrogate training step (forward, Chamfer, backward, Adam) at the
+    preset's sizes, and its FLOPs."""
     try:
         import torch
 
@@ -186,16 +214,22 @@ def bench_surrogate(cfg: dict, steps: int, seed: int = 0) -> dict | None:
     B, P = int(cfg["fitness"]["batch_size"]), int(cfg["surrogate"]["points"])
     g = torch.Generator().manual_seed(seed)
     times = []
-    for s in range(steps + 1):
-        x = torch.nn.functional.normalize(torch.randn(B, P, 3, generator=g), dim=-1)
-        t0 = time.perf_counter()
+
+    def step(x):
         loss = chamfer(model(x), x).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
+
+    for s in range(steps + 1):
+        x = torch.nn.functional.normalize(torch.randn(B, P, 3, generator=g), dim=-1)
+        t0 = time.perf_counter()
+        step(x)
         if s:
             times.append(time.perf_counter() - t0)
+    flops = count_flops(lambda: step(x))
     return {"batch_size": B, "points": P, "train_step_s": float(np.median(times)),
+            "train_step_s_range": [float(np.min(times)), float(np.max(times))], "flops_per_step": flops,
             "iterations_per_trial": int(cfg["fitness"]["iterations"])}
 
 
@@ -260,10 +294,15 @@ def main(argv=None) -> int:
     if args.batch:
         cfg["registration"]["train"]["batch_size"] = int(args.batch)
     res: dict = {"preset": args.preset, "threads": threads, "steps": args.steps}
+    res["machine_limit"] = lim = matmul_reference()  # the machine's own rate, this run
     res["nets"] = {n: bench_net(n, cfg, args.steps) for n in ("bpnet", "idam")}
     sur = bench_surrogate(cfg, args.steps)
     res["surrogate"] = sur
-    print(f"preset {args.preset}, {threads} thread(s), CPU")
+    for r in [*res["nets"].values(), sur]:
+        if r and "train_step_s" in r:
+            r["achieved"] = achieved(r["flops_per_step"], r["train_step_s"], lim, threads)
+    res["machine_limit_end"] = matmul_reference()  # again after the steps: the load moves
+    print(f"preset {args.preset}, {threads} thread(s), CPU; {describe(lim)}; at the end {describe(res['machine_limit_end'])}")
     print(f"{'net':6} {'batch':>5} {'points':>9} {'params':>9} {'step s':>8} {'ref s':>8} {'x ref':>6} {'it/s':>7} "
           f"{'infer ms':>9} {'pair ms':>8} {'RSS MB':>7}")
     for r in res["nets"].values():
@@ -275,12 +314,17 @@ def main(argv=None) -> int:
             a = r["agreement"]
             print(f"       fast vs reference form: output diff {a['float32']['output_max_diff']:.1e} (float32) / "
                   f"{a['float64']['output_max_diff']:.1e} (float64), gradient rel. diff {a['float64']['grad_max_rel_diff']:.1e} (float64)")
+        x = r["achieved"]
+        print(f"       {x['flops_per_step'] / 1e9:.2f} GFLOP per step: {x['gflops_achieved']:.2f} GFLOP/s, "
+              f"{100 * x['fraction_of_limit']:.1f}% of the matmul rate at {threads} thread(s)")
     if sur and "train_step_s" in sur:
         b = res["nets"]["bpnet"]["train_step_s"]
         it_reg = int(cfg["registration"]["train"]["iterations"])
         res["ratio_bpnet_step_to_surrogate_step"] = b / sur["train_step_s"]
         res["ratio_bpnet_run_to_surrogate_trial"] = (b * it_reg) / (sur["train_step_s"] * sur["iterations_per_trial"])
-        print(f"surrogate step {sur['train_step_s']:.4f} s (batch {sur['batch_size']}, {sur['points']} points); "
+        x = sur["achieved"]
+        print(f"surrogate step {sur['train_step_s']:.4f} s (batch {sur['batch_size']}, {sur['points']} points, "
+              f"{x['flops_per_step'] / 1e9:.3f} GFLOP, {100 * x['fraction_of_limit']:.1f}% of the matmul rate); "
               f"BPNet/surrogate per step {res['ratio_bpnet_step_to_surrogate_step']:.1f}x, per trial "
               f"({it_reg} vs {sur['iterations_per_trial']} iterations) {res['ratio_bpnet_run_to_surrogate_trial']:.1f}x")
     elif sur:

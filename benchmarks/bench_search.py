@@ -168,6 +168,7 @@ def main() -> None:
           f"{s1 / s2:.2f}x steady state "
           f"(best of {a.repeats}; load average {load_before:.1f} on {len(os.sched_getaffinity(0))} cores)")
     results = RESULTS.with_name(f"bench_search_threads{a.threads}.json") if a.threads else RESULTS
+    from machine_limit import matmul_reference  # the machine's own matmul rate, this run
     write_json(results, relative_paths({
         "rows": rows, "reference_trial": {"what": ref_name, "seconds": ref_s},
         "overhead_fraction": {k: v / ref_s for k, v in over.items()},
@@ -175,7 +176,7 @@ def main() -> None:
         "speedup_2_over_1": w1 / w2, "speedup_2_over_1_steady_state": s1 / s2, "spans_x1": s1s, "spans_x2": s2s, "speedup_trials": what, "walls_x1": w1s, "walls_x2": w2s,
         "loadavg_1min_before": load_before, "loadavg_1min_after": os.getloadavg()[0],
         "cores": len(os.sched_getaffinity(0)),
-        "args": vars(a), "provenance": provenance(benchmark="bench_search"),
+        "args": vars(a), "machine_limit": matmul_reference(), "provenance": provenance(benchmark="bench_search"),
     }))
     print(f"wrote {results}")
 

@@ -338,6 +338,9 @@ def main(argv=None) -> int:
     set_threads(args.threads)
     res = main_rank(args) if args.rank else main_speed(args)
     out = Path(args.out) if args.out else RESULTS / ("bench_fitness_rank.json" if args.rank else "bench_surrogate.json")
+    from machine_limit import matmul_reference  # the machine's own matmul rate, this run
+
+    res["machine_limit"] = matmul_reference()
     res["provenance"] = provenance(kind="benchmark", script=Path(__file__).name, argv=sys.argv[1:],
                                    torch=torch.__version__)
     write_json(out, relative_paths(res))

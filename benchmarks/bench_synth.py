@@ -151,9 +151,10 @@ def main() -> None:
         print(f"{r['policy']:<11} {r['method']:<{w}} {r['shapes_per_s']:>9.1f} {r['points_per_s'] / 1e6:>10.3f} "
               f"{r['speedup_vs_naive']:>8.2f} {cs:>13} {cx:>12}")
     print(f"load average during the run: {__import__('os').getloadavg()}")
+    from machine_limit import matmul_reference  # the machine's own matmul rate, this run
     write_json(a.out, relative_paths({"benchmark": "bench_synth", "rows": rows, "args": vars(a),
                        "load_average": list(__import__("os").getloadavg()),
-                       "provenance": provenance(cpu_count=__import__("os").cpu_count())}))
+                       "machine_limit": matmul_reference(), "provenance": provenance(cpu_count=__import__("os").cpu_count())}))
     print(f"wrote {a.out}")
 
 
