@@ -19,7 +19,7 @@ def _clouds(b, n, m, dtype, seed=0):
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-@pytest.mark.parametrize("method", ["kdtree", "matmul"])
+@pytest.mark.parametrize("method", ["kdtree", "matmul", "brute", "auto"])
 @pytest.mark.parametrize("b,n,m", SIZES)
 def test_value_and_gradient_match_naive(b, n, m, method, dtype):
     x, y = _clouds(b, n, m, dtype, seed=b * 1000 + n + m)
@@ -51,7 +51,20 @@ def test_paper_normalisation_by_hand():
     assert chamfer(x, y).item() == pytest.approx(5 / 4)
 
 
-@pytest.mark.parametrize("method", ["kdtree", "matmul"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("b,n,m", SIZES + [(8, 256, 256), (2, 362, 362)])
+def test_brute_search_equals_kdtree(b, n, m, dtype):
+    """The exhaustive search (auto's choice for small CPU clouds) picks the kd-tree's
+    neighbours, so the Chamfer value and gradient are the same to the last bit."""
+    x, y = _clouds(b, n, m, dtype, seed=7 * n + m)
+    kd, br = nearest(x, y, method="kdtree"), nearest(x, y, method="brute")
+    assert torch.equal(kd.x_to_y, br.x_to_y) and torch.equal(kd.y_to_x, br.y_to_x)
+    a, c = chamfer(x, y, method="kdtree"), chamfer(x, y, method="brute")
+    assert torch.equal(a, c)
+    assert torch.equal(torch.autograd.grad(a.sum(), x)[0], torch.autograd.grad(c.sum(), x)[0])
+
+
+@pytest.mark.parametrize("method", ["kdtree", "matmul", "brute"])
 def test_identity_symmetry_and_order_invariance(method):
     x, y = _clouds(3, 128, 96, torch.float32, seed=7)
     x, y = x.detach(), y.detach()

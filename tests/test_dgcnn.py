@@ -14,7 +14,7 @@ def _x(b, n, c, seed=0, dtype=torch.float64):
     return torch.randn(b, n, c, generator=g, dtype=torch.float64).to(dtype)
 
 
-@pytest.mark.parametrize("method", ["kdtree", "matmul"])
+@pytest.mark.parametrize("method", ["kdtree", "matmul", "brute", "auto"])
 @pytest.mark.parametrize("b,n,c,k", [(1, 1, 3, 1), (2, 20, 3, 5), (3, 97, 3, 10), (2, 300, 3, 20),
                                       (2, 64, 16, 8), (1, 130, 64, 20)])
 def test_knn_matches_naive(b, n, c, k, method):
@@ -25,6 +25,16 @@ def test_knn_matches_naive(b, n, c, k, method):
     assert torch.equal(got.sort(dim=2).values, ref.sort(dim=2).values)
     # the point itself is always among its neighbours
     assert (got == torch.arange(n).view(1, n, 1)).any(dim=2).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("b,n,k", [(1, 1, 1), (2, 20, 5), (3, 97, 10), (8, 256, 10), (2, 362, 20), (1, 40, 40)])
+def test_knn_brute_equals_kdtree_in_order(b, n, k, dtype):
+    """The exhaustive 3-D search (auto's choice below BRUTE_PAIRS) returns the kd-tree's
+    neighbours in the kd-tree's order (ascending distance), so sums over neighbours and
+    every layer after them are the same to the last bit."""
+    x = _x(b, n, 3, seed=n + k, dtype=dtype)
+    assert torch.equal(knn(x, k, method="brute"), knn(x, k, method="kdtree"))
 
 
 def test_knn_public_form_matches_naive():

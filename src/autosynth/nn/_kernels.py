@@ -11,6 +11,11 @@ Two loops that PyTorch only offers as several full passes over a (rows, k, F) te
   the backward that sends the max's gradient to that row and the sum's gradient to every
   neighbour. No (rows, k, F) tensor is formed.
 
+* `nearest_brute` / `knn_brute`: nearest neighbours (both ways, Chamfer) and k nearest
+  neighbours (kNN graph) of small 3-D clouds by exhaustive search in float64, the same
+  squared distances as the kd-tree's; below a few hundred points per cloud this is faster
+  than building kd-trees (``BRUTE_PAIRS`` in `autosynth.nn.chamfer` / `autosynth.nn.dgcnn`).
+
 Each kernel has a reference in plain PyTorch in `autosynth.nn.dgcnn` (``torch.topk``,
 gather + amax/sum) and the tests compare them. Ties: the earliest index wins (kNN: the
 lower column; max: the first neighbour in ``idx`` order), as the public code's
@@ -119,3 +124,71 @@ def neighbor_max_sum_backward(g_max: np.ndarray, g_sum: np.ndarray, nbr: np.ndar
                 grad_p[j, c] += g_sum[i, c]
         for c in range(f):
             grad_p[src[i, c], c] += g_max[i, c]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _distance_row(a: np.ndarray, i: int, b: np.ndarray, out: np.ndarray) -> None:
+    """out[j] = squared distance of a[i] and b[j], (P, D) float64 arrays, summed in
+    coordinate order; D = 3 unrolled."""
+    m, dim = b.shape
+    if dim == 3:
+        a0, a1, a2 = a[i, 0], a[i, 1], a[i, 2]
+        for j in range(m):
+            t0 = a0 - b[j, 0]
+            t1 = a1 - b[j, 1]
+            t2 = a2 - b[j, 2]
+            out[j] = t0 * t0 + t1 * t1 + t2 * t2
+    else:
+        for j in range(m):
+            s = 0.0
+            for c in range(dim):
+                t = a[i, c] - b[j, c]
+                s += t * t
+            out[j] = s
+
+
+@njit(cache=True, nogil=True)
+def nearest_brute(x: np.ndarray, y: np.ndarray, x_to_y: np.ndarray, y_to_x: np.ndarray) -> None:
+    """Nearest neighbours both ways by exhaustive search, x (B, n, D), y (B, m, D) float64.
+
+    x_to_y (B, n) <- index of the nearest y of every x; y_to_x (B, m) <- the nearest x of
+    every y. The squared distance is summed over the D coordinates in order, in float64,
+    as the kd-tree computes it, so both give the same neighbours (ties: the lowest index).
+    For small clouds (a few hundred points) this beats building two kd-trees per item.
+    """
+    b, n, _ = x.shape
+    m = y.shape[1]
+    d = np.empty(m, dtype=np.float64)
+    best = np.empty(m, dtype=np.float64)
+    for bi in range(b):
+        xb, yb = x[bi], y[bi]
+        best[:] = np.inf
+        y_to_x[bi, :] = 0
+        for i in range(n):
+            _distance_row(xb, i, yb, d)  # branch-free distance row (vectorises)
+            bx = d[0]
+            ax = 0
+            for j in range(1, m):
+                if d[j] < bx:
+                    bx = d[j]
+                    ax = j
+            x_to_y[bi, i] = ax
+            for j in range(m):
+                if d[j] < best[j]:
+                    best[j] = d[j]
+                    y_to_x[bi, j] = i
+
+
+@njit(cache=True, nogil=True)
+def knn_brute(x: np.ndarray, k: int, out: np.ndarray) -> None:
+    """out (B, N, k) <- the k nearest points of every point of x (B, N, D) float64
+    (itself included), ascending by squared distance summed over D in float64 as the
+    kd-tree does; ties: the lower index. The distance rows of an item, then
+    `select_k_smallest` on them. Exhaustive: for small clouds only."""
+    b, n, _ = x.shape
+    d = np.empty((n, n), dtype=np.float64)
+    for bi in range(b):
+        xb = x[bi]
+        for i in range(n):
+            _distance_row(xb, i, xb, d[i])
+        select_k_smallest(d, k, out[bi])

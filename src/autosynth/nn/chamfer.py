@@ -49,7 +49,12 @@ def _check_pair(x: torch.Tensor, y: torch.Tensor) -> None:
         raise ValueError(f"x and y must share dtype and device, got {x.dtype}/{x.device} and {y.dtype}/{y.device}")
 
 
-METHODS = ("auto", "kdtree", "matmul")
+METHODS = ("auto", "kdtree", "matmul", "brute")
+
+#: ``auto`` searches CPU clouds of at most this many (x, y) pairs per item exhaustively
+#: (`autosynth.nn._kernels.nearest_brute`, the kd-tree's float64 distances): at the quick
+#: preset's 256 points that is 3-5x faster than two kd-trees per item (bench_surrogate.py)
+BRUTE_PAIRS = 1 << 17
 
 
 @torch.no_grad()
@@ -58,21 +63,34 @@ def nearest(
 ) -> NearestResult:
     """Nearest neighbours in both directions between x (B, n, D) and y (B, m, D).
 
-    ``method``: ``auto`` (kd-tree for CPU tensors, matmul otherwise), ``kdtree`` or
-    ``matmul`` (expansion over row chunks of x holding at most ``chunk_elems`` entries;
-    ties go to the lowest index). Non-finite inputs always use ``matmul``.
+    ``method``: ``auto`` (CPU tensors: exhaustive search for clouds of at most
+    ``BRUTE_PAIRS`` pairs, else kd-tree; matmul otherwise), ``kdtree``, ``brute``
+    (compiled exhaustive search in float64: the kd-tree's distances, ties to the lowest
+    index) or ``matmul`` (expansion over row chunks of x holding at most ``chunk_elems``
+    entries; ties go to the lowest index). Non-finite inputs always use ``matmul``.
     """
     _check_pair(x, y)
     if method not in METHODS:
         raise ValueError(f"unknown nearest-neighbour method {method!r}; valid: {', '.join(METHODS)}")
     if method == "auto":
-        method = "kdtree" if x.device.type == "cpu" else "matmul"
-    if method == "kdtree" and x.device.type == "cpu":
+        small = x.shape[1] * y.shape[1] <= BRUTE_PAIRS
+        method = ("brute" if small else "kdtree") if x.device.type == "cpu" else "matmul"
+    if method in ("kdtree", "brute") and x.device.type == "cpu":
         xn = x.detach().numpy()
         yn = y.detach().numpy()
         if np.isfinite(xn).all() and np.isfinite(yn).all():
-            return _nearest_kdtree(xn, yn)
+            return _nearest_brute(xn, yn) if method == "brute" else _nearest_kdtree(xn, yn)
     return _nearest_matmul(x, y, chunk_elems)
+
+
+def _nearest_brute(xn: np.ndarray, yn: np.ndarray) -> NearestResult:
+    from ._kernels import nearest_brute  # numba: imported on first use
+
+    b, n, _ = xn.shape
+    x_to_y = np.empty((b, n), dtype=np.int64)
+    y_to_x = np.empty((b, yn.shape[1]), dtype=np.int64)
+    nearest_brute(np.ascontiguousarray(xn, dtype=np.float64), np.ascontiguousarray(yn, dtype=np.float64), x_to_y, y_to_x)
+    return NearestResult(torch.from_numpy(x_to_y), torch.from_numpy(y_to_x))
 
 
 def _nearest_kdtree(xn: np.ndarray, yn: np.ndarray) -> NearestResult:

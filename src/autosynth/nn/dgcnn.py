@@ -34,6 +34,10 @@ from ..shapes import check_shape
 
 #: bound on the elements of one (B, rows, N) distance block in `knn`
 CHUNK_ELEMS = 1 << 24
+#: ``auto`` searches 3-D CPU clouds of at most this many points squared exhaustively
+#: (`autosynth.nn._kernels.knn_brute`, the kd-tree's float64 distances): faster than a
+#: kd-tree per item at a few hundred points
+BRUTE_PAIRS = 1 << 17
 
 
 def knn(
@@ -49,8 +53,11 @@ def knn(
     Args:
         x: (B, N, C) features (or (B, C, N) with ``channels_first=True``); any C.
         k: neighbours per point, 1 <= k <= N. The point itself is included (distance 0).
-        method: ``auto`` (kd-tree for 3-D CPU inputs, else matmul + top-k), ``kdtree``
-            (CPU, float64, exact) or ``matmul`` (|x_i|^2 - 2 x_i.x_j + |x_j|^2, top-k).
+        method: ``auto`` (3-D CPU inputs: ``brute`` up to ``BRUTE_PAIRS`` = N^2, else
+            kd-tree; otherwise matmul + top-k), ``kdtree`` (CPU, float64, exact),
+            ``brute`` (CPU, compiled exhaustive search, the kd-tree's float64 distances,
+            ascending, ties to the lower index) or ``matmul`` (|x_i|^2 - 2 x_i.x_j +
+            |x_j|^2, top-k).
         chunk_elems: memory bound for one block of the distance matrix (matmul).
 
     Returns:
@@ -63,15 +70,15 @@ def knn(
     if not 1 <= int(k) <= n:
         raise ValueError(f"knn needs 1 <= k <= N, got k={k} for N={n}")
     k = int(k)
-    if method not in ("auto", "kdtree", "matmul"):
-        raise ValueError(f"unknown knn method {method!r}; valid: auto, kdtree, matmul")
+    if method not in ("auto", "kdtree", "matmul", "brute"):
+        raise ValueError(f"unknown knn method {method!r}; valid: auto, kdtree, matmul, brute")
     with torch.no_grad():
         if method == "auto":
-            method = "kdtree" if (x.device.type == "cpu" and c <= 3) else "matmul"
-        if method == "kdtree" and x.device.type == "cpu":
+            method = ("brute" if n * n <= BRUTE_PAIRS else "kdtree") if (x.device.type == "cpu" and c <= 3) else "matmul"
+        if method in ("kdtree", "brute") and x.device.type == "cpu":
             xn = x.detach().numpy()
             if np.isfinite(xn).all():
-                return _knn_kdtree(xn, k)
+                return _knn_brute(xn, k) if method == "brute" else _knn_kdtree(xn, k)
         return _knn_matmul(x.detach(), k, chunk_elems)
 
 
@@ -84,6 +91,14 @@ def _knn_kdtree(xn: np.ndarray, k: int) -> torch.Tensor:
         pts = xn[i].astype(np.float64)
         _, idx = cKDTree(pts).query(pts, k=k)
         out[i] = idx.reshape(n, k)
+    return torch.from_numpy(out)
+
+
+def _knn_brute(xn: np.ndarray, k: int) -> torch.Tensor:
+    from ._kernels import knn_brute  # numba: imported on first use
+
+    out = np.empty(xn.shape[:2] + (k,), dtype=np.int64)
+    knn_brute(np.ascontiguousarray(xn, dtype=np.float64), k, out)
     return torch.from_numpy(out)
 
 
