@@ -107,7 +107,7 @@ def _serve(cmd: dict, state: dict) -> dict:
         value.backward()
         opt.step()
         state["i"] += 1
-        return {"seconds": time.perf_counter() - t0, "loss": float(value)}
+        return {"seconds": time.perf_counter() - t0, "loss": float(value.detach())}
     if op == "bpnet_flops":
         import copy
 

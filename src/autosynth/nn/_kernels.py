@@ -16,6 +16,12 @@ Two loops that PyTorch only offers as several full passes over a (rows, k, F) te
   squared distances as the kd-tree's; below a few hundred points per cloud this is faster
   than building kd-trees (``BRUTE_PAIRS`` in `autosynth.nn.chamfer` / `autosynth.nn.dgcnn`).
 
+* `affine_relu_max_forward` / `affine_relu_max_backward`: BPNet's edge-layer output
+  ``ReLU(a z + d)`` (Match Normalization and BatchNorm folded into a per-item, per-channel
+  affine map) and its max over the neighbours in one pass, and the backward of both in
+  one pass (`autosynth.registration.learned.bpnet.affine_relu_max`); the torch
+  composition (addcmul, relu, max) is the reference.
+
 Each kernel has a reference in plain PyTorch in `autosynth.nn.dgcnn` (``torch.topk``,
 gather + amax/sum) and the tests compare them. Ties: the earliest index wins (kNN: the
 lower column; max: the first neighbour in ``idx`` order), as the public code's
@@ -192,3 +198,47 @@ def knn_brute(x: np.ndarray, k: int, out: np.ndarray) -> None:
         for i in range(n):
             _distance_row(xb, i, xb, d[i])
         select_k_smallest(d, k, out[bi])
+
+
+@njit(cache=True, nogil=True)
+def affine_relu_max_forward(z: np.ndarray, a: np.ndarray, d: np.ndarray, y: np.ndarray, pmax: np.ndarray,
+                            arg: np.ndarray) -> None:
+    """y = ReLU(z * a + d) and its max over the neighbour axis, in one pass.
+
+    z, y (B, L, k, C); a, d (B, C) per item and channel; pmax (B, L, C) <- max_t y[:, :, t],
+    arg (B, L, C) <- the first t attaining it (as ``max(dim)``).
+    """
+    b, n, k, c = z.shape
+    for bi in range(b):
+        for i in range(n):
+            for t in range(k):
+                for ch in range(c):
+                    v = z[bi, i, t, ch] * a[bi, ch] + d[bi, ch]
+                    if v < 0:
+                        v = 0.0
+                    y[bi, i, t, ch] = v
+                    if t == 0 or v > pmax[bi, i, ch]:
+                        pmax[bi, i, ch] = v
+                        arg[bi, i, ch] = t
+
+
+@njit(cache=True, nogil=True)
+def affine_relu_max_backward(g_y: np.ndarray, has_gy: bool, g_p: np.ndarray, has_gp: bool, arg: np.ndarray,
+                             y: np.ndarray, z: np.ndarray, a: np.ndarray, g_z: np.ndarray, g_a: np.ndarray,
+                             g_d: np.ndarray) -> None:
+    """Backward of `affine_relu_max_forward`: the gradient of y plus the max's gradient at
+    its arg-max, through the ReLU (where y > 0), to z (``g_z``, B, L, k, C) and to a and d
+    (``g_a``, ``g_d`` (B, C), accumulated in float64)."""
+    b, n, k, c = z.shape
+    for bi in range(b):
+        for i in range(n):
+            for t in range(k):
+                for ch in range(c):
+                    g = g_y[bi, i, t, ch] if has_gy else 0.0
+                    if has_gp and arg[bi, i, ch] == t:
+                        g += g_p[bi, i, ch]
+                    if not y[bi, i, t, ch] > 0:
+                        g = 0.0
+                    g_z[bi, i, t, ch] = g * a[bi, ch]
+                    g_a[bi, ch] += g * z[bi, i, t, ch]
+                    g_d[bi, ch] += g

@@ -215,6 +215,18 @@ def _marginals(N: int, M: int, like):
     return mu, nu
 
 
+def _mv(K, v):
+    """K (B, N, M) @ v (B, M, 1) -> (B, N, 1) as a product and a row sum: for a single
+    column ``torch.bmm`` takes a general matrix-product path, about 4x slower on the CPU
+    at Sinkhorn sizes (B=8, 257 x 193: 0.55 ms against 0.13 ms)."""
+    return (K * v.transpose(1, 2)).sum(dim=2, keepdim=True)
+
+
+def _mtv(K, u):
+    """K^T (B, M, N) @ u (B, N, 1) -> (B, M, 1), as `_mv` (column sums of ``K * u``)."""
+    return (K * u).sum(dim=1)[..., None]
+
+
 class _ScaledSinkhorn(torch.autograd.Function):
     """Autograd function of `sinkhorn_scaled`: forward iterations and their hand-written backward."""
 
@@ -224,13 +236,12 @@ class _ScaledSinkhorn(torch.autograd.Function):
         N, M = N1 - 1, M1 - 1
         r = Z.amax(dim=2, keepdim=True)
         K = torch.exp(Z - r)
-        Kt = K.transpose(1, 2)
         mu, nu = (m[:, None] for m in _marginals(N, M, Z))
         v = Z.new_ones(Z.shape[0], M1, 1)
         us, vs = [], [v]
         for _ in range(iters):
-            u = mu / torch.bmm(K, v)
-            v = nu / torch.bmm(Kt, u)
+            u = mu / _mv(K, v)
+            v = nu / _mtv(K, u)
             us.append(u)
             vs.append(v)
         out = Z - r + torch.log(u) + torch.log(v).transpose(1, 2) + math.log(N + M)
@@ -243,15 +254,14 @@ class _ScaledSinkhorn(torch.autograd.Function):
         K, mu, nu, *rest = ctx.saved_tensors
         T = ctx.iters
         us, vs = rest[:T], rest[T:]
-        Kt = K.transpose(1, 2)
         ga, gb = [None] * T, [None] * T  # gradients of a_k = K v_{k-1}, b_k = K^T u_k
         g_u = G.sum(dim=2, keepdim=True) / us[-1]  # through log u_T
         g_v = G.sum(dim=1)[..., None] / vs[-1]  # through log v_T
         for k in range(T - 1, -1, -1):
             g_b = -g_v * vs[k + 1] * vs[k + 1] / nu  # v_k = nu / b_k
-            g_u = g_u + torch.bmm(K, g_b)
+            g_u = g_u + _mv(K, g_b)
             g_a = -g_u * us[k] * us[k] / mu  # u_k = mu / a_k
-            g_v = torch.bmm(Kt, g_a)
+            g_v = _mtv(K, g_a)
             ga[k], gb[k] = g_a, g_b
             g_u = 0.0
         dK = (torch.bmm(torch.cat(ga, dim=2), torch.cat(vs[:-1], dim=2).transpose(1, 2))
@@ -312,7 +322,7 @@ def linear_moments(x, weight):
     return mean, (second - mean * mean).clamp_min(0.0)
 
 
-def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None):
+def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None, pool: bool = False):
     """ReLU(BN(MatchNorm(z))) of source / target pre-activations (B, ..., C), fused.
 
     Exactly `match_norm` followed by one BatchNorm per role (``bn_s``, ``bn_t``,
@@ -324,6 +334,9 @@ def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None):
     and channel when the caller has them (`linear_moments`); otherwise they are
     computed from z. Running statistics are updated as BatchNorm1d does (momentum,
     unbiased variance); in eval mode they are used instead of the batch's.
+
+    ``pool=True`` (4-D edge inputs (B, N, k, C)): each role's result is the pair
+    ``(y, y.max(dim=2).values)``, both from `affine_relu_max` (one compiled pass on the CPU).
     """
     B, C = zs.shape[0], zs.shape[-1]
     dims = tuple(range(1, zs.dim() - 1))
@@ -349,9 +362,74 @@ def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None):
         scale = bn.weight / torch.sqrt(var_c + bn.eps)  # (C,)
         a = scale * inv_s  # (B, C)
         d = bn.bias - scale * (mean_bc * inv_s + shift)
-        shape = (B,) + (1,) * len(dims) + (C,)
-        out.append(torch.relu(torch.addcmul(d.view(shape), z, a.view(shape))))
+        if pool:
+            out.append(affine_relu_max(z, a, d))
+        else:
+            shape = (B,) + (1,) * len(dims) + (C,)
+            out.append(torch.relu(torch.addcmul(d.view(shape), z, a.view(shape))))
     return out[0], out[1]
+
+
+class _AffineReluMaxCPU(torch.autograd.Function):
+    """``(ReLU(a z + d), its max over axis 2)`` through the compiled one-pass kernels of
+    `autosynth.nn._kernels` (forward and backward)."""
+
+    @staticmethod
+    def forward(ctx, z, a, d):
+        from ...nn import _kernels
+
+        zn = z.detach().contiguous().numpy()
+        an, dn = a.detach().contiguous().numpy(), d.detach().contiguous().numpy()
+        B, L, k, C = zn.shape
+        y = np.empty_like(zn)
+        p = np.empty((B, L, C), dtype=zn.dtype)
+        arg = np.empty((B, L, C), dtype=np.int32)
+        _kernels.affine_relu_max_forward(zn, an, dn, y, p, arg)
+        yt = torch.from_numpy(y)
+        ctx.save_for_backward(yt)
+        ctx.zn, ctx.an, ctx.arg = zn, an, arg
+        return yt, torch.from_numpy(p)
+
+    @staticmethod
+    def backward(ctx, g_y, g_p):
+        from ...nn import _kernels
+
+        (y,) = ctx.saved_tensors
+        zn, an = ctx.zn, ctx.an
+        dummy = np.zeros((1,) * 4, dtype=zn.dtype)
+        gy = g_y.detach().contiguous().numpy() if g_y is not None else dummy
+        gp = g_p.detach().contiguous().numpy() if g_p is not None else dummy[0]
+        g_z = np.empty_like(zn)
+        g_a = np.zeros(an.shape, dtype=np.float64)
+        g_d = np.zeros(an.shape, dtype=np.float64)
+        _kernels.affine_relu_max_backward(gy, g_y is not None, gp, g_p is not None, ctx.arg, y.numpy(), zn, an,
+                                          g_z, g_a, g_d)
+        dt = y.dtype
+        return torch.from_numpy(g_z), torch.from_numpy(g_a).to(dt), torch.from_numpy(g_d).to(dt)
+
+
+def affine_relu_max(z, a, d, impl: str = "auto"):
+    """``y = ReLU(z * a[:, None, None] + d[:, None, None])`` and ``y.max(dim=2).values``.
+
+    z (B, L, k, C), a and d (B, C) -> y (B, L, k, C), pooled (B, L, C). The fast form
+    (``impl`` ``auto`` on float32/float64 CPU tensors, or ``cpu``) runs one compiled pass
+    forward and one backward (`autosynth.nn._kernels.affine_relu_max_forward`), instead
+    of addcmul, ReLU and max forward and about seven full passes backward; ``torch`` is
+    the composition, the reference. The max's gradient goes to the first neighbour
+    attaining it, as ``max(dim)``'s; the gradients of a and d are summed in float64.
+    """
+    check_shape(a, "B C", "a", check_shape(z, "B L k C", "z"))
+    check_shape(d, "B C", "d", check_shape(a, "B C", "a"))
+    if impl not in ("auto", "cpu", "torch"):
+        raise ValueError(f"unknown affine_relu_max impl {impl!r}; valid: auto, cpu, torch")
+    ok = z.device.type == "cpu" and z.dtype in (torch.float32, torch.float64) and a.dtype == z.dtype == d.dtype
+    if impl == "cpu" and not ok:
+        raise ValueError("impl='cpu' needs float32/float64 CPU tensors of one dtype")
+    if impl == "cpu" or (impl == "auto" and ok):
+        return _AffineReluMaxCPU.apply(z, a, d)
+    B, C = a.shape
+    y = torch.relu(torch.addcmul(d.view(B, 1, 1, C), z, a.view(B, 1, 1, C)))
+    return y, y.max(dim=2).values
 
 
 class EdgeLayer(nn.Module):
@@ -369,7 +447,9 @@ class EdgeLayer(nn.Module):
         self.bn_src = nn.BatchNorm1d(cout)  # one BatchNorm per role: see the module docstring
         self.bn_tgt = nn.BatchNorm1d(cout)
 
-    def forward(self, xs, xt, naive: bool = False):
+    def forward(self, xs, xt, naive: bool = False, pool: bool = False):
+        """``pool=True`` (fast form, edge inputs): ``((ys, ps), (yt, pt))`` with the
+        max over the neighbours beside each output (`mn_bn_relu`)."""
         if naive:
             return self.normalise(self.lin(xs), self.lin(xt), True)
         # statistics from the inputs' moments (a Ci x Ci Gram matrix) when that is
@@ -380,12 +460,12 @@ class EdgeLayer(nn.Module):
         if Ci <= C:
             W = self.lin.weight
             mom = (linear_moments(xs.reshape(B, -1, Ci), W), linear_moments(xt.reshape(B, -1, Ci), W))
-        return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training, moments=mom)
+        return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training, moments=mom, pool=pool)
 
-    def normalise(self, zs, zt, naive: bool):
+    def normalise(self, zs, zt, naive: bool, pool: bool = False):
         """Match Normalization, BatchNorm and ReLU of pre-activations zs (B, N, ..., C), zt (B, M, ..., C)."""
         if not naive:
-            return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training)
+            return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training, pool=pool)
         ys, yt = match_norm(zs, zt)
         return self._bn_relu(self.bn_src, ys), self._bn_relu(self.bn_tgt, yt)
 
@@ -465,13 +545,16 @@ class MatchNormDGCNN(nn.Module):
                 ps.append(es.amax(dim=2))
                 pt.append(et.amax(dim=2))
             return self.out(torch.cat(ps, dim=-1), torch.cat(pt, dim=-1), naive=True)
-        es, et = self.edges[0].normalise(self.first_layer(src, fs0), self.first_layer(tgt, ft0), False)
-        ps.append(es.max(dim=2).values)
-        pt.append(et.max(dim=2).values)
+        # each edge layer returns its output and the output's max over the neighbours
+        # (one compiled pass on the CPU; max's index backward instead of amax's tie mask)
+        (es, p_s), (et, p_t) = self.edges[0].normalise(self.first_layer(src, fs0), self.first_layer(tgt, ft0), False,
+                                                       pool=True)
+        ps.append(p_s)
+        pt.append(p_t)
         for layer in self.edges[1:]:
-            es, et = layer(es, et)
-            ps.append(es.max(dim=2).values)  # max's index backward instead of amax's tie mask
-            pt.append(et.max(dim=2).values)
+            (es, p_s), (et, p_t) = layer(es, et, pool=True)
+            ps.append(p_s)
+            pt.append(p_t)
         return self.out(torch.cat(ps, dim=-1), torch.cat(pt, dim=-1))
 
 
