@@ -4,6 +4,8 @@
     PYTHONPATH=src python benchmarks/bench_speed.py --baseline ../autosynth-base/src \\
         [--steps 8] [--iterations 100] [--trials 1] [--threads 1]
 
+(``make bench`` runs it without a baseline: it then says so and does nothing.)
+
 Two worker processes, one importing ``autosynth`` from this tree (``new``), one from
 ``--baseline`` (``base``), each build the same network from the same seed and get the same
 batches (made once here). The parent asks them for one step at a time, alternately, so a
@@ -264,7 +266,8 @@ def _ratio(base: list[float], new: list[float]) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--baseline", help="src/ folder of the baseline tree (e.g. a git worktree of 1ee8098)")
+    ap.add_argument("--baseline", default=os.environ.get("AUTOSYNTH_BASELINE_SRC"),
+                    help="src/ folder of the baseline tree (e.g. a git worktree of 1ee8098); default $AUTOSYNTH_BASELINE_SRC")
     ap.add_argument("--bpnet-preset", default="cpu")
     ap.add_argument("--surrogate-preset", default="quick")
     ap.add_argument("--steps", type=int, default=8, help="timed BPNet steps per tree (after one warm-up)")
@@ -278,8 +281,9 @@ def main(argv=None) -> int:
     if args.worker:
         _worker(args.threads)
         return 0
-    if not args.baseline:
-        ap.error("--baseline is required")
+    if not args.baseline:  # make bench runs every bench_*.py without arguments
+        print("bench_speed: no baseline tree (--baseline or $AUTOSYNTH_BASELINE_SRC): nothing to compare, skipped")
+        return 0
     import warnings
 
     warnings.filterwarnings("ignore", category=UserWarning)

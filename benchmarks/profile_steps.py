@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "src"))
+sys.path.append(str(ROOT / "src"))  # after PYTHONPATH: profile another tree with PYTHONPATH=OTHER/src
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from machine_limit import achieved, count_flops, describe, matmul_reference  # noqa: E402

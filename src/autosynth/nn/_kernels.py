@@ -21,6 +21,10 @@ Two loops that PyTorch only offers as several full passes over a (rows, k, F) te
   affine map) and its max over the neighbours in one pass, and the backward of both in
   one pass (`autosynth.registration.learned.bpnet.affine_relu_max`); the torch
   composition (addcmul, relu, max) is the reference.
+* `moments_absmax`: the per-item, per-channel mean and variance of an edge layer's
+  pre-activations and the item's largest magnitude (Match Normalization's divisor) in one
+  reading pass (`autosynth.registration.learned.bpnet.edge_moments`; reference: torch's
+  ``var_mean`` and ``abs().amax()``).
 
 Each kernel has a reference in plain PyTorch in `autosynth.nn.dgcnn` (``torch.topk``,
 gather + amax/sum) and the tests compare them. Ties: the earliest index wins (kNN: the
@@ -242,3 +246,28 @@ def affine_relu_max_backward(g_y: np.ndarray, has_gy: bool, g_p: np.ndarray, has
                     g_z[bi, i, t, ch] = g * a[bi, ch]
                     g_a[bi, ch] += g * z[bi, i, t, ch]
                     g_d[bi, ch] += g
+
+
+@njit(cache=True, nogil=True)
+def moments_absmax(z: np.ndarray, s1: np.ndarray, s2: np.ndarray, amax: np.ndarray, aidx: np.ndarray,
+                   with_max: bool) -> None:
+    """Per item and channel sums of z and z^2 (``s1``, ``s2`` (B, C), float64, zeroed by
+    the caller) of z (B, L, C), and with ``with_max`` each item's largest |z| (``amax``
+    (B,)) and the flat index of its first occurrence (``aidx`` (B,)), in one pass."""
+    b, n, c = z.shape
+    for bi in range(b):
+        best = -1.0
+        at = 0
+        for i in range(n):
+            for ch in range(c):
+                v = z[bi, i, ch]
+                s1[bi, ch] += v
+                s2[bi, ch] += v * v
+            if with_max:
+                for ch in range(c):
+                    a = abs(z[bi, i, ch])
+                    if a > best:
+                        best = a
+                        at = i * c + ch
+        amax[bi] = best
+        aidx[bi] = at

@@ -322,6 +322,11 @@ def linear_moments(x, weight):
     return mean, (second - mean * mean).clamp_min(0.0)
 
 
+def _kernels_ok(z) -> bool:
+    """Whether the compiled CPU kernels (`edge_moments`, `affine_relu_max`) take z."""
+    return z.device.type == "cpu" and z.dtype in (torch.float32, torch.float64)
+
+
 def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None, pool: bool = False):
     """ReLU(BN(MatchNorm(z))) of source / target pre-activations (B, ..., C), fused.
 
@@ -332,7 +337,7 @@ def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None, pool: bool = Fa
     mean is 0 and its variance is ``mean_b var_bc(z) / s_b^2``; the output is
     ``ReLU(a_bc z + d_bc)``. ``moments`` = ((mean_s, var_s), (mean_t, var_t)) per item
     and channel when the caller has them (`linear_moments`); otherwise they are
-    computed from z. Running statistics are updated as BatchNorm1d does (momentum,
+    computed from z (one compiled pass per cloud on the CPU, `edge_moments`). Running statistics are updated as BatchNorm1d does (momentum,
     unbiased variance); in eval mode they are used instead of the batch's.
 
     ``pool=True`` (4-D edge inputs (B, N, k, C)): each role's result is the pair
@@ -340,7 +345,14 @@ def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None, pool: bool = Fa
     """
     B, C = zs.shape[0], zs.shape[-1]
     dims = tuple(range(1, zs.dim() - 1))
-    inv_s = (1.0 / _abs_max(zs).clamp_min(1e-6))[:, None]  # (B, 1)
+    fast = moments is None and _kernels_ok(zs) and _kernels_ok(zt)
+    if fast:  # statistics and the source's magnitude in one compiled pass per cloud
+        mean_s, var_s, amax = edge_moments(zs, True)
+        mean_t, var_t, _ = edge_moments(zt, False)
+        moments = ((mean_s, var_s), (mean_t, var_t))
+    else:
+        amax = _abs_max(zs)
+    inv_s = (1.0 / amax.clamp_min(1e-6))[:, None]  # (B, 1)
     out = []
     for r, (z, bn) in enumerate(((zs, bn_s), (zt, bn_t))):
         if moments is not None:
@@ -368,6 +380,66 @@ def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None, pool: bool = Fa
             shape = (B,) + (1,) * len(dims) + (C,)
             out.append(torch.relu(torch.addcmul(d.view(shape), z, a.view(shape))))
     return out[0], out[1]
+
+
+class _EdgeMomentsCPU(torch.autograd.Function):
+    """Per-item mean, biased variance and largest magnitude of z (B, L, C), forward in one
+    compiled pass (`autosynth.nn._kernels.moments_absmax`), backward one torch pass."""
+
+    @staticmethod
+    def forward(ctx, z, with_max: bool):
+        from ...nn import _kernels
+
+        zn = z.detach().contiguous().numpy()
+        B, L, C = zn.shape
+        s1 = np.zeros((B, C))
+        s2 = np.zeros((B, C))
+        amax = np.zeros(B)
+        aidx = np.zeros(B, dtype=np.int64)
+        _kernels.moments_absmax(zn, s1, s2, amax, aidx, bool(with_max))
+        mean = s1 / L
+        var = np.maximum(s2 / L - mean * mean, 0.0)
+        dt = z.dtype
+        mean_t = torch.from_numpy(mean).to(dt)
+        ctx.save_for_backward(z, mean_t)
+        ctx.aidx = torch.from_numpy(aidx)
+        return mean_t, torch.from_numpy(var).to(dt), torch.from_numpy(amax).to(dt)
+
+    @staticmethod
+    def backward(ctx, g_mean, g_var, g_s):
+        z, mean = ctx.saved_tensors
+        B, L, C = z.shape
+        g_mean = torch.zeros_like(mean) if g_mean is None else g_mean
+        g_var = torch.zeros_like(mean) if g_var is None else g_var
+        beta = g_var * (2.0 / L)  # d var / dz = 2 (z - mean) / L
+        alpha = g_mean / L - beta * mean
+        g_z = torch.addcmul(alpha[:, None, :], z, beta[:, None, :])
+        if g_s is not None:  # the magnitude's gradient: sign(z) at its first arg-max
+            flat = g_z.view(B, L * C)
+            zi = z.reshape(B, L * C).gather(1, ctx.aidx[:, None])
+            flat.scatter_add_(1, ctx.aidx[:, None], g_s[:, None] * torch.sign(zi))
+        return g_z, None
+
+
+def edge_moments(z, with_max: bool = True, impl: str = "auto"):
+    """(mean, var, amax) of z (B, ..., C): per item and channel mean and biased variance
+    over all non-channel entries ((B, C) each) and each item's largest |z| ((B,)).
+
+    ``impl``: ``auto`` (one compiled reading pass on float32/float64 CPU tensors, sums in
+    float64), ``cpu`` or ``torch`` (``var_mean`` and `_abs_max`, the reference). Gradients
+    as the reference's: the magnitude's goes to its first arg-max (``with_max=False``
+    skips the magnitude: amax is then 0).
+    """
+    B, C = z.shape[0], z.shape[-1]
+    if impl not in ("auto", "cpu", "torch"):
+        raise ValueError(f"unknown edge_moments impl {impl!r}; valid: auto, cpu, torch")
+    ok = z.device.type == "cpu" and z.dtype in (torch.float32, torch.float64)
+    if impl == "cpu" and not ok:
+        raise ValueError("impl='cpu' needs a float32/float64 CPU tensor")
+    if impl == "cpu" or (impl == "auto" and ok):
+        return _EdgeMomentsCPU.apply(z.reshape(B, -1, C), bool(with_max))
+    var, mean = torch.var_mean(z.reshape(B, -1, C), dim=1, unbiased=False)
+    return mean, var, _abs_max(z) if with_max else z.new_zeros(B)
 
 
 class _AffineReluMaxCPU(torch.autograd.Function):
@@ -457,7 +529,7 @@ class EdgeLayer(nn.Module):
         B, C, Ci = xs.shape[0], self.lin.out_features, self.lin.in_features
         zs, zt = self.lin(xs), self.lin(xt)
         mom = None
-        if Ci <= C:
+        if Ci <= C and not (_kernels_ok(zs) and _kernels_ok(zt)):  # CPU: edge_moments in mn_bn_relu
             W = self.lin.weight
             mom = (linear_moments(xs.reshape(B, -1, Ci), W), linear_moments(xt.reshape(B, -1, Ci), W))
         return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training, moments=mom, pool=pool)
