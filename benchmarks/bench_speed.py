@@ -314,9 +314,11 @@ def main(argv=None) -> int:
                     if s:
                         times[k].append(r["seconds"])
             bp = _ratio(times["base"], times["new"])
-            bp["flops_per_step"] = workers["new"](op="bpnet_flops")["flops"]
-            bp["achieved_new"] = achieved(bp["flops_per_step"], bp["new_s"], lim, args.threads)
-            bp["achieved_base"] = achieved(bp["flops_per_step"], bp["base_s"], lim, args.threads)
+            # each tree's own count: a form may do less arithmetic for the same result
+            fl = {k: workers[k](op="bpnet_flops")["flops"] for k in workers}
+            bp["flops_per_step"], bp["flops_per_step_base"] = fl["new"], fl["base"]
+            bp["achieved_new"] = achieved(fl["new"], bp["new_s"], lim, args.threads)
+            bp["achieved_base"] = achieved(fl["base"], bp["base_s"], lim, args.threads)
             bp["loss_curve_max_diff"] = float(np.max(np.abs(np.subtract(losses["base"], losses["new"]))))
             dumps = {}
             for dt in ("float32", "float64"):
@@ -329,8 +331,9 @@ def main(argv=None) -> int:
             res["bpnet"] = bp
             print(f"BPNet step ({args.bpnet_preset}): base {bp['base_s']:.3f} s, new {bp['new_s']:.3f} s, "
                   f"{bp['speedup']:.2f}x (pairwise {bp['speedup_range_pairwise'][0]:.2f}-{bp['speedup_range_pairwise'][1]:.2f}); "
-                  f"{bp['flops_per_step'] / 1e9:.2f} GFLOP: new {100 * bp['achieved_new']['fraction_of_limit']:.0f}%, "
-                  f"base {100 * bp['achieved_base']['fraction_of_limit']:.0f}% of the matmul rate", flush=True)
+                  f"{bp['flops_per_step'] / 1e9:.2f} GFLOP (base {bp['flops_per_step_base'] / 1e9:.2f}): new "
+                  f"{100 * bp['achieved_new']['fraction_of_limit']:.0f}%, base {100 * bp['achieved_base']['fraction_of_limit']:.0f}% "
+                  "of the matmul rate", flush=True)
             for key, a in bp["agreement"].items():
                 print(f"  {key}: loss {a['loss_diff']:.1e}, output {a['output_max_diff']:.1e}, grad rel {a['grad_max_rel_diff']:.1e}")
             # surrogate
@@ -357,9 +360,10 @@ def main(argv=None) -> int:
             su["iterations"] = args.iterations
             su["weights_max_abs_diff"] = max(_diff(wa[k], wb[k]) for k in wb if wb[k].is_floating_point())
             su["weights_bitwise_equal"] = all(torch.equal(wa[k], wb[k]) for k in wb)
-            su["flops_per_step"] = workers["new"](op="surrogate_flops")["flops"]
-            su["achieved_new"] = achieved(su["flops_per_step"], su["new_s"], lim, args.threads)
-            su["achieved_base"] = achieved(su["flops_per_step"], su["base_s"], lim, args.threads)
+            fl = {k: workers[k](op="surrogate_flops")["flops"] for k in workers}
+            su["flops_per_step"], su["flops_per_step_base"] = fl["new"], fl["base"]
+            su["achieved_new"] = achieved(fl["new"], su["new_s"], lim, args.threads)
+            su["achieved_base"] = achieved(fl["base"], su["base_s"], lim, args.threads)
             res["surrogate_step"] = su
             print(f"surrogate step ({args.surrogate_preset}): base {1e3 * su['base_s']:.1f} ms, new {1e3 * su['new_s']:.1f} ms, "
                   f"{su['speedup']:.2f}x; weights after {args.iterations} steps: max diff {su['weights_max_abs_diff']:.1e} "
