@@ -11,6 +11,21 @@ Two loops that PyTorch only offers as several full passes over a (rows, k, F) te
   the backward that sends the max's gradient to that row and the sum's gradient to every
   neighbour. No (rows, k, F) tensor is formed.
 
+* `nearest_brute` / `knn_brute`: nearest neighbours (both ways, Chamfer) and k nearest
+  neighbours (kNN graph) of small 3-D clouds by exhaustive search in float64, the same
+  squared distances as the kd-tree's; below a few hundred points per cloud this is faster
+  than building kd-trees (``BRUTE_PAIRS`` in `autosynth.nn.chamfer` / `autosynth.nn.dgcnn`).
+
+* `affine_relu_max_forward` / `affine_relu_max_backward`: BPNet's edge-layer output
+  ``ReLU(a z + d)`` (Match Normalization and BatchNorm folded into a per-item, per-channel
+  affine map) and its max over the neighbours in one pass, and the backward of both in
+  one pass (`autosynth.registration.learned.bpnet.affine_relu_max`); the torch
+  composition (addcmul, relu, max) is the reference.
+* `moments_absmax`: the per-item, per-channel mean and variance of an edge layer's
+  pre-activations and the item's largest magnitude (Match Normalization's divisor) in one
+  reading pass (`autosynth.registration.learned.bpnet.edge_moments`; reference: torch's
+  ``var_mean`` and ``abs().amax()``).
+
 Each kernel has a reference in plain PyTorch in `autosynth.nn.dgcnn` (``torch.topk``,
 gather + amax/sum) and the tests compare them. Ties: the earliest index wins (kNN: the
 lower column; max: the first neighbour in ``idx`` order), as the public code's
@@ -119,3 +134,140 @@ def neighbor_max_sum_backward(g_max: np.ndarray, g_sum: np.ndarray, nbr: np.ndar
                 grad_p[j, c] += g_sum[i, c]
         for c in range(f):
             grad_p[src[i, c], c] += g_max[i, c]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _distance_row(a: np.ndarray, i: int, b: np.ndarray, out: np.ndarray) -> None:
+    """out[j] = squared distance of a[i] and b[j], (P, D) float64 arrays, summed in
+    coordinate order; D = 3 unrolled."""
+    m, dim = b.shape
+    if dim == 3:
+        a0, a1, a2 = a[i, 0], a[i, 1], a[i, 2]
+        for j in range(m):
+            t0 = a0 - b[j, 0]
+            t1 = a1 - b[j, 1]
+            t2 = a2 - b[j, 2]
+            out[j] = t0 * t0 + t1 * t1 + t2 * t2
+    else:
+        for j in range(m):
+            s = 0.0
+            for c in range(dim):
+                t = a[i, c] - b[j, c]
+                s += t * t
+            out[j] = s
+
+
+@njit(cache=True, nogil=True)
+def nearest_brute(x: np.ndarray, y: np.ndarray, x_to_y: np.ndarray, y_to_x: np.ndarray) -> None:
+    """Nearest neighbours both ways by exhaustive search, x (B, n, D), y (B, m, D) float64.
+
+    x_to_y (B, n) <- index of the nearest y of every x; y_to_x (B, m) <- the nearest x of
+    every y. The squared distance is summed over the D coordinates in order, in float64,
+    as the kd-tree computes it, so both give the same neighbours (ties: the lowest index).
+    For small clouds (a few hundred points) this beats building two kd-trees per item.
+    """
+    b, n, _ = x.shape
+    m = y.shape[1]
+    d = np.empty(m, dtype=np.float64)
+    best = np.empty(m, dtype=np.float64)
+    for bi in range(b):
+        xb, yb = x[bi], y[bi]
+        best[:] = np.inf
+        y_to_x[bi, :] = 0
+        for i in range(n):
+            _distance_row(xb, i, yb, d)  # branch-free distance row (vectorises)
+            bx = d[0]
+            ax = 0
+            for j in range(1, m):
+                if d[j] < bx:
+                    bx = d[j]
+                    ax = j
+            x_to_y[bi, i] = ax
+            for j in range(m):
+                if d[j] < best[j]:
+                    best[j] = d[j]
+                    y_to_x[bi, j] = i
+
+
+@njit(cache=True, nogil=True)
+def knn_brute(x: np.ndarray, k: int, out: np.ndarray) -> None:
+    """out (B, N, k) <- the k nearest points of every point of x (B, N, D) float64
+    (itself included), ascending by squared distance summed over D in float64 as the
+    kd-tree does; ties: the lower index. The distance rows of an item, then
+    `select_k_smallest` on them. Exhaustive: for small clouds only."""
+    b, n, _ = x.shape
+    d = np.empty((n, n), dtype=np.float64)
+    for bi in range(b):
+        xb = x[bi]
+        for i in range(n):
+            _distance_row(xb, i, xb, d[i])
+        select_k_smallest(d, k, out[bi])
+
+
+@njit(cache=True, nogil=True)
+def affine_relu_max_forward(z: np.ndarray, a: np.ndarray, d: np.ndarray, y: np.ndarray, pmax: np.ndarray,
+                            arg: np.ndarray) -> None:
+    """y = ReLU(z * a + d) and its max over the neighbour axis, in one pass.
+
+    z, y (B, L, k, C); a, d (B, C) per item and channel; pmax (B, L, C) <- max_t y[:, :, t],
+    arg (B, L, C) <- the first t attaining it (as ``max(dim)``).
+    """
+    b, n, k, c = z.shape
+    for bi in range(b):
+        for i in range(n):
+            for t in range(k):
+                for ch in range(c):
+                    v = z[bi, i, t, ch] * a[bi, ch] + d[bi, ch]
+                    if v < 0:
+                        v = 0.0
+                    y[bi, i, t, ch] = v
+                    if t == 0 or v > pmax[bi, i, ch]:
+                        pmax[bi, i, ch] = v
+                        arg[bi, i, ch] = t
+
+
+@njit(cache=True, nogil=True)
+def affine_relu_max_backward(g_y: np.ndarray, has_gy: bool, g_p: np.ndarray, has_gp: bool, arg: np.ndarray,
+                             y: np.ndarray, z: np.ndarray, a: np.ndarray, g_z: np.ndarray, g_a: np.ndarray,
+                             g_d: np.ndarray) -> None:
+    """Backward of `affine_relu_max_forward`: the gradient of y plus the max's gradient at
+    its arg-max, through the ReLU (where y > 0), to z (``g_z``, B, L, k, C) and to a and d
+    (``g_a``, ``g_d`` (B, C), accumulated in float64)."""
+    b, n, k, c = z.shape
+    for bi in range(b):
+        for i in range(n):
+            for t in range(k):
+                for ch in range(c):
+                    g = g_y[bi, i, t, ch] if has_gy else 0.0
+                    if has_gp and arg[bi, i, ch] == t:
+                        g += g_p[bi, i, ch]
+                    if not y[bi, i, t, ch] > 0:
+                        g = 0.0
+                    g_z[bi, i, t, ch] = g * a[bi, ch]
+                    g_a[bi, ch] += g * z[bi, i, t, ch]
+                    g_d[bi, ch] += g
+
+
+@njit(cache=True, nogil=True)
+def moments_absmax(z: np.ndarray, s1: np.ndarray, s2: np.ndarray, amax: np.ndarray, aidx: np.ndarray,
+                   with_max: bool) -> None:
+    """Per item and channel sums of z and z^2 (``s1``, ``s2`` (B, C), float64, zeroed by
+    the caller) of z (B, L, C), and with ``with_max`` each item's largest |z| (``amax``
+    (B,)) and the flat index of its first occurrence (``aidx`` (B,)), in one pass."""
+    b, n, c = z.shape
+    for bi in range(b):
+        best = -1.0
+        at = 0
+        for i in range(n):
+            for ch in range(c):
+                v = z[bi, i, ch]
+                s1[bi, ch] += v
+                s2[bi, ch] += v * v
+            if with_max:
+                for ch in range(c):
+                    a = abs(z[bi, i, ch])
+                    if a > best:
+                        best = a
+                        at = i * c + ch
+        amax[bi] = best
+        aidx[bi] = at

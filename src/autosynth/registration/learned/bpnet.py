@@ -217,6 +217,18 @@ def _marginals(N: int, M: int, like):
     return mu, nu
 
 
+def _mv(K, v):
+    """K (B, N, M) @ v (B, M, 1) -> (B, N, 1) as a product and a row sum: for a single
+    column ``torch.bmm`` takes a general matrix-product path, about 4x slower on the CPU
+    at Sinkhorn sizes (B=8, 257 x 193: 0.55 ms against 0.13 ms)."""
+    return (K * v.transpose(1, 2)).sum(dim=2, keepdim=True)
+
+
+def _mtv(K, u):
+    """K^T (B, M, N) @ u (B, N, 1) -> (B, M, 1), as `_mv` (column sums of ``K * u``)."""
+    return (K * u).sum(dim=1)[..., None]
+
+
 class _ScaledSinkhorn(torch.autograd.Function):
     """Autograd function of `sinkhorn_scaled`: forward iterations and their hand-written backward."""
 
@@ -226,13 +238,12 @@ class _ScaledSinkhorn(torch.autograd.Function):
         N, M = N1 - 1, M1 - 1
         r = Z.amax(dim=2, keepdim=True)
         K = torch.exp(Z - r)
-        Kt = K.transpose(1, 2)
         mu, nu = (m[:, None] for m in _marginals(N, M, Z))
         v = Z.new_ones(Z.shape[0], M1, 1)
         us, vs = [], [v]
         for _ in range(iters):
-            u = mu / torch.bmm(K, v)
-            v = nu / torch.bmm(Kt, u)
+            u = mu / _mv(K, v)
+            v = nu / _mtv(K, u)
             us.append(u)
             vs.append(v)
         out = Z - r + torch.log(u) + torch.log(v).transpose(1, 2) + math.log(N + M)
@@ -245,15 +256,14 @@ class _ScaledSinkhorn(torch.autograd.Function):
         K, mu, nu, *rest = ctx.saved_tensors
         T = ctx.iters
         us, vs = rest[:T], rest[T:]
-        Kt = K.transpose(1, 2)
         ga, gb = [None] * T, [None] * T  # gradients of a_k = K v_{k-1}, b_k = K^T u_k
         g_u = G.sum(dim=2, keepdim=True) / us[-1]  # through log u_T
         g_v = G.sum(dim=1)[..., None] / vs[-1]  # through log v_T
         for k in range(T - 1, -1, -1):
             g_b = -g_v * vs[k + 1] * vs[k + 1] / nu  # v_k = nu / b_k
-            g_u = g_u + torch.bmm(K, g_b)
+            g_u = g_u + _mv(K, g_b)
             g_a = -g_u * us[k] * us[k] / mu  # u_k = mu / a_k
-            g_v = torch.bmm(Kt, g_a)
+            g_v = _mtv(K, g_a)
             ga[k], gb[k] = g_a, g_b
             g_u = 0.0
         dK = (torch.bmm(torch.cat(ga, dim=2), torch.cat(vs[:-1], dim=2).transpose(1, 2))
@@ -314,7 +324,12 @@ def linear_moments(x, weight):
     return mean, (second - mean * mean).clamp_min(0.0)
 
 
-def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None):
+def _kernels_ok(z) -> bool:
+    """Whether the compiled CPU kernels (`edge_moments`, `affine_relu_max`) take z."""
+    return z.device.type == "cpu" and z.dtype in (torch.float32, torch.float64)
+
+
+def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None, pool: bool = False):
     """ReLU(BN(MatchNorm(z))) of source / target pre-activations (B, ..., C), fused.
 
     Exactly `match_norm` followed by one BatchNorm per role (``bn_s``, ``bn_t``,
@@ -324,12 +339,22 @@ def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None):
     mean is 0 and its variance is ``mean_b var_bc(z) / s_b^2``; the output is
     ``ReLU(a_bc z + d_bc)``. ``moments`` = ((mean_s, var_s), (mean_t, var_t)) per item
     and channel when the caller has them (`linear_moments`); otherwise they are
-    computed from z. Running statistics are updated as BatchNorm1d does (momentum,
+    computed from z (one compiled pass per cloud on the CPU, `edge_moments`). Running statistics are updated as BatchNorm1d does (momentum,
     unbiased variance); in eval mode they are used instead of the batch's.
+
+    ``pool=True`` (4-D edge inputs (B, N, k, C)): each role's result is the pair
+    ``(y, y.max(dim=2).values)``, both from `affine_relu_max` (one compiled pass on the CPU).
     """
     B, C = zs.shape[0], zs.shape[-1]
     dims = tuple(range(1, zs.dim() - 1))
-    inv_s = (1.0 / _abs_max(zs).clamp_min(1e-6))[:, None]  # (B, 1)
+    fast = moments is None and _kernels_ok(zs) and _kernels_ok(zt)
+    if fast:  # statistics and the source's magnitude in one compiled pass per cloud
+        mean_s, var_s, amax = edge_moments(zs, True)
+        mean_t, var_t, _ = edge_moments(zt, False)
+        moments = ((mean_s, var_s), (mean_t, var_t))
+    else:
+        amax = _abs_max(zs)
+    inv_s = (1.0 / amax.clamp_min(1e-6))[:, None]  # (B, 1)
     out = []
     for r, (z, bn) in enumerate(((zs, bn_s), (zt, bn_t))):
         if moments is not None:
@@ -351,9 +376,134 @@ def mn_bn_relu(zs, zt, bn_s, bn_t, training: bool, moments=None):
         scale = bn.weight / torch.sqrt(var_c + bn.eps)  # (C,)
         a = scale * inv_s  # (B, C)
         d = bn.bias - scale * (mean_bc * inv_s + shift)
-        shape = (B,) + (1,) * len(dims) + (C,)
-        out.append(torch.relu(torch.addcmul(d.view(shape), z, a.view(shape))))
+        if pool:
+            out.append(affine_relu_max(z, a, d))
+        else:
+            shape = (B,) + (1,) * len(dims) + (C,)
+            out.append(torch.relu(torch.addcmul(d.view(shape), z, a.view(shape))))
     return out[0], out[1]
+
+
+class _EdgeMomentsCPU(torch.autograd.Function):
+    """Per-item mean, biased variance and largest magnitude of z (B, L, C), forward in one
+    compiled pass (`autosynth.nn._kernels.moments_absmax`), backward one torch pass."""
+
+    @staticmethod
+    def forward(ctx, z, with_max: bool):
+        from ...nn import _kernels
+
+        zn = z.detach().contiguous().numpy()
+        B, L, C = zn.shape
+        s1 = np.zeros((B, C))
+        s2 = np.zeros((B, C))
+        amax = np.zeros(B)
+        aidx = np.zeros(B, dtype=np.int64)
+        _kernels.moments_absmax(zn, s1, s2, amax, aidx, bool(with_max))
+        mean = s1 / L
+        var = np.maximum(s2 / L - mean * mean, 0.0)
+        dt = z.dtype
+        mean_t = torch.from_numpy(mean).to(dt)
+        ctx.save_for_backward(z, mean_t)
+        ctx.aidx = torch.from_numpy(aidx)
+        return mean_t, torch.from_numpy(var).to(dt), torch.from_numpy(amax).to(dt)
+
+    @staticmethod
+    def backward(ctx, g_mean, g_var, g_s):
+        z, mean = ctx.saved_tensors
+        B, L, C = z.shape
+        g_mean = torch.zeros_like(mean) if g_mean is None else g_mean
+        g_var = torch.zeros_like(mean) if g_var is None else g_var
+        beta = g_var * (2.0 / L)  # d var / dz = 2 (z - mean) / L
+        alpha = g_mean / L - beta * mean
+        g_z = torch.addcmul(alpha[:, None, :], z, beta[:, None, :])
+        if g_s is not None:  # the magnitude's gradient: sign(z) at its first arg-max
+            flat = g_z.view(B, L * C)
+            zi = z.reshape(B, L * C).gather(1, ctx.aidx[:, None])
+            flat.scatter_add_(1, ctx.aidx[:, None], g_s[:, None] * torch.sign(zi))
+        return g_z, None
+
+
+def edge_moments(z, with_max: bool = True, impl: str = "auto"):
+    """(mean, var, amax) of z (B, ..., C): per item and channel mean and biased variance
+    over all non-channel entries ((B, C) each) and each item's largest |z| ((B,)).
+
+    ``impl``: ``auto`` (one compiled reading pass on float32/float64 CPU tensors, sums in
+    float64), ``cpu`` or ``torch`` (``var_mean`` and `_abs_max`, the reference). Gradients
+    as the reference's: the magnitude's goes to its first arg-max (``with_max=False``
+    skips the magnitude: amax is then 0).
+    """
+    B, C = z.shape[0], z.shape[-1]
+    if impl not in ("auto", "cpu", "torch"):
+        raise ValueError(f"unknown edge_moments impl {impl!r}; valid: auto, cpu, torch")
+    ok = z.device.type == "cpu" and z.dtype in (torch.float32, torch.float64)
+    if impl == "cpu" and not ok:
+        raise ValueError("impl='cpu' needs a float32/float64 CPU tensor")
+    if impl == "cpu" or (impl == "auto" and ok):
+        return _EdgeMomentsCPU.apply(z.reshape(B, -1, C), bool(with_max))
+    var, mean = torch.var_mean(z.reshape(B, -1, C), dim=1, unbiased=False)
+    return mean, var, _abs_max(z) if with_max else z.new_zeros(B)
+
+
+class _AffineReluMaxCPU(torch.autograd.Function):
+    """``(ReLU(a z + d), its max over axis 2)`` through the compiled one-pass kernels of
+    `autosynth.nn._kernels` (forward and backward)."""
+
+    @staticmethod
+    def forward(ctx, z, a, d):
+        from ...nn import _kernels
+
+        zn = z.detach().contiguous().numpy()
+        an, dn = a.detach().contiguous().numpy(), d.detach().contiguous().numpy()
+        B, L, k, C = zn.shape
+        y = np.empty_like(zn)
+        p = np.empty((B, L, C), dtype=zn.dtype)
+        arg = np.empty((B, L, C), dtype=np.int32)
+        _kernels.affine_relu_max_forward(zn, an, dn, y, p, arg)
+        yt = torch.from_numpy(y)
+        ctx.save_for_backward(yt)
+        ctx.zn, ctx.an, ctx.arg = zn, an, arg
+        return yt, torch.from_numpy(p)
+
+    @staticmethod
+    def backward(ctx, g_y, g_p):
+        from ...nn import _kernels
+
+        (y,) = ctx.saved_tensors
+        zn, an = ctx.zn, ctx.an
+        dummy = np.zeros((1,) * 4, dtype=zn.dtype)
+        gy = g_y.detach().contiguous().numpy() if g_y is not None else dummy
+        gp = g_p.detach().contiguous().numpy() if g_p is not None else dummy[0]
+        g_z = np.empty_like(zn)
+        g_a = np.zeros(an.shape, dtype=np.float64)
+        g_d = np.zeros(an.shape, dtype=np.float64)
+        _kernels.affine_relu_max_backward(gy, g_y is not None, gp, g_p is not None, ctx.arg, y.numpy(), zn, an,
+                                          g_z, g_a, g_d)
+        dt = y.dtype
+        return torch.from_numpy(g_z), torch.from_numpy(g_a).to(dt), torch.from_numpy(g_d).to(dt)
+
+
+def affine_relu_max(z, a, d, impl: str = "auto"):
+    """``y = ReLU(z * a[:, None, None] + d[:, None, None])`` and ``y.max(dim=2).values``.
+
+    z (B, L, k, C), a and d (B, C) -> y (B, L, k, C), pooled (B, L, C). The fast form
+    (``impl`` ``auto`` on float32/float64 CPU tensors, or ``cpu``) runs one compiled pass
+    forward and one backward (`autosynth.nn._kernels.affine_relu_max_forward`), instead
+    of addcmul, ReLU and max forward and about seven full passes backward; ``torch`` is
+    the composition, the reference. The max's gradient goes to the first neighbour
+    attaining it, as ``max(dim)``'s; the gradients of a and d are summed in float64.
+    """
+    check_shape(a, "B C", "a", check_shape(z, "B L k C", "z"))
+    check_shape(d, "B C", "d", check_shape(a, "B C", "a"))
+    if impl not in ("auto", "cpu", "torch"):
+        raise ValueError(f"unknown affine_relu_max impl {impl!r}; valid: auto, cpu, torch")
+    ok = z.device.type == "cpu" and z.dtype in (torch.float32, torch.float64) and a.dtype == z.dtype == d.dtype
+    if impl == "cpu" and not ok:
+        raise ValueError("impl='cpu' needs float32/float64 CPU tensors of one dtype")
+    if impl == "cpu" or (impl == "auto" and ok):
+        return _AffineReluMaxCPU.apply(z, a, d)
+    B, C = a.shape
+    y = torch.relu(torch.addcmul(d.view(B, 1, 1, C), z, a.view(B, 1, 1, C)))
+    return y, y.max(dim=2).values
 
 
 class EdgeLayer(nn.Module):
@@ -371,7 +521,9 @@ class EdgeLayer(nn.Module):
         self.bn_src = nn.BatchNorm1d(cout)  # one BatchNorm per role: see the module docstring
         self.bn_tgt = nn.BatchNorm1d(cout)
 
-    def forward(self, xs, xt, naive: bool = False):
+    def forward(self, xs, xt, naive: bool = False, pool: bool = False):
+        """``pool=True`` (fast form, edge inputs): ``((ys, ps), (yt, pt))`` with the
+        max over the neighbours beside each output (`mn_bn_relu`)."""
         if naive:
             return self.normalise(self.lin(xs), self.lin(xt), True)
         # statistics from the inputs' moments (a Ci x Ci Gram matrix) when that is
@@ -379,15 +531,15 @@ class EdgeLayer(nn.Module):
         B, C, Ci = xs.shape[0], self.lin.out_features, self.lin.in_features
         zs, zt = self.lin(xs), self.lin(xt)
         mom = None
-        if Ci <= C:
+        if Ci <= C and not (_kernels_ok(zs) and _kernels_ok(zt)):  # CPU: edge_moments in mn_bn_relu
             W = self.lin.weight
             mom = (linear_moments(xs.reshape(B, -1, Ci), W), linear_moments(xt.reshape(B, -1, Ci), W))
-        return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training, moments=mom)
+        return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training, moments=mom, pool=pool)
 
-    def normalise(self, zs, zt, naive: bool):
+    def normalise(self, zs, zt, naive: bool, pool: bool = False):
         """Match Normalization, BatchNorm and ReLU of pre-activations zs (B, N, ..., C), zt (B, M, ..., C)."""
         if not naive:
-            return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training)
+            return mn_bn_relu(zs, zt, self.bn_src, self.bn_tgt, self.training, pool=pool)
         ys, yt = match_norm(zs, zt)
         return self._bn_relu(self.bn_src, ys), self._bn_relu(self.bn_tgt, yt)
 
@@ -467,13 +619,16 @@ class MatchNormDGCNN(nn.Module):
                 ps.append(es.amax(dim=2))
                 pt.append(et.amax(dim=2))
             return self.out(torch.cat(ps, dim=-1), torch.cat(pt, dim=-1), naive=True)
-        es, et = self.edges[0].normalise(self.first_layer(src, fs0), self.first_layer(tgt, ft0), False)
-        ps.append(es.max(dim=2).values)
-        pt.append(et.max(dim=2).values)
+        # each edge layer returns its output and the output's max over the neighbours
+        # (one compiled pass on the CPU; max's index backward instead of amax's tie mask)
+        (es, p_s), (et, p_t) = self.edges[0].normalise(self.first_layer(src, fs0), self.first_layer(tgt, ft0), False,
+                                                       pool=True)
+        ps.append(p_s)
+        pt.append(p_t)
         for layer in self.edges[1:]:
-            es, et = layer(es, et)
-            ps.append(es.max(dim=2).values)  # max's index backward instead of amax's tie mask
-            pt.append(et.max(dim=2).values)
+            (es, p_s), (et, p_t) = layer(es, et, pool=True)
+            ps.append(p_s)
+            pt.append(p_t)
         return self.out(torch.cat(ps, dim=-1), torch.cat(pt, dim=-1))
 
 
