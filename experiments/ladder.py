@@ -88,16 +88,15 @@ def main(argv=None) -> None:
              args.command or "python experiments/ladder.py " + " ".join(argv if argv is not None else sys.argv[1:]),
              "```", ""]
     for ds in args.datasets:
-        rep = args.out / f"eval_{ds}"
-        if not (rep / "summary.json").is_file():
-            cmd = ["evaluate"]
-            for ps in runs.values():
-                for p in ps:
-                    cmd += ["--method", f"bpnet:{p}"]
-            cmd += ["--method", "ransac", "--bop-root", str(args.bop_root), "--dataset", ds, "--split", "test",
-                    "--out", str(rep), "--preset", args.preset, "--set", f"eval.max_instances={args.max_instances}"]
-            run_cli(*cmd, log=args.out / f"eval_{ds}.log")
-        rows = _rows(rep)
+        rows: dict[str, dict[tuple, dict]] = {}
+        methods = [(labels[str(p)], f"bpnet:{p}") for ps in runs.values() for p in ps] + [("ransac", "ransac")]
+        for label, method in methods:  # one report per method: a row added later reuses the others
+            rep = args.out / f"eval_{ds}_{label}"
+            if not (rep / "summary.json").is_file():
+                run_cli("evaluate", "--method", method, "--bop-root", str(args.bop_root), "--dataset", ds,
+                        "--split", "test", "--out", str(rep), "--preset", args.preset,
+                        "--set", f"eval.max_instances={args.max_instances}", log=args.out / f"eval_{ds}_{label}.log")
+            rows[label] = _rows(rep)[label]
         keys = sorted(set.intersection(*(set(r) for r in rows.values())))
         out_ds: dict = {"instances": len(keys)}
         for metric in ("R@10deg", "AR"):
