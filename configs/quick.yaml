@@ -37,6 +37,8 @@ fitness:              # one trial
   log_every: 25       # training-curve resolution (iterations per point)
   eval_batch: 25      # clouds per forward pass when scoring
   train_eval_shapes: 32  # D_syn shapes also scored after training (train_fitness); 0 = skip
+  crn: false          # common random numbers: D_syn, initial weights and batches of every trial from the search seed
+  ema: 0.0            # > 0: score an exponential moving average of the weights with this decay (0 = last weights)
 
 search:               # Algorithm 1
   strategy: evolution # evolution | random | full-range

@@ -376,3 +376,52 @@ def test_a_checkpoint_from_before_d_syn_was_a_tensor_still_resumes(data_dir, tmp
     cont = run_trial(POLICY, None, _smoke("fitness.iterations=7"), seed=2, resume=ck)
     assert cont["resumed_from"] == 4
     assert cont["fitness"] == run_trial(POLICY, None, _smoke("fitness.iterations=7"), seed=2)["fitness"]
+
+
+# ----------------------------------------------------------------------------- noise reduction
+def test_common_random_numbers_use_the_search_seed_not_the_trial_seed(data_dir):
+    """fitness.crn: D_syn, initial weights and batches come from config["seed"]: a crn
+    trial under search seed 4 is bitwise the plain trial with seed 4, whatever its own seed."""
+    plain4 = run_trial(POLICY, None, _smoke("fitness.iterations=4"), seed=4)
+    crn = run_trial(POLICY, None, _smoke("fitness.iterations=4", "fitness.crn=true", "seed=4"), seed=9)
+    assert crn["fitness"] == plain4["fitness"] and crn["curve"] == plain4["curve"]
+    assert crn["seed"] == 9 and crn["crn"] is True and crn["stream_seed"] == 4
+    other = run_trial(POLICY, None, _smoke("fitness.iterations=4", "fitness.crn=true", "seed=5"), seed=9)
+    assert other["fitness"] != crn["fitness"]
+    # off (the presets' default): the trial seed drives everything, as before
+    off = run_trial(POLICY, None, _smoke("fitness.iterations=4", "seed=4"), seed=9)
+    assert off["fitness"] != crn["fitness"] and off["stream_seed"] == 9 and off["crn"] is False
+
+
+def test_weight_average_is_deterministic_and_leaves_training_unchanged(data_dir):
+    plain = run_trial(POLICY, None, _smoke("fitness.iterations=12"), seed=3, score_at=[6])
+    assert plain["fitness_last_at"] == plain["fitness_at"]
+    a = run_trial(POLICY, None, _smoke("fitness.iterations=12", "fitness.ema=0.8"), seed=3, score_at=[6])
+    b = run_trial(POLICY, None, _smoke("fitness.iterations=12", "fitness.ema=0.8"), seed=3, score_at=[6])
+    assert a["fitness"] == b["fitness"] and a["fitness_at"] == b["fitness_at"]  # to the last bit
+    # the average only watches: the last weights and their scores are the plain trial's
+    assert a["fitness_last_at"] == plain["fitness_at"] and a["curve"] == plain["curve"]
+    assert a["fitness"] != plain["fitness"] and a["fitness_at"]["12"] == a["fitness"]
+    # the average after 6 iterations of a 12-iteration run is the 6-iteration trial's
+    short = run_trial(POLICY, None, _smoke("fitness.iterations=6", "fitness.ema=0.8"), seed=3)
+    assert a["fitness_at"]["6"] == short["fitness"]
+
+
+def test_weight_average_resumes_from_a_checkpoint_bitwise(data_dir, tmp_path):
+    ck = tmp_path / "e.ckpt"
+    run_trial(POLICY, None, _smoke("fitness.iterations=5", "fitness.ema=0.8"), seed=2, checkpoint=ck)
+    cont = run_trial(POLICY, None, _smoke("fitness.iterations=11", "fitness.ema=0.8"), seed=2, resume=ck)
+    whole = run_trial(POLICY, None, _smoke("fitness.iterations=11", "fitness.ema=0.8"), seed=2)
+    assert cont["resumed_from"] == 5 and cont["fitness"] == whole["fitness"]
+    # a checkpoint without the average (or of another ema) is another config's
+    plain_ck = tmp_path / "p.ckpt"
+    run_trial(POLICY, None, _smoke("fitness.iterations=5"), seed=2, checkpoint=plain_ck)
+    with pytest.raises(InputError, match="another"):
+        run_trial(POLICY, None, _smoke("fitness.iterations=8", "fitness.ema=0.8"), seed=2, resume=plain_ck)
+
+
+@pytest.mark.parametrize("sets, match", [(["fitness.ema=1.0"], "ema"), (["fitness.ema=-0.1"], "ema"),
+                                         (["fitness.crn=maybe"], "crn")])
+def test_bad_noise_reduction_settings_are_refused(data_dir, sets, match):
+    with pytest.raises(InputError, match=match):
+        run_trial(POLICY, None, _smoke("fitness.iterations=2", *sets), seed=0)

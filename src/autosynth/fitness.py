@@ -84,7 +84,7 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
                     device: str = "cpu", log_every: int = 25, progress: Progress | None = None,
                     score_at: Sequence[int] = (), on_score: Callable[[int, Any], None] | None = None,
                     start_iteration: int = 0, optimizer_state: Mapping[str, Any] | None = None,
-                    keep_optimizer: bool = False) -> dict[str, Any]:
+                    keep_optimizer: bool = False, averaged=None, ema: float = 0.0) -> dict[str, Any]:
     """Train ``model`` in place on ``data`` (N, P, 3) float32 with Adam and Chamfer loss.
 
     Batches are drawn epoch by epoch from a permutation stream ``seeding.rng(seed,
@@ -103,6 +103,13 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
     model holding the weights of then continues the run to ``iterations``: the batch
     stream is replayed up to ``start_iteration`` without computing anything, so the
     continued run is the same computation as one uninterrupted run.
+
+    Weight averaging: ``averaged`` (a module of the same architecture) with ``ema`` in
+    (0, 1) is updated after every step t to the exponential moving average of the
+    weights and BatchNorm statistics, with decay ``min(ema, 1 - 1/t)`` (a plain running
+    mean until the horizon 1/(1-ema) is reached, so the initial weights do not linger).
+    It must hold the average of iteration ``start_iteration`` (the model's weights when
+    starting from 0). The average of iteration t is a function of the seed and t only.
     """
     import torch
 
@@ -133,6 +140,16 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
         while len(order) < bs:
             order = np.concatenate([order, rng.permutation(n)])
         order = order[bs:]
+    decay = float(ema)
+    if averaged is not None and not 0.0 < decay < 1.0:
+        raise InputError(f"fitness.ema must be in (0, 1) when averaging weights, got {ema}")
+    if averaged is not None:
+        live = list(model.parameters()) + [b for b in model.buffers() if b.is_floating_point()]
+        avg = list(averaged.parameters()) + [b for b in averaged.buffers() if b.is_floating_point()]
+        live_int = [b for b in model.buffers() if not b.is_floating_point()]
+        avg_int = [b for b in averaged.buffers() if not b.is_floating_point()]
+        if len(live) != len(avg) or any(a.shape != b.shape for a, b in zip(live, avg)):
+            raise InputError("the averaged model does not match the trained one")
     model.train()
     curve: list[dict[str, float]] = []
     window: list[float] = []
@@ -146,6 +163,11 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if averaged is not None:
+            with torch.no_grad():
+                torch._foreach_lerp_(avg, [x.detach() for x in live], 1.0 - min(decay, 1.0 - 1.0 / it))
+                for a, b in zip(avg_int, live_int):
+                    a.copy_(b)
         window.append(float(loss.detach()))
         if it % log_every == 0 or it == iterations:
             value = float(np.mean(window)) * SCALE
@@ -191,20 +213,29 @@ def _checkpoint_key(pol, seed: int, config: Mapping[str, Any]) -> str:
     """What a checkpoint must match to be continued: everything but fitness.iterations."""
     from .config import config_hash
 
-    fit = {k: v for k, v in dict(config.get("fitness") or {}).items() if k != "iterations"}
+    # crn / ema at their defaults (off) are left out: checkpoints of earlier versions still match
+    fit = {k: v for k, v in dict(config.get("fitness") or {}).items()
+           if k != "iterations" and not (k in ("crn", "ema") and not v)}
     sections = {k: config.get(k) for k in ("synth", "target", "surrogate", "device")}
+    if fit.get("crn"):  # the search's seed drives the trial's streams
+        sections["seed"] = int(config.get("seed", 0) or 0)
     return f"{pol}|{int(seed)}|" + config_hash({**sections, "fitness": fit})
 
 
-def save_checkpoint(path, *, key: str, iteration: int, model, optimizer_state, d_syn: np.ndarray) -> None:
-    """Write a trial's training state (atomically: a temporary file renamed into place)."""
+def save_checkpoint(path, *, key: str, iteration: int, model, optimizer_state, d_syn: np.ndarray,
+                    ema: Mapping[str, Any] | None = None) -> None:
+    """Write a trial's training state (atomically: a temporary file renamed into place);
+    ``ema``: the state of the weight average (fitness.ema > 0), else not stored."""
     import torch
 
     path = os.fspath(path)
     tmp = f"{path}.tmp{os.getpid()}"
-    torch.save({"format": "autosynth-fitness-checkpoint-1", "key": key, "iteration": int(iteration),
-                "model": model.state_dict(), "optimizer": optimizer_state,
-                "d_syn": torch.from_numpy(np.ascontiguousarray(d_syn))}, tmp)  # a tensor: loadable with weights_only
+    state = {"format": "autosynth-fitness-checkpoint-1", "key": key, "iteration": int(iteration),
+             "model": model.state_dict(), "optimizer": optimizer_state,
+             "d_syn": torch.from_numpy(np.ascontiguousarray(d_syn))}  # a tensor: loadable with weights_only
+    if ema is not None:
+        state["ema"] = ema
+    torch.save(state, tmp)
     os.replace(tmp, path)
 
 
@@ -266,7 +297,10 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
             ``config["target"]["path"]``.
         config: a loaded preset (sections ``synth``, ``target``, ``surrogate``, ``fitness``;
             top-level ``device`` and ``threads``).
-        seed: trial seed (>= 0); D_syn, initialisation and batches use seeds derived from it.
+        seed: trial seed (>= 0); D_syn, initialisation and batches use seeds derived from it,
+            or, with ``fitness.crn: true`` (common random numbers), from the search's
+            ``config["seed"]``: then every trial of a search shares them, and the trial
+            seed changes nothing (a re-evaluation repeats the same value).
         progress: optional callback ``(phase, done, total, info)``.
         score_at: iterations (< fitness.iterations) at which D_tgt is also scored on the
             way; ``fitness_at`` maps each of them and the last iteration to its fitness.
@@ -287,7 +321,12 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
         ``policy`` ({op: label}), ``labels``, ``seed``, ``seconds``, ``curve``,
         ``train_fitness`` (Chamfer x1e3 on D_syn shapes), ``peak_rss_mb``, ``iters_per_s``,
         ``timings``, ``device``, ``threads``, ``num_params``, ``target``, ``config`` (the
-        sections used) and ``provenance``.
+        sections used) and ``provenance``; ``fitness_last_at`` (the last weights' scores:
+        ``fitness_at`` unless ``fitness.ema`` > 0), ``crn`` and ``stream_seed`` (the seed
+        D_syn, initialisation and batches were drawn from).
+
+    ``fitness.ema`` > 0 scores an exponential moving average of the weights (decay
+    ``ema``, see `train_surrogate`) instead of the last weights.
     """
     import torch
 
@@ -315,6 +354,26 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
     log_every = _pos_int(fit, "log_every", "fitness") if "log_every" in fit else 25
     eval_batch = _pos_int(fit, "eval_batch", "fitness") if "eval_batch" in fit else 25
     train_eval = _pos_int(fit, "train_eval_shapes", "fitness", 0) if "train_eval_shapes" in fit else 0
+    crn = fit.get("crn", False)
+    if not isinstance(crn, bool):
+        raise InputError(f"fitness.crn must be true or false, got {crn!r}")
+    try:
+        ema = float(fit.get("ema", 0.0) or 0.0)
+    except (TypeError, ValueError):
+        raise InputError(f"fitness.ema must be a number in [0, 1), got {fit.get('ema')!r}") from None
+    if not 0.0 <= ema < 1.0:
+        raise InputError(f"fitness.ema must be in [0, 1) (0 = score the last weights), got {ema}")
+    # common random numbers: every trial of a search draws D_syn's shapes, the initial
+    # weights and the batch order from the search's seed, not from its own trial seed
+    if crn:
+        try:
+            stream = int(config.get("seed", 0) or 0)
+        except (TypeError, ValueError):
+            raise InputError(f"seed must be an integer, got {config.get('seed')!r}") from None
+        if stream < 0:
+            raise InputError(f"seed must be >= 0, got {stream}")
+    else:
+        stream = seed
     try:
         lr = float(fit["lr"])
     except (KeyError, TypeError, ValueError):
@@ -355,41 +414,58 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
             if progress:
                 progress("generate", 0, num_shapes, {})
             t0 = time.perf_counter()
-            d_syn = generate_points(pol, num_shapes, spec.points, seeding.derive_int(seed, "fitness", "dsyn"),
+            d_syn = generate_points(pol, num_shapes, spec.points, seeding.derive_int(stream, "fitness", "dsyn"),
                                     workers=int(syn.get("workers", 1) or 1), space=space,
                                     union=str(syn.get("union", "fast")))
             t_gen = time.perf_counter() - t0
             if progress:
                 progress("generate", num_shapes, num_shapes, {})
-            init_parameters(model, seeding.torch_generator(seed, "fitness", "init"))
+            init_parameters(model, seeding.torch_generator(stream, "fitness", "init"))
         else:
             d_syn, t_gen = np.asarray(ck["d_syn"]), 0.0
             model.load_state_dict(ck["model"])
+        averaged = None
+        if ema > 0:
+            import copy
+
+            averaged = copy.deepcopy(model)
+            if ck is not None:
+                if ck.get("ema") is None:
+                    raise InputError(f"{resume}: checkpoint holds no weight average (fitness.ema)")
+                averaged.load_state_dict(ck["ema"])
+            averaged.to(device)
         model.to(device)
         fitness_at: dict[str, float] = {}
+        last_at: dict[str, float] = {}
         seconds_at: dict[str, float] = {}
         scoring = [0.0]  # seconds spent scoring on the way (not part of a shorter trial)
 
         def score(it: int, m) -> None:
             s0 = time.perf_counter()
-            fitness_at[str(it)] = float((evaluate_chamfer(m, d_tgt, eval_batch, device) * SCALE).mean())
+            last_at[str(it)] = float((evaluate_chamfer(m, d_tgt, eval_batch, device) * SCALE).mean())
+            fitness_at[str(it)] = (float((evaluate_chamfer(averaged, d_tgt, eval_batch, device) * SCALE).mean())
+                                   if averaged is not None else last_at[str(it)])
             s1 = time.perf_counter()
             # what an `it`-iteration trial would have taken (without train_fitness)
             seconds_at[str(it)] = s1 - t_start - scoring[0]
             scoring[0] += s1 - s0
 
         tr = train_surrogate(model, d_syn, iterations=iterations, batch_size=batch_size, lr=lr,
-                             seed=seeding.derive_int(seed, "fitness", "train"), device=device,
+                             seed=seeding.derive_int(stream, "fitness", "train"), device=device,
                              log_every=log_every, progress=progress,
                              score_at=[t for t in score_at if start < int(t) < iterations], on_score=score,
                              start_iteration=start, optimizer_state=ck["optimizer"] if ck else None,
-                             keep_optimizer=checkpoint is not None)
+                             keep_optimizer=checkpoint is not None, averaged=averaged, ema=ema)
         if checkpoint is not None:
             save_checkpoint(checkpoint, key=key, iteration=iterations, model=model,
-                            optimizer_state=tr["optimizer_state"], d_syn=d_syn)
+                            optimizer_state=tr["optimizer_state"], d_syn=d_syn,
+                            ema=averaged.state_dict() if averaged is not None else None)
         t0 = time.perf_counter()
-        per_rot = evaluate_chamfer(model, d_tgt, eval_batch, device) * SCALE
-        train_fit = (float(evaluate_chamfer(model, d_syn[:train_eval], eval_batch, device).mean() * SCALE)
+        scored = averaged if averaged is not None else model
+        per_rot = evaluate_chamfer(scored, d_tgt, eval_batch, device) * SCALE
+        last_at[str(iterations)] = (float((evaluate_chamfer(model, d_tgt, eval_batch, device) * SCALE).mean())
+                                    if averaged is not None else float(per_rot.mean()))
+        train_fit = (float(evaluate_chamfer(scored, d_syn[:train_eval], eval_batch, device).mean() * SCALE)
                      if train_eval else None)
         t_eval = time.perf_counter() - t0
         if progress:
@@ -411,7 +487,10 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
     return {
         "fitness": fitness,
         "fitness_at": fitness_at,
+        "fitness_last_at": last_at,
         "seconds_at": seconds_at,
+        "crn": crn,
+        "stream_seed": stream,
         "resumed_from": start,
         "fitness_std": float(per_rot.std()),
         "policy": pol.to_dict(),
