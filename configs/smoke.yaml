@@ -39,6 +39,8 @@ fitness:              # one trial
   train_eval_shapes: 4  # D_syn shapes also scored after training (train_fitness); 0 = skip
   crn: false          # common random numbers: D_syn, initial weights and batches of every trial from the search seed
   ema: 0.0            # > 0: score an exponential moving average of the weights with this decay (0 = last weights)
+  tail: 1             # the fitness is the mean of this many D_tgt scores: the last iteration's and every tail_every before it
+  tail_every: 100     # iterations between the scores averaged by tail
 
 search:               # Algorithm 1
   strategy: evolution # evolution | random | full-range

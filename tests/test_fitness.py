@@ -425,3 +425,30 @@ def test_weight_average_resumes_from_a_checkpoint_bitwise(data_dir, tmp_path):
 def test_bad_noise_reduction_settings_are_refused(data_dir, sets, match):
     with pytest.raises(InputError, match=match):
         run_trial(POLICY, None, _smoke("fitness.iterations=2", *sets), seed=0)
+
+
+def test_tail_fitness_is_the_mean_of_the_last_scores_and_resumes(data_dir, tmp_path):
+    """fitness.tail = 3 every 2 iterations: the mean of the scores at 10, 8 and 6, which a
+    plain trial scoring on the way sees; and the tail of 6 read from a longer run."""
+    plain = run_trial(POLICY, None, _smoke("fitness.iterations=10"), seed=1, score_at=[4, 6, 8])
+    at = plain["fitness_at"]
+    tail = run_trial(POLICY, None, _smoke("fitness.iterations=10", "fitness.tail=3", "fitness.tail_every=2"),
+                     seed=1, score_at=[6])
+    assert tail["fitness"] == (at["10"] + at["8"] + at["6"]) / 3
+    assert set(tail["fitness_at"]) == {"6", "10"} and tail["fitness_at"]["10"] == tail["fitness"]
+    assert tail["fitness_last_at"] == {"6": at["6"], "10": at["10"]} and tail["curve"] == plain["curve"]
+    six = run_trial(POLICY, None, _smoke("fitness.iterations=6", "fitness.tail=3", "fitness.tail_every=2"), seed=1)
+    assert tail["fitness_at"]["6"] == six["fitness"]
+    # resumed: the continuation equals the whole trial; a tail reaching back before the
+    # checkpoint into scores it does not hold is refused
+    sets = ("fitness.tail=3", "fitness.tail_every=2")
+    ck = tmp_path / "tail.ckpt"
+    run_trial(POLICY, None, _smoke("fitness.iterations=5", *sets), seed=1, checkpoint=ck)
+    cont = run_trial(POLICY, None, _smoke("fitness.iterations=10", *sets), seed=1, resume=ck)
+    assert cont["fitness"] == tail["fitness"]
+    with pytest.raises(InputError, match="tail"):
+        run_trial(POLICY, None, _smoke("fitness.iterations=8", *sets), seed=1, resume=ck)  # needs 4
+    # a short trial averages only the tail points in its second half: 4 and 2 of 4, not 0
+    four = run_trial(POLICY, None, _smoke("fitness.iterations=4", *sets), seed=1)
+    two = run_trial(POLICY, None, _smoke("fitness.iterations=4"), seed=1, score_at=[2])["fitness_at"]
+    assert four["fitness"] == (two["4"] + two["2"]) / 2

@@ -209,13 +209,21 @@ def evaluate_chamfer(model, data: np.ndarray, batch_size: int = 25, device: str 
 
 
 # ----------------------------------------------------------------------------- one trial
+def fit_tail(config: Mapping[str, Any]) -> int:
+    try:
+        return int(dict(config.get("fitness") or {}).get("tail", 1))
+    except (TypeError, ValueError):
+        return 0
+
+
 def _checkpoint_key(pol, seed: int, config: Mapping[str, Any]) -> str:
     """What a checkpoint must match to be continued: everything but fitness.iterations."""
     from .config import config_hash
 
     # crn / ema at their defaults (off) are left out: checkpoints of earlier versions still match
     fit = {k: v for k, v in dict(config.get("fitness") or {}).items()
-           if k != "iterations" and not (k in ("crn", "ema") and not v)}
+           if k != "iterations" and not (k in ("crn", "ema") and not v)
+           and not (k == "tail" and v == 1) and not (k == "tail_every" and fit_tail(config) == 1)}
     sections = {k: config.get(k) for k in ("synth", "target", "surrogate", "device")}
     if fit.get("crn"):  # the search's seed drives the trial's streams
         sections["seed"] = int(config.get("seed", 0) or 0)
@@ -223,7 +231,7 @@ def _checkpoint_key(pol, seed: int, config: Mapping[str, Any]) -> str:
 
 
 def save_checkpoint(path, *, key: str, iteration: int, model, optimizer_state, d_syn: np.ndarray,
-                    ema: Mapping[str, Any] | None = None) -> None:
+                    ema: Mapping[str, Any] | None = None, scores: Mapping[str, float] | None = None) -> None:
     """Write a trial's training state (atomically: a temporary file renamed into place);
     ``ema``: the state of the weight average (fitness.ema > 0), else not stored."""
     import torch
@@ -235,6 +243,8 @@ def save_checkpoint(path, *, key: str, iteration: int, model, optimizer_state, d
              "d_syn": torch.from_numpy(np.ascontiguousarray(d_syn))}  # a tensor: loadable with weights_only
     if ema is not None:
         state["ema"] = ema
+    if scores is not None:  # fitness.tail: D_tgt scores so far, {iteration: score}
+        state["scores"] = dict(scores)
     torch.save(state, tmp)
     os.replace(tmp, path)
 
@@ -326,7 +336,11 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
         D_syn, initialisation and batches were drawn from).
 
     ``fitness.ema`` > 0 scores an exponential moving average of the weights (decay
-    ``ema``, see `train_surrogate`) instead of the last weights.
+    ``ema``, see `train_surrogate`) instead of the last weights. ``fitness.tail`` = n > 1
+    makes the fitness the mean of n D_tgt scores, at the last iteration and at every
+    ``fitness.tail_every`` iterations before it, none in the first half of the trial
+    (fewer in a short trial); the scoring adds up to n - 1 evaluations of D_tgt, and
+    ``fitness_at[t]`` is that mean ending at t, a t-iteration trial's fitness.
     """
     import torch
 
@@ -363,6 +377,14 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
         raise InputError(f"fitness.ema must be a number in [0, 1), got {fit.get('ema')!r}") from None
     if not 0.0 <= ema < 1.0:
         raise InputError(f"fitness.ema must be in [0, 1) (0 = score the last weights), got {ema}")
+    tail = _pos_int(fit, "tail", "fitness") if "tail" in fit else 1
+    tail_every = _pos_int(fit, "tail_every", "fitness") if "tail_every" in fit else 100
+
+    def tail_points(t: int) -> list[int]:
+        """The iterations whose scores a t-iteration trial's fitness averages: t and up to
+        tail - 1 more every tail_every before it, none in the first half of the trial (a
+        short trial, e.g. a multi-fidelity rung, averages fewer)."""
+        return [t - j * tail_every for j in range(tail) if 2 * (t - j * tail_every) >= t]
     # common random numbers: every trial of a search draws D_syn's shapes, the initial
     # weights and the batch order from the search's seed, not from its own trial seed
     if crn:
@@ -435,36 +457,49 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
                 averaged.load_state_dict(ck["ema"])
             averaged.to(device)
         model.to(device)
-        fitness_at: dict[str, float] = {}
         last_at: dict[str, float] = {}
         seconds_at: dict[str, float] = {}
         scoring = [0.0]  # seconds spent scoring on the way (not part of a shorter trial)
+        # scores of the scored model (the average with fitness.ema) at each scored iteration;
+        # a resumed trial gets those of the run it continues (a tail may reach back into it)
+        scores: dict[int, float] = {int(k): float(v) for k, v in ((ck or {}).get("scores") or {}).items()}
+        wanted = sorted({int(t) for t in score_at if start < int(t) < iterations})
+        needed = sorted({p for t in [*wanted, iterations] for p in tail_points(t)})
+        missing = [p for p in needed if p <= start and p not in scores]
+        if missing:
+            raise InputError(f"{resume}: fitness.tail needs D_tgt scores at iterations {missing}, before the "
+                             f"checkpoint's iteration {start}, which it does not hold")
+        reported = set(wanted)
 
         def score(it: int, m) -> None:
             s0 = time.perf_counter()
-            last_at[str(it)] = float((evaluate_chamfer(m, d_tgt, eval_batch, device) * SCALE).mean())
-            fitness_at[str(it)] = (float((evaluate_chamfer(averaged, d_tgt, eval_batch, device) * SCALE).mean())
-                                   if averaged is not None else last_at[str(it)])
+            last = float((evaluate_chamfer(m, d_tgt, eval_batch, device) * SCALE).mean())
+            scores[it] = (float((evaluate_chamfer(averaged, d_tgt, eval_batch, device) * SCALE).mean())
+                          if averaged is not None else last)
             s1 = time.perf_counter()
-            # what an `it`-iteration trial would have taken (without train_fitness)
-            seconds_at[str(it)] = s1 - t_start - scoring[0]
+            if it in reported:
+                last_at[str(it)] = last
+                # what an `it`-iteration trial would have taken (without train_fitness)
+                seconds_at[str(it)] = s1 - t_start - scoring[0]
             scoring[0] += s1 - s0
 
         tr = train_surrogate(model, d_syn, iterations=iterations, batch_size=batch_size, lr=lr,
                              seed=seeding.derive_int(stream, "fitness", "train"), device=device,
                              log_every=log_every, progress=progress,
-                             score_at=[t for t in score_at if start < int(t) < iterations], on_score=score,
+                             score_at=[p for p in needed if start < p < iterations], on_score=score,
                              start_iteration=start, optimizer_state=ck["optimizer"] if ck else None,
                              keep_optimizer=checkpoint is not None, averaged=averaged, ema=ema)
-        if checkpoint is not None:
-            save_checkpoint(checkpoint, key=key, iteration=iterations, model=model,
-                            optimizer_state=tr["optimizer_state"], d_syn=d_syn,
-                            ema=averaged.state_dict() if averaged is not None else None)
         t0 = time.perf_counter()
         scored = averaged if averaged is not None else model
         per_rot = evaluate_chamfer(scored, d_tgt, eval_batch, device) * SCALE
+        scores[iterations] = float(per_rot.mean())
         last_at[str(iterations)] = (float((evaluate_chamfer(model, d_tgt, eval_batch, device) * SCALE).mean())
-                                    if averaged is not None else float(per_rot.mean()))
+                                    if averaged is not None else scores[iterations])
+        if checkpoint is not None:
+            save_checkpoint(checkpoint, key=key, iteration=iterations, model=model,
+                            optimizer_state=tr["optimizer_state"], d_syn=d_syn,
+                            ema=averaged.state_dict() if averaged is not None else None,
+                            scores={str(k): v for k, v in sorted(scores.items())} if tail > 1 else None)
         train_fit = (float(evaluate_chamfer(scored, d_syn[:train_eval], eval_batch, device).mean() * SCALE)
                      if train_eval else None)
         t_eval = time.perf_counter() - t0
@@ -479,10 +514,12 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
 
     used = {k: config.get(k) for k in ("preset", "device", "threads")}
     used.update({"synth": dict(syn), "target": dict(tgt), "surrogate": spec.to_dict(), "fitness": dict(fit)})
-    fitness = float(per_rot.mean())
+    # the fitness at t: the mean of the scores at the tail points of t (t itself when tail = 1)
+    fitness_at = {str(t): float(sum(scores[p] for p in tail_points(t)) / len(tail_points(t)))
+                  for t in [*wanted, iterations]}
+    fitness = fitness_at[str(iterations)]
     if not math.isfinite(fitness):
         raise FloatingPointError("the fitness is not finite (training diverged)")
-    fitness_at[str(iterations)] = fitness
     seconds_at[str(iterations)] = time.perf_counter() - t_start - scoring[0]
     return {
         "fitness": fitness,
