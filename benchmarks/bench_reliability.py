@@ -1,0 +1,290 @@
+"""Fitness reliability: do policies differ by more than a trial's noise?
+
+For ordinary policies (uniform random draws, extremes such as all-0 refused;
+`ordinary_policies`) x ``--seeds`` trial seeds, one quick-preset trial per (policy, seed)
+at ``--iterations`` (default: the preset's), one torch thread, run one after another
+(seed-major, so that a stopped run still holds every policy at its first seeds). Each
+trial also keeps an exponential moving average of its weights (``fitness.ema``,
+``--ema``) and scores D_tgt on the way (``--score-at``), so one trial yields several
+estimators of the same policy's fitness at no extra training:
+
+* ``last@T``: D_tgt Chamfer of the last weights after T iterations (today's fitness at T);
+* ``tail@T``: mean of the last weights' scores at the ``--tail`` score points ending at T;
+* ``ema@T``: the averaged weights after T iterations (``fitness.ema``).
+
+Two regimes are read from the same trials (`autosynth.reliability`):
+
+* **independent**: every trial of a search has its own seed (today's search): the
+  one-way ICC(1), and seed-to-seed Spearman between two replicates in which each policy
+  got a different seed (averaged over random seed assignments);
+* **crn**: common random numbers, every trial of a search uses the search's seed for
+  D_syn, initial weights and batches (``fitness.crn: true``; a crn trial under search
+  seed g is bitwise the trial with seed g: tests/test_fitness.py): the consistency
+  ICC(C,1), and Spearman between the columns of two seeds.
+
+Intervals: F-distribution intervals for the ICCs (Shrout & Fleiss 1979, McGraw & Wong
+1996), percentile bootstrap over policies for the Spearman values.
+
+    python benchmarks/bench_reliability.py                 # resumable (runs/bench_reliability/)
+    python benchmarks/bench_reliability.py --report        # statistics from the cache only
+    python benchmarks/bench_reliability.py --fidelity      # the same statistics of bench_fidelity.json
+
+Writes benchmarks/results/bench_reliability.json (``--fidelity``:
+bench_reliability_fidelity.json) and a plot next to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def ordinary_policies(n: int, seed: int) -> dict[str, str]:
+    """``n`` distinct uniformly random policies from ``seeding.rng(seed, "ordinary")``,
+    without extremes: a policy with 6 or more of its 11 labels at 0, or at 8, is redrawn."""
+    from autosynth import seeding
+    from autosynth.policy import Policy
+
+    rng = seeding.rng(int(seed), "ordinary")
+    out: dict[str, str] = {}
+    while len(out) < n:
+        p = Policy.random(rng)
+        if sum(v == 0 for v in p.labels) >= 6 or sum(v == 8 for v in p.labels) >= 6:
+            continue
+        if str(p) not in out.values():
+            out[f"p{seed}-{len(out)}"] = str(p)
+    return out
+
+
+def machine() -> dict:
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "load_average": list(os.getloadavg()),
+            "python": platform.python_version(), "platform": platform.platform()}
+
+
+def ema_step_seconds(preset: str, steps: int = 300) -> float:
+    """Seconds one weight-average update (`train_surrogate`'s ``ema``) takes for the
+    preset's surrogate, one thread: the per-iteration cost of ``fitness.ema``."""
+    import copy
+
+    import torch
+
+    from autosynth.config import load_preset
+    from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec
+
+    torch.set_num_threads(1)
+    m = SurrogateAE(SurrogateSpec.from_config(load_preset(preset)["surrogate"]))
+    avg = copy.deepcopy(m)
+    live = list(m.parameters()) + [b for b in m.buffers() if b.is_floating_point()]
+    av = list(avg.parameters()) + [b for b in avg.buffers() if b.is_floating_point()]
+    with torch.no_grad():
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            torch._foreach_lerp_(av, [x.detach() for x in live], 0.005)
+        return (time.perf_counter() - t0) / steps
+
+
+def run_one(labels: str, seed: int, args) -> dict:
+    from autosynth.config import load_preset
+    from autosynth.fitness import run_trial
+
+    # raw scores: tail and crn off whatever the preset says (tail@T is computed from them)
+    sets = ["threads=1", "device=cpu", f"fitness.ema={args.ema}", "fitness.tail=1", "fitness.crn=false"]
+    if args.iterations:
+        sets.append(f"fitness.iterations={args.iterations}")
+    cfg = load_preset(args.preset, sets)
+    t0 = time.perf_counter()
+    r = run_trial(labels, None, cfg, seed, score_at=args.score_at)
+    return {"labels": labels, "seed": seed, "preset": args.preset, "sets": sets,
+            "fitness": r["fitness"], "fitness_at": r["fitness_at"], "fitness_last_at": r["fitness_last_at"],
+            "seconds_at": r["seconds_at"], "seconds": time.perf_counter() - t0, "timings": r["timings"],
+            "iters_per_s": r["iters_per_s"], "threads": r["threads"], "load_average": list(os.getloadavg())}
+
+
+def estimators(rec: dict, tail: int) -> dict[str, float]:
+    """Every estimator one trial record gives (see module doc)."""
+    last = {int(k): v for k, v in rec["fitness_last_at"].items()}
+    ema = {int(k): v for k, v in rec["fitness_at"].items()}
+    pts = sorted(last)
+    out = {}
+    for t in pts:
+        out[f"last@{t}"] = last[t]
+        out[f"ema@{t}"] = ema[t]
+        i = pts.index(t)
+        if i + 1 >= tail:
+            out[f"tail@{t}"] = float(np.mean([last[u] for u in pts[i + 1 - tail:i + 1]]))
+    return out
+
+
+def summarise(matrix: dict[str, np.ndarray], names: list[str], boot: int, seed: int) -> dict:
+    from autosynth import reliability as rel
+
+    out = {}
+    for est, x in matrix.items():
+        out[est] = rel.report(x, boot=boot, seed=seed)
+    return out
+
+
+def table(summary: dict, seconds: dict | None = None) -> str:
+    rows = ["| estimator | ICC(1) independent seeds [95% CI] | seed-to-seed Spearman, independent [95% CI] | "
+            "ICC(C,1) crn [95% CI] | seed-to-seed Spearman, crn [95% CI] |",
+            "|---|---|---|---|---|"]
+
+    def f(v, ci):
+        return f"{v:+.2f} [{ci[0]:+.2f}, {ci[1]:+.2f}]"
+
+    for est, s in summary.items():
+        rows.append(f"| {est} | {f(s['icc1'], s['icc1_ci'])} | {f(s['spearman_independent'], s['spearman_independent_ci'])} | "
+                    f"{f(s['icc_c1'], s['icc_c1_ci'])} | {f(s['spearman_crn'], s['spearman_crn_ci'])} |")
+    return "\n".join(rows)
+
+
+def plot(summary: dict, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(summary)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 0.45 * len(names) + 1.8), sharey=True)
+    y = np.arange(len(names))
+    for ax, (k1, k2, lab) in zip(axes, [("icc1", "icc_c1", "ICC"), ("spearman_independent", "spearman_crn", "seed-to-seed Spearman")]):
+        for dy, key, col, name in [(-0.15, k1, "tab:red", "independent seeds"), (0.15, k2, "tab:blue", "crn")]:
+            v = np.array([summary[n][key] for n in names])
+            ci = np.array([summary[n][key + "_ci"] for n in names])
+            ax.errorbar(v, y + dy, xerr=[v - ci[:, 0], ci[:, 1] - v], fmt="o", color=col, label=name, capsize=2)
+        ax.axvline(0.9, color="grey", ls=":")
+        ax.set_xlim(-1, 1)
+        ax.set_xlabel(lab)
+        ax.legend(loc="lower left", fontsize=8)
+    axes[0].set_yticks(y, names)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def fidelity_report(args) -> None:
+    """The statistics of the existing bench_fidelity.json (10 policies x 2 seeds, the same
+    seed for every policy: crossed) per budget, with and without all-0."""
+    d = json.loads((RESULTS / "bench_fidelity.json").read_text())
+    seeds = [str(s) for s in d["seeds"]]
+    out = {"source": "benchmarks/results/bench_fidelity.json", "seeds": d["seeds"], "budgets": {}}
+    from autosynth import reliability as rel
+
+    for excl, key in [((), "all_policies"), (("all-0",), "without_all-0")]:
+        names = [p for p in d["policies"] if p not in excl]
+        summ = {}
+        for b in d["budgets"]:
+            x = np.array([[d["fitness"][p][s][str(b)] for s in seeds] for p in names])
+            summ[f"last@{b}"] = rel.report(x, boot=args.boot, seed=0)
+        out["budgets"][key] = {"policies": names, "summary": summ}
+        print(f"\nbench_fidelity.json, {key} ({len(names)} policies x {len(seeds)} seeds)")
+        print(table(summ))
+    out["machine_now"] = machine()
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "bench_reliability_fidelity.json").write_text(json.dumps(out, indent=1))
+    plot(out["budgets"]["without_all-0"]["summary"], RESULTS / "bench_reliability_fidelity.png",
+         "bench_fidelity.json without all-0: 9 policies x 2 seeds")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--policies", type=int, default=8)
+    ap.add_argument("--policy-seed", type=int, default=28)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--iterations", type=int, default=0, help="0: the preset's fitness.iterations")
+    ap.add_argument("--ema", type=float, default=0.995)
+    ap.add_argument("--score-at", type=lambda s: [int(v) for v in s.split(",")], default=[250, 500, 600, 700, 800, 900])
+    ap.add_argument("--tail", type=int, default=5, help="score points averaged by tail@T")
+    ap.add_argument("--boot", type=int, default=4000)
+    ap.add_argument("--budget-s", type=float, default=0, help="stop starting trials after this many seconds (0 = none)")
+    ap.add_argument("--cache", default=str(ROOT / "runs" / "bench_reliability"))
+    ap.add_argument("--report", action="store_true", help="statistics from the cache only")
+    ap.add_argument("--fidelity", action="store_true", help="statistics of bench_fidelity.json only")
+    ap.add_argument("--out", default=str(RESULTS / "bench_reliability.json"))
+    args = ap.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if args.fidelity:
+        fidelity_report(args)
+        return 0
+    pols = ordinary_policies(args.policies, args.policy_seed)
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    tag = f"{args.preset}-it{args.iterations}-ema{args.ema}-sa{'_'.join(map(str, args.score_at))}"
+    t0 = time.perf_counter()
+    recs: dict[tuple[str, int], dict] = {}
+    for s in range(args.seeds):
+        for name, labels in pols.items():
+            f = cache / f"{tag}-{labels.replace(',', '')}-s{s}.json"
+            if f.is_file():
+                recs[(name, s)] = json.loads(f.read_text())
+                continue
+            if args.report or (args.budget_s and time.perf_counter() - t0 > args.budget_s):
+                continue
+            rec = run_one(labels, s, args)
+            tmp = f.with_suffix(".tmp")
+            tmp.write_text(json.dumps(rec, indent=1))
+            os.replace(tmp, f)
+            recs[(name, s)] = rec
+            print(f"{name} {labels} seed {s}: last {rec['fitness_last_at'][max(rec['fitness_last_at'], key=int)]:.3f} "
+                  f"ema {rec['fitness']:.3f}, {rec['seconds']:.0f} s, load {rec['load_average'][0]:.1f}", flush=True)
+    # policies with every seed (a stopped run: the complete ones only)
+    seeds = [s for s in range(args.seeds) if all((n, s) in recs for n in pols)]
+    names = [n for n in pols if all((n, s) in recs for s in seeds)]
+    if len(seeds) < 2 or len(names) < 3:
+        print(f"not enough complete trials yet ({len(recs)}): need >= 3 policies x >= 2 seeds")
+        return 1
+    est = {k: estimators(recs[(names[0], seeds[0])], args.tail) for k in [0]}[0].keys()
+    matrix = {e: np.array([[estimators(recs[(n, s)], args.tail)[e] for s in seeds] for n in names]) for e in est}
+    order = sorted(matrix, key=lambda e: (e.split("@")[0] != "last", e.split("@")[0], int(e.split("@")[1])))
+    summary = summarise({e: matrix[e] for e in order}, names, args.boot, 0)
+    secs = {str(t): float(np.mean([recs[(n, s)]["seconds_at"][str(t)] for n in names for s in seeds]))
+            for t in [*args.score_at, max(int(k) for k in recs[(names[0], seeds[0])]["seconds_at"])]}
+    print(table(summary))
+    print("seconds to reach T (mean over trials, scoring on the way excluded):", {k: round(v, 1) for k, v in secs.items()})
+    out = {
+        "preset": args.preset, "iterations": args.iterations or None, "ema": args.ema, "score_at": args.score_at,
+        "tail": args.tail, "policy_seed": args.policy_seed, "policies": {n: pols[n] for n in names},
+        "seeds": seeds, "trials": len(names) * len(seeds), "summary": summary,
+        "fitness": {e: {n: matrix[e][i].tolist() for i, n in enumerate(names)} for e in order},
+        "seconds_at_mean": secs,
+        "trial_seconds": [recs[(n, s)]["seconds"] for n in names for s in seeds],
+        "timings_mean": {k: float(np.mean([recs[(n, s)]["timings"][k] for n in names for s in seeds]))
+                         for k in recs[(names[0], seeds[0])]["timings"]},
+        "load_average_per_trial": [recs[(n, s)]["load_average"] for n in names for s in seeds],
+        "ema_step_seconds": ema_step_seconds(args.preset),
+        # D_tgt scored on the way (last weights and average): seconds per score point
+        "scoring_seconds_per_point": float(np.mean([
+            (recs[(n, s)]["seconds"] - recs[(n, s)]["seconds_at"][max(recs[(n, s)]["seconds_at"], key=int)])
+            / len(args.score_at) for n in names for s in seeds])),
+        "machine": machine(), "bootstrap": args.boot,
+        "command": "python benchmarks/bench_reliability.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+    }
+    Path(args.out).write_text(json.dumps(out, indent=1))
+    plot(summary, Path(args.out).with_suffix(".png"),
+         f"{len(names)} ordinary policies x {len(seeds)} seeds, {args.preset} preset")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
