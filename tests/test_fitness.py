@@ -432,9 +432,11 @@ def test_tail_fitness_is_the_mean_of_the_last_scores_and_resumes(data_dir, tmp_p
     plain trial scoring on the way sees; and the tail of 6 read from a longer run."""
     plain = run_trial(POLICY, None, _smoke("fitness.iterations=10"), seed=1, score_at=[4, 6, 8])
     at = plain["fitness_at"]
+    seen = []
     tail = run_trial(POLICY, None, _smoke("fitness.iterations=10", "fitness.tail=3", "fitness.tail_every=2"),
-                     seed=1, score_at=[6])
+                     seed=1, score_at=[6], progress=lambda phase, done, total, info: seen.append((phase, info)))
     assert tail["fitness"] == (at["10"] + at["8"] + at["6"]) / 3
+    assert seen[-1] == ("evaluate", {"fitness": tail["fitness"]})  # what the command prints is the fitness
     assert set(tail["fitness_at"]) == {"6", "10"} and tail["fitness_at"]["10"] == tail["fitness"]
     assert tail["fitness_last_at"] == {"6": at["6"], "10": at["10"]} and tail["curve"] == plain["curve"]
     six = run_trial(POLICY, None, _smoke("fitness.iterations=6", "fitness.tail=3", "fitness.tail_every=2"), seed=1)

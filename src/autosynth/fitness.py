@@ -504,7 +504,8 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
                      if train_eval else None)
         t_eval = time.perf_counter() - t0
         if progress:
-            progress("evaluate", len(d_tgt), len(d_tgt), {"fitness": float(per_rot.mean())})
+            pts = tail_points(iterations)  # the fitness (tail mean), not only the last score
+            progress("evaluate", len(d_tgt), len(d_tgt), {"fitness": float(sum(scores[p] for p in pts) / len(pts))})
         peak_cuda = (torch.cuda.max_memory_allocated(device) / 1e6) if device.startswith("cuda") else None
         n_params = count_parameters(model)
     finally:
