@@ -25,7 +25,7 @@ Two regimes are read from the same trials (`autosynth.reliability`):
 Intervals: F-distribution intervals for the ICCs (Shrout & Fleiss 1979, McGraw & Wong
 1996), percentile bootstrap over policies for the Spearman values.
 
-    python benchmarks/bench_reliability.py                 # resumable (runs/bench_reliability/)
+    python benchmarks/bench_reliability.py                 # 6 policies x 3 seeds, resumable (runs/bench_reliability/)
     python benchmarks/bench_reliability.py --report        # statistics from the cache only
     python benchmarks/bench_reliability.py --fidelity      # the same statistics of bench_fidelity.json
 
@@ -208,7 +208,7 @@ def fidelity_report(args) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="quick")
-    ap.add_argument("--policies", type=int, default=8)
+    ap.add_argument("--policies", type=int, default=6)
     ap.add_argument("--policy-seed", type=int, default=28)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=0, help="0: the preset's fitness.iterations")
