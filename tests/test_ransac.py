@@ -26,11 +26,13 @@ def _case(n, outliers, seed, noise=0.002):
     return src, tgt, R, t
 
 
-@pytest.mark.parametrize("n,outliers,iterations", [(5, 0.0, 40), (12, 0.4, 700), (60, 0.7, 1500), (200, 0.5, 600)])
-def test_vectorised_search_equals_the_loop_reference(n, outliers, iterations):
+@pytest.mark.parametrize("n,outliers,iterations,sub", [(5, 0.0, 40, False), (12, 0.4, 700, False), (60, 0.7, 1500, True),
+                                                        (200, 0.5, 600, True)])
+def test_vectorised_search_equals_the_loop_reference(n, outliers, iterations, sub):
     src, tgt, _, _ = _case(n, outliers, seed=n)
-    fast = ransac.ransac_rigid(src, tgt, 0.05, iterations, np.random.default_rng(11))
-    slow = ransac.ransac_rigid_naive(src, tgt, 0.05, iterations, np.random.default_rng(11))
+    keep = np.random.default_rng(n).permutation(n)[: max(3, n // 2)] if sub else None
+    fast = ransac.ransac_rigid(src, tgt, 0.05, iterations, np.random.default_rng(11), keep=keep)
+    slow = ransac.ransac_rigid_naive(src, tgt, 0.05, iterations, np.random.default_rng(11), keep=keep)
     assert fast.inliers == slow.inliers and fast.hypotheses == slow.hypotheses
     np.testing.assert_allclose(fast.pose, slow.pose, atol=1e-12)
 
@@ -40,7 +42,7 @@ def test_recovers_the_pose_through_half_outliers_and_stops_early():
     res = ransac.ransac_rigid(src, tgt, 0.02, 20000, np.random.default_rng(0))
     assert np.degrees(Rotation.from_matrix(res.pose[:3, :3] @ R.T).magnitude()) < 0.5
     assert np.linalg.norm(res.pose[:3, 3] - t) < 0.005
-    assert 140 <= res.inliers <= 160
+    assert 145 <= res.inliers <= 165  # the 150 true matches, and outliers that happen to land near the surface
     # 50% inliers need log(0.001) / log(1 - 0.5^3) = 52 samples at 0.999: one chunk, not 20000
     assert res.hypotheses == ransac.CHUNK
     again = ransac.ransac_rigid(src, tgt, 0.02, 20000, np.random.default_rng(0))
@@ -50,12 +52,31 @@ def test_recovers_the_pose_through_half_outliers_and_stops_early():
 def test_too_few_or_no_consistent_correspondences_give_the_identity():
     src, tgt, _, _ = _case(2, 0.0, seed=1)
     assert ransac.ransac_rigid(src, tgt, 0.05, 100, np.random.default_rng(0)).inliers == 0
+    src, tgt, _, _ = _case(10, 0.0, seed=1)
+    assert ransac.ransac_rigid(src, tgt, 0.05, 100, np.random.default_rng(0), keep=[0, 1]).hypotheses == 0
     rng = np.random.default_rng(2)
     a, b = rng.uniform(-1, 1, (6, 3)), rng.uniform(-50, 50, (6, 3))  # no triple fits within 1e-6
     res = ransac.ransac_rigid(a, b, 1e-6, 64, np.random.default_rng(0))
     assert res.inliers == 0 and np.array_equal(res.pose, np.eye(4)) and res.hypotheses == 64
     with pytest.raises(ValueError, match="distance"):
         ransac.ransac_rigid(a, b, 0.0, 10, np.random.default_rng(0))
+
+
+def test_hypotheses_are_validated_by_overlap_not_by_their_correspondences():
+    """Correct matches for a third of the points, the rest matched to wrong target points of
+    the same surface: the overlap of the whole clouds still finds the pose, and counts
+    nearly every source point as explained (a correspondence count would give a third)."""
+    rng = np.random.default_rng(8)
+    src = rng.uniform(-1, 1, size=(150, 3))
+    R = Rotation.random(random_state=8).as_matrix()
+    cloud = src @ R.T
+    good = rng.permutation(150)[:50]
+    other = np.setdiff1d(np.arange(150), good)
+    tgt = cloud.copy()  # the same cloud, its points reordered:
+    tgt[other] = cloud[rng.permutation(other)]  # wrong partners, except for the 50 good ones
+    res = ransac.ransac_rigid(src, tgt, 0.02, 5000, np.random.default_rng(1))
+    assert np.degrees(Rotation.from_matrix(res.pose[:3, :3] @ R.T).magnitude()) < 0.1
+    assert res.inliers == 150
 
 
 def test_triples_are_distinct_and_uniform_over_ordered_triples():

@@ -5,10 +5,16 @@ with RANSAC. Open3D's ``registration_ransac_based_on_correspondence`` draws its 
 in OpenMP threads, each with its own random stream, so the pose it returns depends on
 how many threads ran (38 of 40 LM-O instances agreed between one and two threads, two
 did not): an evaluation could not be replayed on another machine. `ransac_rigid` does
-the same search (3-point samples, the distance checker on the sample, most inliers wins,
-ties to the lower inlier RMSE, the 0.999-confidence stop) with every random draw made
-up front from one ``numpy.random.Generator`` and every hypothesis scored in fixed-size
-chunks in one process, so the result is a pure function of the inputs and the seed.
+the same search as Open3D's: 3-point samples from the putative correspondences, the
+distance checker on the sample, and each hypothesis validated by the *overlap* of the
+whole transformed source cloud with the target cloud (the fraction of source points
+whose nearest target point lies within ``distance``; ties to the lower RMSE of those
+distances), the 0.999-confidence stop on that fraction, the best hypothesis returned as
+it is. Every random draw is made up front from one ``numpy.random.Generator`` and the
+hypotheses are scored in fixed-size chunks in one process, so the result is a pure
+function of the inputs and the seed. (A first version scored hypotheses by their
+correspondences alone and registered 0.45 of 80 LM-O instances within 10 degrees where
+Open3D's overlap validation registered 0.61.)
 `ransac_rigid_naive` is the same search written as a plain loop over hypotheses; the
 tests check that the two agree.
 """
@@ -27,8 +33,9 @@ CHUNK = 512  # hypotheses scored together; fixed, so the early stop falls at the
 
 
 class RansacResult(NamedTuple):
-    """pose (4, 4) with ``tgt ~= R src + t``; inliers = correspondences within ``distance``
-    of the final pose; hypotheses = samples drawn before the search stopped."""
+    """pose (4, 4) with ``tgt ~= R src + t``; inliers = source points whose nearest target
+    point lies within ``distance`` under the pose; hypotheses = samples drawn before the
+    search stopped."""
 
     pose: np.ndarray
     inliers: int
@@ -59,7 +66,7 @@ def _needed(fitness: float, confidence: float, sample: int = 3) -> float:
 
 def _check(src, tgt, distance, iterations, confidence) -> tuple[np.ndarray, np.ndarray]:
     dims = check_shape(src, "P 3", "src")
-    check_shape(tgt, "P 3", "tgt", dims)
+    check_shape(tgt, "P 3", "tgt", dims)  # correspondence i: src[i] <-> tgt[i]
     if not distance > 0 or not math.isfinite(distance):
         raise ValueError(f"distance must be a positive number, got {distance}")
     if int(iterations) < 1:
@@ -69,87 +76,109 @@ def _check(src, tgt, distance, iterations, confidence) -> tuple[np.ndarray, np.n
     return np.asarray(src, dtype=np.float64), np.asarray(tgt, dtype=np.float64)
 
 
-def _refit(a: np.ndarray, b: np.ndarray, pose: np.ndarray, distance: float) -> tuple[np.ndarray, int]:
-    """Least-squares pose on the inliers of ``pose`` (kept when fewer than 3), and their count."""
-    r = np.linalg.norm(a @ pose[:3, :3].T + pose[:3, 3] - b, axis=1)
-    inl = r < distance
-    if inl.sum() >= 3:
-        pose = kabsch(a[inl], b[inl])
-        inl = np.linalg.norm(a @ pose[:3, :3].T + pose[:3, 3] - b, axis=1) < distance
-    return pose, int(inl.sum())
+def _corres_ratio(a: np.ndarray, b: np.ndarray, idx: np.ndarray, T: np.ndarray, d2: float) -> float:
+    """Fraction of the correspondences ``idx`` within sqrt(d2) under ``T``: what the
+    confidence stop is computed from (as in Open3D; the overlap fraction is far larger and
+    would stop the search long before a good sample is likely)."""
+    r = ((a[idx] @ T[:3, :3].T + T[:3, 3] - b[idx]) ** 2).sum(-1)
+    return float((r < d2).mean())
+
+
+def _overlap(X: np.ndarray, T: np.ndarray, T2: np.ndarray, d2: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per hypothesis: (count of points of X (H, P, 3) whose nearest point of T (Q, 3) is closer
+    than sqrt(d2), sum of those squared distances). The nearest point is found on the
+    expanded squared distances and its distance recomputed exactly."""
+    counts, sses = [], []
+    for i in range(0, len(X), 64):  # (64, P, Q) at a time
+        x = X[i : i + 64]
+        g = (x**2).sum(-1)[..., None] + T2 - 2.0 * np.einsum("hpi,qi->hpq", x, T)
+        nn = g.argmin(axis=-1)
+        r = ((x - T[nn]) ** 2).sum(-1)
+        inl = r < d2
+        counts.append(inl.sum(axis=1))
+        sses.append(np.where(inl, r, 0.0).sum(axis=1))
+    return np.concatenate(counts), np.concatenate(sses)
 
 
 def ransac_rigid(src: np.ndarray, tgt: np.ndarray, distance: float, iterations: int, rng: np.random.Generator,
-                 confidence: float = 0.999) -> RansacResult:
-    """Robust rigid fit to correspondences ``src[i] <-> tgt[i]`` (P, 3) each.
+                 confidence: float = 0.999, keep: np.ndarray | None = None) -> RansacResult:
+    """Robust rigid fit to putative correspondences ``src[i] <-> tgt[i]`` (P, 3) each.
 
-    Draws up to ``iterations`` 3-point samples (`draw_triples`, in chunks of `CHUNK` from
-    ``rng``), fits each with Kabsch, drops those whose own three points do not lie within
-    ``distance`` after the fit, and keeps the hypothesis with the most correspondences
-    within ``distance`` (ties: the lower inlier RMSE, then the earlier sample). It stops
-    after the chunk in which the drawn count reaches what ``confidence`` needs at the best
-    inlier ratio so far, and re-fits the best pose to its inliers. Fewer than 3
-    correspondences give the identity with 0 inliers.
+    Draws up to ``iterations`` 3-point samples among the correspondences ``keep`` (indices;
+    default all) (`draw_triples`, in chunks of `CHUNK` from ``rng``), fits each with Kabsch,
+    drops those whose own three points do not lie within ``distance`` after the fit, and
+    keeps the hypothesis under which most points of ``src`` have their nearest point of
+    ``tgt`` within ``distance`` (ties: the lower RMSE of those distances, then the earlier
+    sample). It stops after the chunk in which the drawn count reaches what ``confidence``
+    needs at the best hypothesis's fraction of correspondences within ``distance``. Fewer than 3 usable correspondences give
+    the identity with 0 inliers.
     """
     a, b = _check(src, tgt, distance, iterations, confidence)
-    P = len(a)
-    if P < 3:
+    idx_all = np.arange(len(a)) if keep is None else np.asarray(keep, dtype=np.int64)
+    if len(idx_all) < 3:
         return RansacResult(np.eye(4), 0, 0)
     d2 = float(distance) ** 2
+    b2 = (b**2).sum(-1)
     best = (-1, math.inf, None)  # (inliers, rmse, pose)
+    need = math.inf
     drawn = 0
     while drawn < int(iterations):
         n = min(CHUNK, int(iterations) - drawn)
-        idx = draw_triples(rng, P, n)
+        idx = idx_all[draw_triples(rng, len(idx_all), n)]
         drawn += n
         T = kabsch(a[idx], b[idx])  # (n, 4, 4)
         R, t = T[:, :3, :3], T[:, :3, 3]
         res_s = ((np.einsum("hij,hkj->hki", R, a[idx]) + t[:, None] - b[idx]) ** 2).sum(-1)
-        valid = (res_s < d2).all(axis=1)
-        res = ((np.einsum("hij,pj->hpi", R, a) + t[:, None] - b[None]) ** 2).sum(-1)  # (n, P)
-        inl = res < d2
-        count = np.where(valid, inl.sum(axis=1), -1)
-        sse = np.where(inl, res, 0.0).sum(axis=1)
-        rmse = np.sqrt(sse / np.maximum(count, 1))
-        top = count.max()
-        if top > best[0] or (top == best[0] and top >= 0 and rmse[count == top].min() < best[1]):
-            cand = np.flatnonzero(count == top)
-            h = cand[np.argmin(rmse[cand])]  # argmin: the earliest of equal RMSE
-            best = (int(count[h]), float(rmse[h]), T[h])
-        if best[2] is not None and drawn >= _needed(best[0] / P, confidence):
+        valid = np.flatnonzero((res_s < d2).all(axis=1))
+        if len(valid):
+            X = np.einsum("hij,pj->hpi", R[valid], a) + t[valid][:, None]
+            cnt, sse = _overlap(X, b, b2, d2)
+            rmse = np.sqrt(sse / np.maximum(cnt, 1))
+            top = int(cnt.max())
+            if top > best[0] or (top == best[0] and rmse[cnt == top].min() < best[1]):
+                cand = np.flatnonzero(cnt == top)
+                h = cand[np.argmin(rmse[cand])]  # argmin: the earliest of equal RMSE
+                best = (top, float(rmse[h]), T[valid[h]])
+                need = _needed(_corres_ratio(a, b, idx_all, best[2], d2), confidence)
+        if drawn >= need:
             break
     if best[2] is None:
         return RansacResult(np.eye(4), 0, drawn)
-    pose, n_in = _refit(a, b, best[2], float(distance))
-    return RansacResult(pose, n_in, drawn)
+    return RansacResult(best[2], best[0], drawn)
 
 
 def ransac_rigid_naive(src: np.ndarray, tgt: np.ndarray, distance: float, iterations: int, rng: np.random.Generator,
-                       confidence: float = 0.999) -> RansacResult:
-    """`ransac_rigid` as a plain loop, one hypothesis at a time (the reference form)."""
+                       confidence: float = 0.999, keep: np.ndarray | None = None) -> RansacResult:
+    """`ransac_rigid` as a plain loop, one hypothesis at a time, nearest neighbours from a
+    kd-tree (the reference form)."""
+    from scipy.spatial import cKDTree
+
     a, b = _check(src, tgt, distance, iterations, confidence)
-    P = len(a)
-    if P < 3:
+    idx_all = np.arange(len(a)) if keep is None else np.asarray(keep, dtype=np.int64)
+    if len(idx_all) < 3:
         return RansacResult(np.eye(4), 0, 0)
+    tree = cKDTree(b)
     best_n, best_rmse, best_T = -1, math.inf, None
+    need = math.inf
     drawn = 0
     while drawn < int(iterations):
         n = min(CHUNK, int(iterations) - drawn)
-        idx = draw_triples(rng, P, n)
+        idx = idx_all[draw_triples(rng, len(idx_all), n)]
         for h in range(n):
             i = idx[h]
             T = kabsch(a[i], b[i])
             if not all(np.sum((T[:3, :3] @ a[j] + T[:3, 3] - b[j]) ** 2) < distance**2 for j in i):
                 continue
-            r2 = [float(np.sum((T[:3, :3] @ a[p] + T[:3, 3] - b[p]) ** 2)) for p in range(P)]
-            inl = [x for x in r2 if x < distance**2]
+            dist, _ = tree.query(a @ T[:3, :3].T + T[:3, 3])
+            inl = [float(x) ** 2 for x in dist if x**2 < distance**2]
             rmse = math.sqrt(sum(inl) / max(len(inl), 1))
             if len(inl) > best_n or (len(inl) == best_n and rmse < best_rmse):
                 best_n, best_rmse, best_T = len(inl), rmse, T
+                ok = [j for j in idx_all if np.sum((T[:3, :3] @ a[j] + T[:3, 3] - b[j]) ** 2) < distance**2]
+                need = _needed(len(ok) / len(idx_all), confidence)
         drawn += n
-        if best_T is not None and drawn >= _needed(best_n / P, confidence):
+        if drawn >= need:
             break
     if best_T is None:
         return RansacResult(np.eye(4), 0, drawn)
-    pose, n_in = _refit(a, b, best_T, float(distance))
-    return RansacResult(pose, n_in, drawn)
+    return RansacResult(best_T, best_n, drawn)

@@ -761,22 +761,22 @@ def ransac_from_correspondences(src: np.ndarray, tgt: np.ndarray, weight: np.nda
                                 iterations: int, seed: int = 0, min_keep: int = 3) -> tuple[np.ndarray, int]:
     """Robust rigid fit to putative correspondences ``src[i] <-> tgt[i]`` (P, 3) each.
 
-    `autosynth.registration.ransac.ransac_rigid` (3-point samples, inliers closer than
-    ``distance``, at most ``iterations`` hypotheses, confidence 0.999, the best pose
-    re-fitted to its inliers) over the correspondences with positive ``weight``, its
+    `autosynth.registration.ransac.ransac_rigid`: 3-point samples among the
+    correspondences with positive ``weight``, each hypothesis validated by the overlap of
+    all of ``src`` (transformed) with all of ``tgt`` within ``distance`` (as Open3D's
+    correspondence RANSAC does), at most ``iterations`` hypotheses, confidence 0.999, the
     samples drawn from ``seed`` alone: the same inputs and seed give the same pose with
-    any number of threads. Returns the 4x4 pose (``tgt ~= R src + t``) and the inlier
+    any number of threads. Returns the 4x4 pose (``tgt ~= R src + t``) and the overlap
     count (0 when fewer than ``min_keep`` correspondences are usable: identity pose).
     """
     dims = check_shape(src, "P 3", "src")
     check_shape(tgt, "P 3", "tgt", dims)
     check_shape(weight, "P", "weight", dims)
-
     keep = np.flatnonzero(np.asarray(weight) > 0)
     if len(keep) < max(3, int(min_keep)):
         return np.eye(4), 0
-    res = ransac.ransac_rigid(np.asarray(src, dtype=np.float64)[keep], np.asarray(tgt, dtype=np.float64)[keep],
-                              float(distance), int(iterations), seeding.rng(int(seed), "pose-ransac"))
+    res = ransac.ransac_rigid(np.asarray(src, dtype=np.float64), np.asarray(tgt, dtype=np.float64),
+                              float(distance), int(iterations), seeding.rng(int(seed), "pose-ransac"), keep=keep)
     return res.pose, res.inliers
 
 
