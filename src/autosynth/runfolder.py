@@ -38,6 +38,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from .errors import InputError
+from .io import _fsync_dir  # the one directory fsync of the atomic writers
 
 MARKER = ".autosynth-run.json"
 LOCK_SUFFIX = ".lock"
@@ -318,11 +319,3 @@ def replace_folder(staged: str | os.PathLike, target: str | os.PathLike) -> Path
         shutil.rmtree(aside, ignore_errors=True)
     return t
 
-
-def _fsync_dir(folder: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
