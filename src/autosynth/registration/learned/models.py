@@ -157,19 +157,28 @@ def predict_poses(spec: NetSpec, model, src, tgt, features=None) -> tuple[np.nda
     return to_matrix(R, t), conf.detach().double().cpu().numpy()
 
 
+#: how `_oriented_fpfh` computes the histograms: ``"numba"`` (`autosynth.geometry.fpfh.fpfh`,
+#: the default) or ``"open3d"`` (``compute_fpfh_feature``, its reference: the same numbers
+#: to ~1e-13, about three times slower; for benchmarks and tests)
+FPFH_IMPL = "numba"
+
+
 def _oriented_fpfh(pts: np.ndarray, r_n: float, r_f: float, centre: np.ndarray) -> np.ndarray:
-    """(N, 33) float32 FPFH (Open3D) of one cloud (N, 3), normals oriented away from ``centre``.
+    """(N, 33) float32 FPFH (Open3D's definition) of one cloud (N, 3), normals oriented away from ``centre``.
 
     Points with fewer than 4 neighbours in the normal ball take the normal of their 8
     nearest points (Open3D gives them a fixed (0, 0, 1), which no rotation moves), and
     every normal is flipped to point away from ``centre``, because the eigen-solver's
     sign is not rotation invariant. For a whole object that is the outward side; for a
     depth view the centroid lies behind the visible surface, so its normals also point
-    outward (to the camera).
+    outward (to the camera). Normals by Open3D's ``estimate_normals``; histograms by
+    `autosynth.geometry.fpfh.fpfh` (hybrid search, radius ``r_f``, at most 100
+    neighbours), which equals ``compute_fpfh_feature`` (`FPFH_IMPL` selects that one).
     """
     from scipy.spatial import cKDTree
 
     from ..._o3d import o3d
+    from ...geometry.fpfh import fpfh
 
     pts = np.asarray(pts, dtype=np.float64)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
@@ -181,13 +190,17 @@ def _oriented_fpfh(pts: np.ndarray, r_n: float, r_f: float, centre: np.ndarray) 
         knn.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=8))
         n[sparse] = np.asarray(knn.normals)[sparse]
     n[np.einsum("ij,ij->i", n, pts - centre) < 0] *= -1.0
+    if FPFH_IMPL == "numba":
+        return fpfh(pts, n, float(r_f), 100).astype(np.float32)
+    if FPFH_IMPL != "open3d":
+        raise ValueError(f"FPFH_IMPL must be 'numba' or 'open3d', got {FPFH_IMPL!r}")
     pcd.normals = o3d.utility.Vector3dVector(n)
     f = o3d.pipelines.registration.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=float(r_f), max_nn=100))
     return np.asarray(f.data, dtype=np.float32).T
 
 
 def fpfh_features(x, radii=(0.1, 0.2)) -> Any:
-    """(B, N, 33) float32 FPFH descriptors (Open3D) of clouds x (B, N, 3), no gradient.
+    """(B, N, 33) float32 FPFH descriptors (Open3D's) of clouds x (B, N, 3), no gradient.
 
     Invariant to rotations of x about its origin, so networks fed with them see the
     same input under any pose: neighbourhoods are radius balls and normals are oriented
