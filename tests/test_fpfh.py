@@ -171,6 +171,26 @@ def open3d_fpfh(name):
     return _CACHE[key]
 
 
+#: points of a cloud kept for the pure-NumPy reference (its pair loop is ~1000x slower
+#: than the kernel); the radius is scaled so a ball still holds about as many points
+SMALL = 500
+
+
+def small_cloud(name):
+    """``cloud(name)`` thinned to at most `SMALL` points for the NumPy reference: a fixed
+    random subset, the radius grown by the square root of the thinning (the clouds are
+    surfaces, so balls keep about their neighbour counts), with its own Open3D features."""
+    key = ("small", name)
+    if key not in _CACHE:
+        pts, n, r, k = cloud(name)
+        if len(pts) > SMALL:
+            keep = np.sort(np.random.default_rng(13).permutation(len(pts))[:SMALL])
+            r = r * float(np.sqrt(len(pts) / SMALL))
+            pts, n = pts[keep], n[keep]
+        _CACHE[key] = (pts, n, r, k), F.fpfh_open3d(pts, n, r, k)
+    return _CACHE[key]
+
+
 # ------------------------------------------------------------------ NumPy reference
 
 
@@ -274,8 +294,8 @@ def test_kernel_equals_open3d(name):
 
 @pytest.mark.parametrize("name", sorted(CLOUDS))
 def test_numpy_reference_equals_open3d(name):
-    pts, n, r, k = cloud(name)
-    assert _diff(reference_fpfh(pts, n, r, k), open3d_fpfh(name)) <= TOL
+    (pts, n, r, k), ref = small_cloud(name)
+    assert _diff(reference_fpfh(pts, n, r, k), ref) <= TOL
 
 
 @pytest.mark.parametrize("max_nn", [1, 2, 10, 30])
@@ -307,21 +327,21 @@ def test_each_rule_is_checked(what):
     """A kernel that broke this rule would fail `test_kernel_equals_open3d`."""
     kw, names = MUTATIONS[what]
     for name in names:
-        pts, n, r, k = cloud(name)
-        assert _diff(reference_fpfh(pts, n, r, k, **kw), open3d_fpfh(name)) > 1.0, (what, name)
+        (pts, n, r, k), ref = small_cloud(name)
+        assert _diff(reference_fpfh(pts, n, r, k, **kw), ref) > 1.0, (what, name)
 
 
 def test_clouds_have_no_boundary_ties():
     """No row of any test cloud has two distinct points at the max_nn-th distance, so the
     comparisons above are strict on every row."""
-    for name in CLOUDS:
-        pts, _, r, k = cloud(name)
+    clouds = [cloud(name) for name in CLOUDS] + [small_cloud(name)[0] for name in CLOUDS]
+    for ci, (pts, _, r, k) in enumerate(clouds):
         full = F.hybrid_neighbours(pts, r, 10**6)
         for i in range(len(pts)):
             d2 = full.dist2[full.indptr[i]:full.indptr[i + 1]]
             idx = full.index[full.indptr[i]:full.indptr[i + 1]]
             if len(d2) >= k:  # row k - 1 (0-based, after the skipped self) is the first one left out
-                assert not (d2[k - 2] == d2[k - 1] and (pts[idx[k - 2]] != pts[idx[k - 1]]).any()), (name, i)
+                assert not (d2[k - 2] == d2[k - 1] and (pts[idx[k - 2]] != pts[idx[k - 1]]).any()), (ci, i)
 
 
 @pytest.mark.parametrize("name", sorted(CLOUDS))
