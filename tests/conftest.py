@@ -65,6 +65,32 @@ def run_cli(*args: str, cwd: str | os.PathLike | None = None, timeout: float = 6
     )
 
 
+def run_main(*args: str) -> int:
+    """The same entry point as `run_cli`, in this process (no interpreter start, no torch
+    import: seconds less per call); returns the exit status, output goes to capsys.
+    For the refusals and error paths: each test keeps at least one real subprocess."""
+    import torch
+
+    from autosynth.cli import main
+
+    threads = torch.get_num_threads()  # a command's `threads` setting must not outlive it
+    try:
+        main(list(args))
+        return 0
+    except SystemExit as e:
+        return int(e.code or 0)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def run_here(capsys, *args: str) -> subprocess.CompletedProcess:
+    """`run_main` with the output read from ``capsys``, shaped like `run_cli`'s result."""
+    capsys.readouterr()
+    code = run_main(*args)
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(["autosynth", *args], code, out.out, out.err)
+
+
 # ---- evaluation: a tiny BOP dataset rendered from the real LM-O models ----------
 @pytest.fixture(scope="session")
 def bop_scenes(tmp_path_factory, data_dir):

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import run_cli
+from conftest import run_cli, run_here, run_main
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
 
@@ -205,14 +205,16 @@ def test_init_refusals_leave_no_run_folder(bop_root, tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_train_bop_finetune_and_bad_input(bop_root, tmp_path):
+def test_cli_train_bop_finetune_and_bad_input(bop_root, tmp_path, capsys):
     small = ["--preset", "smoke", "--set", "registration.train.iterations=2", "--set", "registration.train.val_every=2",
              "--set", "registration.train.val_pairs=2", "--set", "threads=1", "--quiet"]
     split = bop_root / "tudl" / "train"
     r = run_cli("train", "bpnet", "--data", f"bop:{split}", "--out", str(tmp_path / "a"), *small)
     assert r.returncode == 0, r.stderr
-    r = run_cli("train", "bpnet", "--data", str(split), "--init", str(tmp_path / "a"), "--out", str(tmp_path / "b"),
-                *small)  # a plain path to the split folder works too
+    # a plain path to the split folder works too (the entry point in-process: a second
+    # training subprocess would only add its interpreter start and imports)
+    r = run_here(capsys, "train", "bpnet", "--data", str(split), "--init", str(tmp_path / "a"), "--out",
+                 str(tmp_path / "b"), *small)
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "b" / "metrics.json").read_text())["init"]["sha256"] == sha256_file(
         tmp_path / "a" / "best.pt")
@@ -223,11 +225,19 @@ def test_cli_train_bop_finetune_and_bad_input(bop_root, tmp_path):
         (["bpnet", "--data", f"bop:{tmp_path / 'nowhere'}"], "does not exist"),
         (["bpnet", "--data", f"bop:{split}", "--init", str(tmp_path / "nope.pt")], "not found"),
     ]
+    # one refusal (a missing split) through a real subprocess, the others through the same
+    # entry point in-process (each subprocess start costs seconds: it imports torch)
     for i, (args, msg) in enumerate(bad):
         out = tmp_path / f"bad{i}"
-        r = run_cli("train", *args, "--out", str(out), *small)
-        assert r.returncode == 2, (args, r.stderr)
-        assert "error:" in r.stderr and msg in r.stderr, r.stderr
+        if msg == "does not exist":
+            r = run_cli("train", *args, "--out", str(out), *small)
+            code, err = r.returncode, r.stderr
+        else:
+            capsys.readouterr()
+            code, err = run_main("train", *args, "--out", str(out), *small), capsys.readouterr().err
+        assert code == 2, (args, err)
+        assert "error:" in err and msg in err, err
+        assert "Traceback" not in err
         assert not out.exists()
     r = run_cli("render-bop", "--models", str(bop_root / "tudl" / "models"), "--dataset", "tudl", "--out",
                 str(bop_root), "--split", "train", "--preset", "smoke")

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import json
 
 import pytest
-from conftest import run_cli
+from conftest import run_cli, run_here
 
 from autosynth.policy import Policy
 from autosynth.synth import generate_points, read_dataset
@@ -66,12 +67,14 @@ def _bad_policy(tmp_path, kind):
     (["--policy", "P:missing"], "not found"),
     (["--labels", LABELS, "--union", "blend"], "unknown union"),
 ])
-def test_generate_bad_input(tmp_path, args, match):
+def test_generate_bad_input(tmp_path, args, match, capsys):
     args = [str(_bad_policy(tmp_path, a[2:])) if a.startswith("P:") and a != "P:missing"
             else (str(tmp_path / "missing.json") if a == "P:missing" else a) for a in args]
     out = tmp_path / "d.h5"
-    r = run_cli("generate", *args, "--points", "16", "--num-shapes" if "--num-shapes" not in args else "--seed",
-                "2" if "--num-shapes" not in args else "0", "--out", str(out), "--preset", "smoke")
+    # the first case through a real subprocess, the others through the entry point in-process
+    run = run_cli if match == "0..8" else functools.partial(run_here, capsys)
+    r = run("generate", *args, "--points", "16", "--num-shapes" if "--num-shapes" not in args else "--seed",
+            "2" if "--num-shapes" not in args else "0", "--out", str(out), "--preset", "smoke")
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert match in r.stderr
     assert not out.exists()
@@ -88,13 +91,13 @@ def test_generate_unwritable_output(tmp_path):
     assert not out.exists()
 
 
-def test_show_bad_input(tmp_path):
+def test_show_bad_input(tmp_path, capsys):
     png = tmp_path / "x.png"
     r = run_cli("show", str(tmp_path / "none.h5"), "--out", str(png), "--preset", "smoke")
     assert r.returncode == 2 and "not found" in r.stderr
     txt = tmp_path / "d.h5"
     txt.write_text("not hdf5")
-    r = run_cli("show", str(txt), "--out", str(png), "--preset", "smoke")
+    r = run_here(capsys, "show", str(txt), "--out", str(png), "--preset", "smoke")  # in-process: no new start
     assert r.returncode == 2 and "d.h5" in r.stderr and "HDF5" in r.stderr
     assert not png.exists()
 
@@ -120,12 +123,13 @@ def test_show_real_object(tmp_path, data_dir):
                        b"property float z\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n",
      "empty_mesh.ply"),
 ])
-def test_show_bad_objects(tmp_path, name, content, match):
+def test_show_bad_objects(tmp_path, name, content, match, capsys):
     f = tmp_path / name
     if content is not None:
         f.write_bytes(content)
     png = tmp_path / "o.png"
-    r = run_cli("show", str(f), "--out", str(png), "--preset", "smoke")
+    run = run_cli if name == "missing.ply" else functools.partial(run_here, capsys)  # one real subprocess
+    r = run("show", str(f), "--out", str(png), "--preset", "smoke")
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert match in r.stderr
     assert not png.exists()

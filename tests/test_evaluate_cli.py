@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import DATA, run_cli
+from conftest import DATA, run_cli, run_here
 from PIL import Image
 
 from autosynth.eval.score import SUMMARY_KEYS
@@ -143,7 +143,7 @@ def test_known_pose_errors_give_the_recalls_worked_out_by_hand(rendered, tmp_pat
 
 
 @pytest.mark.parametrize("case", ["no_root", "bad_csv", "unknown_method", "bad_set", "bad_dataset"])
-def test_bad_input_exits_2_and_leaves_nothing(rendered, tmp_path, case):
+def test_bad_input_exits_2_and_leaves_nothing(rendered, tmp_path, case, capsys):
     out = tmp_path / "rep"
     args = ["evaluate", "--preset", "smoke", "--bop-root", str(rendered), "--dataset", "lmo", "--out", str(out),
             "--no-progress"]
@@ -161,7 +161,8 @@ def test_bad_input_exits_2_and_leaves_nothing(rendered, tmp_path, case):
     else:
         args[args.index("--dataset") + 1] = "tless"
         args += ["--method", "icp"]
-    r = run_cli(*args)
+    # one case through a real subprocess, the others through the entry point in-process
+    r = run_cli(*args) if case == "no_root" else run_here(capsys, *args)
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert "error" in r.stderr.lower()
     assert not out.exists()

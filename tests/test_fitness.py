@@ -7,7 +7,7 @@ import multiprocessing as mp
 
 import numpy as np
 import pytest
-from conftest import BUNNY, BUNNY_SMALL, run_cli
+from conftest import BUNNY, BUNNY_SMALL, run_cli, run_main
 
 from autosynth.config import load_preset
 from autosynth.errors import InputError
@@ -252,7 +252,7 @@ def test_cli_fitness_writes_trial(tmp_path, data_dir):
 
 
 @pytest.mark.parametrize("case", ["preset", "policy", "target", "flat", "set"])
-def test_cli_fitness_bad_input_exit_2_and_no_output(tmp_path, case, data_dir):
+def test_cli_fitness_bad_input_exit_2_and_no_output(tmp_path, case, data_dir, capsys):
     out = tmp_path / "trial.json"
     args = ["fitness", "--policy", str(_policy_file(tmp_path)), "--preset", "smoke", "--out", str(out)]
     if case == "preset":
@@ -267,13 +267,18 @@ def test_cli_fitness_bad_input_exit_2_and_no_output(tmp_path, case, data_dir):
         args += ["--target", str(p)]
     else:
         args += ["--set", "fitness.iteratons=3"]
-    r = run_cli(*args)
-    assert r.returncode == 2, (r.returncode, r.stderr)
-    assert "error" in r.stderr.lower()
+    if case == "preset":  # one case through a real subprocess, the others in-process (no torch import each)
+        r = run_cli(*args)
+        code, err = r.returncode, r.stderr
+    else:
+        capsys.readouterr()
+        code, err = run_main(*args), capsys.readouterr().err
+    assert code == 2, (code, err)
+    assert "error" in err.lower()
     if case == "preset":
-        assert "smoke" in r.stderr and "quick" in r.stderr and "paper" in r.stderr
+        assert "smoke" in err and "quick" in err and "paper" in err
     if case == "policy":
-        assert "policy.json" in r.stderr
+        assert "policy.json" in err
     assert not out.exists()
     assert not any(tmp_path.glob(".trial.json*"))
 

@@ -225,11 +225,11 @@ def _scores_by_hand(ds, instances_csv, label):
 
 
 @pytest.mark.slow
-def test_evaluate_cli_runs_the_global_methods(tmp_path):
+def test_evaluate_cli_runs_the_global_methods(tmp_path, capsys):
     """`autosynth evaluate --method teaser --method super4pcs --method ppf` on a rendered scene."""
     import json
 
-    from conftest import DATA, run_cli
+    from conftest import DATA, run_cli, run_here
 
     root = tmp_path / "bop"
     r = run_cli("render-bop", "--preset", "smoke", "--out", str(root), "--models", str(DATA / "bop_lmo" / "models"),
@@ -248,6 +248,6 @@ def test_evaluate_cli_runs_the_global_methods(tmp_path):
         assert {k: m[k] for k in want} == pytest.approx(want, abs=1e-9), m["label"]
         assert m["AR"] == pytest.approx((m["AR_VSD"] + m["AR_MSSD"] + m["AR_MSPD"]) / 3, abs=1e-12)
     assert s["ppf"]["provenance"]["eval_config"]["ppf"]["refine_top"] == 2
-    r = run_cli("evaluate", "--preset", "smoke", "--method", "ppf", "--bop-root", str(root), "--dataset", "lmo",
-                "--out", str(tmp_path / "bad"), "--no-progress", "--set", "eval.ppf.angle_bins=2")
+    r = run_here(capsys, "evaluate", "--preset", "smoke", "--method", "ppf", "--bop-root", str(root), "--dataset",
+                 "lmo", "--out", str(tmp_path / "bad"), "--no-progress", "--set", "eval.ppf.angle_bins=2")  # in-process
     assert r.returncode == 2 and "angle_bins" in r.stderr and not (tmp_path / "bad").exists()

@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 import trimesh
-from conftest import BUNNY_SMALL, run_cli
+from conftest import BUNNY_SMALL, run_cli, run_main
 
 from autosynth.errors import InputError
 from autosynth.runfolder import MARKER, RunLock, folder_kind, lock_path, replace_folder, staging_folder
@@ -30,6 +30,15 @@ def search_args(out, *extra, trials=8, work=150_000):
     return ["search", "--preset", "smoke", "--target", str(BUNNY_SMALL), "--fitness", TOY,
             "--set", f"search.toy.work={work}", "--trials", str(trials), "--population", "4",
             "--executor", "serial", "--seed", "5", "--out", str(out), *extra]
+
+
+def refused(capsys, *args):
+    """(exit status, stderr) of the entry point run in this process: for the refusals that
+    come before any work (a subprocess start costs seconds: it imports torch). The races,
+    kills and locks between processes keep real subprocesses."""
+    capsys.readouterr()
+    code = run_main(*args)
+    return code, capsys.readouterr().err
 
 
 def popen(args):
@@ -79,7 +88,7 @@ def test_two_searches_started_at_once_on_one_folder(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_stale_lock_is_taken_over_by_resume_only(tmp_path):
+def test_a_stale_lock_is_taken_over_by_resume_only(tmp_path, capsys):
     """A search killed with SIGKILL leaves its lock file: a new search without --resume is
     refused (exit 2, naming the dead PID and --resume); --resume takes the lock over and
     finishes the run."""
@@ -95,8 +104,8 @@ def test_a_stale_lock_is_taken_over_by_resume_only(tmp_path):
     p.communicate(timeout=60)
     assert lock_path(out).exists()
     assert json.loads(lock_path(out).read_text())["pid"] == p.pid
-    r = run_cli(*search_args(out, trials=12, work=300_000))
-    assert r.returncode == 2 and "stale lock" in r.stderr and str(p.pid) in r.stderr and "--resume" in r.stderr
+    code, err = refused(capsys, *search_args(out, trials=12, work=300_000))
+    assert code == 2 and "stale lock" in err and str(p.pid) in err and "--resume" in err
     r = run_cli(*search_args(out, "--resume", trials=12, work=300_000))
     assert r.returncode == 0, r.stderr
     assert len(read_journal(out / "journal.jsonl").records) == 12
@@ -150,26 +159,26 @@ def test_stale_lock_rules_in_process(tmp_path):
 
 # ---- ownership -----------------------------------------------------------------------------
 
-def test_search_out_onto_a_training_run_is_refused(train_run):
+def test_search_out_onto_a_training_run_is_refused(train_run, capsys):
     """Old code: wrote its journal into the training run and replaced its config.yaml."""
     before = (train_run / "config.yaml").read_bytes()
     names = sorted(p.name for p in train_run.iterdir())
-    r = run_cli(*search_args(train_run, trials=4))
-    assert r.returncode == 2 and "training run" in r.stderr and "autosynth train" in r.stderr, r.stderr
+    code, err = refused(capsys, *search_args(train_run, trials=4))
+    assert code == 2 and "training run" in err and "autosynth train" in err, err
     assert (train_run / "config.yaml").read_bytes() == before
     assert sorted(p.name for p in train_run.iterdir()) == names
     assert json.loads((train_run / MARKER).read_text())["command"] == "train"
 
 
-def test_search_out_onto_a_report_folder_is_refused(tmp_path, bop_scenes):
+def test_search_out_onto_a_report_folder_is_refused(tmp_path, bop_scenes, capsys):
     """A real report folder of `autosynth evaluate`; old code wrote the search into it."""
     rep = tmp_path / "report"
     r = run_cli("evaluate", "--method", "icp", "--bop-root", str(bop_scenes), "--dataset", "lmo",
                 "--out", str(rep), "--max-instances", "1", "--no-progress", "--preset", "smoke")
     assert r.returncode == 0, r.stderr
     names = sorted(p.name for p in rep.iterdir())
-    r = run_cli(*search_args(rep, trials=4))
-    assert r.returncode == 2 and "evaluation report" in r.stderr, r.stderr
+    code, err = refused(capsys, *search_args(rep, trials=4))
+    assert code == 2 and "evaluation report" in err, err
     assert sorted(p.name for p in rep.iterdir()) == names and not (rep / "config.yaml").exists()
 
 
@@ -179,15 +188,15 @@ def test_status_on_a_training_run_is_exit_2(train_run):
     assert r.returncode == 2 and "not a search run folder" in r.stderr and "training run" in r.stderr, r.stderr
 
 
-def test_train_resume_with_other_data_is_refused(train_run, tmp_path):
+def test_train_resume_with_other_data_is_refused(train_run, tmp_path, capsys):
     """Old code accepted it: metrics.json and config.yaml then named data the weights were
     not trained on."""
     other = tmp_path / "other"
     other.mkdir()
     trimesh.creation.cone(0.5, 1.0).export(other / "cone.off")
     before = {n: (train_run / n).read_bytes() for n in ("config.yaml", "metrics.json", "last.pt")}
-    r = run_cli("train", "bpnet", "--data", str(other), "--out", str(train_run), "--resume", *TRAIN)
-    assert r.returncode == 2 and "--data" in r.stderr and str(other) in r.stderr, r.stderr
+    code, err = refused(capsys, "train", "bpnet", "--data", str(other), "--out", str(train_run), "--resume", *TRAIN)
+    assert code == 2 and "--data" in err and str(other) in err, err
     assert {n: (train_run / n).read_bytes() for n in before} == before
 
 
@@ -283,29 +292,30 @@ def test_a_failed_report_write_keeps_the_previous_report(tmp_path, bop_scenes, m
     assert np.all([not p.name.startswith(".") for p in tmp_path.iterdir()])
 
 
-def test_train_resume_with_another_seed_is_refused(train_run, mesh_dir):
+def test_train_resume_with_another_seed_is_refused(train_run, mesh_dir, capsys):
     """Sibling: --resume with another --seed changed the pair stream mid-run and recorded the new seed."""
     before = (train_run / "last.pt").read_bytes()
-    r = run_cli("train", "bpnet", "--data", str(mesh_dir), "--out", str(train_run), "--resume", "--seed", "2", *TRAIN)
-    assert r.returncode == 2 and "--seed 1" in r.stderr, r.stderr
+    code, err = refused(capsys, "train", "bpnet", "--data", str(mesh_dir), "--out", str(train_run), "--resume", "--seed",
+                        "2", *TRAIN)
+    assert code == 2 and "--seed 1" in err, err
     assert (train_run / "last.pt").read_bytes() == before
 
 
-def test_evaluate_out_onto_a_training_run_is_refused(train_run, bop_scenes):
+def test_evaluate_out_onto_a_training_run_is_refused(train_run, bop_scenes, capsys):
     """Sibling: old code wrote the report's files (results/, table.*, summary.json) into the training run."""
     names = sorted(p.name for p in train_run.iterdir())
-    r = run_cli(*_evaluate_args(bop_scenes, train_run, "icp"), "--max-instances", "1")
-    assert r.returncode == 2 and "training run" in r.stderr, r.stderr
+    code, err = refused(capsys, *_evaluate_args(bop_scenes, train_run, "icp"), "--max-instances", "1")
+    assert code == 2 and "training run" in err, err
     assert sorted(p.name for p in train_run.iterdir()) == names
 
 
-def test_pipeline_force_never_clears_a_search_run(tmp_path):
+def test_pipeline_force_never_clears_a_search_run(tmp_path, capsys):
     """Sibling: old `pipeline --force` removed any folder it was given, a search run included."""
     run = tmp_path / "search"
     assert run_cli(*search_args(run, trials=4, work=1000)).returncode == 0
     journal = (run / "journal.jsonl").read_bytes()
-    r = run_cli("pipeline", "--preset", "smoke", "--target", str(BUNNY_SMALL), "--out", str(run), "--force")
-    assert r.returncode == 2 and "search run" in r.stderr, r.stderr
+    code, err = refused(capsys, "pipeline", "--preset", "smoke", "--target", str(BUNNY_SMALL), "--out", str(run), "--force")
+    assert code == 2 and "search run" in err, err
     assert (run / "journal.jsonl").read_bytes() == journal
 
 

@@ -1,5 +1,6 @@
 """`autosynth search` / `autosynth status` through real subprocesses: kill -9 and resume,
-Ctrl-C, bad input (exit 2, nothing left behind)."""
+Ctrl-C, bad input (exit 2, nothing left behind). Repeated refusals of one test go through
+the same entry point in-process (`conftest.run_main`) after a first real one."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import BUNNY_SMALL, run_cli
+from conftest import BUNNY_SMALL, run_cli, run_main
 
 from autosynth.search.journal import deterministic_view, read_journal
 
@@ -112,7 +113,7 @@ def test_kill9_local_two_workers_loses_and_duplicates_nothing(tmp_path):
 
 
 @pytest.mark.slow
-def test_ctrl_c_stops_cleanly_and_resume_finishes(tmp_path):
+def test_ctrl_c_stops_cleanly_and_resume_finishes(tmp_path, capsys):
     out = tmp_path / "run"
     # trials long enough (about a second each) that the run cannot finish while `status` runs
     p = popen(search_args(out, executor="local", workers=2, trials=40, work=3_000_000))
@@ -133,9 +134,9 @@ def test_ctrl_c_stops_cleanly_and_resume_finishes(tmp_path):
     assert (out / "best_policy.json").exists()
     st = run_cli("status", str(out))
     assert st.returncode == 0 and "stopped" in st.stdout and f"{len(recs)}/40" in st.stdout
-    r = run_cli(*search_args(out, "--resume", executor="local", workers=2, trials=40, work=1000), timeout=300)
+    code, err = _refused(capsys, *search_args(out, "--resume", executor="local", workers=2, trials=40, work=1000))
     # work is part of the config: a different value must be refused
-    assert r.returncode == 2 and "search.toy.work: 3000000 -> 1000" in r.stderr
+    assert code == 2 and "search.toy.work: 3000000 -> 1000" in err
 
 
 def test_search_and_status_end_to_end(tmp_path):
@@ -175,17 +176,25 @@ def test_bad_input_exits_2_and_leaves_nothing(tmp_path, extra, msg):
     assert not out.exists()
 
 
-def test_bad_journal_and_mismatched_resume(tmp_path):
+def _refused(capsys, *args):
+    """Exit status and stderr of the entry point run in-process (a refusal comes before any
+    work: no subprocess start and torch import per case; the first refusal is a real one)."""
+    capsys.readouterr()
+    code = run_main(*args)
+    return code, capsys.readouterr().err
+
+
+def test_bad_journal_and_mismatched_resume(tmp_path, capsys):
     out = tmp_path / "run"
     assert run_cli(*search_args(out, work=0, trials=8)).returncode == 0
     # an existing run without --resume
     r = run_cli(*search_args(out, work=0, trials=8))
     assert r.returncode == 2 and "--resume" in r.stderr
     # another configuration
-    r = run_cli(*search_args(out, "--resume", work=0, trials=9))
-    assert r.returncode == 2 and "configuration differs" in r.stderr and "search.trials: 8 -> 9" in r.stderr
-    r = run_cli(*search_args(out, "--resume", "--set", "search.toy.noise=0.5", work=0, trials=8))
-    assert r.returncode == 2 and "search.toy.noise: 0.0 -> 0.5" in r.stderr
+    code, err = _refused(capsys, *search_args(out, "--resume", work=0, trials=9))
+    assert code == 2 and "configuration differs" in err and "search.trials: 8 -> 9" in err
+    code, err = _refused(capsys, *search_args(out, "--resume", "--set", "search.toy.noise=0.5", work=0, trials=8))
+    assert code == 2 and "search.toy.noise: 0.0 -> 0.5" in err
     # the executor may change on resume
     assert run_cli(*search_args(out, "--resume", work=0, trials=8, executor="local", workers=2)).returncode == 0
     # a corrupt middle line
@@ -193,8 +202,8 @@ def test_bad_journal_and_mismatched_resume(tmp_path):
     lines = j.read_text().splitlines()
     lines[2] = lines[2][:30]
     j.write_text("\n".join(lines) + "\n")
-    r = run_cli(*search_args(out, "--resume", work=0, trials=8))
-    assert r.returncode == 2 and "line 3" in r.stderr and "journal.jsonl" in r.stderr
+    code, err = _refused(capsys, *search_args(out, "--resume", work=0, trials=8))
+    assert code == 2 and "line 3" in err and "journal.jsonl" in err
     # a cut-off last line is tolerated: the trial is run again
     good = run_cli(*search_args(tmp_path / "ok", work=0, trials=8))
     assert good.returncode == 0
@@ -205,8 +214,8 @@ def test_bad_journal_and_mismatched_resume(tmp_path):
     assert r.returncode == 0, r.stderr
     assert deterministic_view(read_journal(j2).records) == deterministic_view(
         [json.loads(x) for x in full.splitlines()])
-    st = run_cli("status", str(tmp_path / "nothing-here"))
-    assert st.returncode == 2 and "run folder not found" in st.stderr
+    code, err = _refused(capsys, "status", str(tmp_path / "nothing-here"))
+    assert code == 2 and "run folder not found" in err
 
 
 def _descendants(pid):
