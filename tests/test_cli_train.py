@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 import trimesh
-from conftest import run_cli
+from conftest import run_cli, run_here
 
 SMALL = ["--preset", "smoke", "--set", "registration.train.iterations=3", "--set", "registration.train.val_every=3",
          "--set", "registration.train.val_pairs=2", "--set", "threads=1", "--quiet"]
@@ -150,10 +150,12 @@ def test_train_bad_inputs_exit_2(mesh_dir, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_train_resumes_after_kill(mesh_dir, tmp_path):
+def test_train_resumes_after_kill(mesh_dir, tmp_path, capsys):
     out = tmp_path / "killed"
-    # enough steps that the run is still going when it is killed (steps take ~25 ms here)
-    iters = 400
+    # enough steps that the run is still going when it is killed: steps with a checkpoint
+    # each take ~0.1 s here, so the 60 steps leave seconds of margin after the first
+    # checkpoint, while the resume (which redoes nearly all of them) stays short
+    iters = 60
     args = ["train", "idam", "--data", str(mesh_dir), "--out", str(out), "--preset", "smoke", "--quiet",
             "--set", f"registration.train.iterations={iters}", "--set", "registration.train.checkpoint_every=1",
             "--set", "registration.train.val_every=100", "--set", "registration.train.val_pairs=2", "--set", "threads=1"]
@@ -162,8 +164,8 @@ def test_train_resumes_after_kill(mesh_dir, tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "autosynth", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     deadline = time.time() + 300
     while not (out / "last.pt").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    time.sleep(0.5)
+        time.sleep(0.02)
+    time.sleep(0.2)
     assert proc.poll() is None, "training ended before it could be killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -175,7 +177,7 @@ def test_train_resumes_after_kill(mesh_dir, tmp_path):
     assert r.returncode == 0, r.stderr
     m = json.loads((out / "metrics.json").read_text())
     assert m["steps"] == iters and m["steps_this_run"] == iters - step
-    r = run_cli("train", *args[1:])  # the folder is not empty: refuses without --resume
+    r = run_here(capsys, "train", *args[1:])  # the folder is not empty: refuses without --resume (in-process)
     assert r.returncode == 2 and "--resume" in r.stderr
 
 
@@ -184,7 +186,7 @@ def test_train_group_sigterm_is_a_clean_interruption(mesh_dir, tmp_path):
     """`kill -- -PGID` (a scheduler's SIGTERM to the job) reaches the DataLoader worker too:
     the run must end as terminated (143, one line), not with torch's worker-death traceback."""
     out = tmp_path / "termed"
-    iters = 400
+    iters = 60  # as in test_train_resumes_after_kill: seconds of margin, a short resume
     args = ["train", "bpnet", "--data", str(mesh_dir), "--out", str(out), "--preset", "smoke", "--quiet",
             "--set", f"registration.train.iterations={iters}", "--set", "registration.train.checkpoint_every=1",
             "--set", "registration.train.val_every=100", "--set", "registration.train.val_pairs=2",
@@ -195,8 +197,8 @@ def test_train_group_sigterm_is_a_clean_interruption(mesh_dir, tmp_path):
                             env=env, start_new_session=True)
     deadline = time.time() + 300
     while not (out / "last.pt").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    time.sleep(0.5)
+        time.sleep(0.02)
+    time.sleep(0.2)
     assert proc.poll() is None, "training ended before it could be terminated"
     os.killpg(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
