@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import BUNNY_SMALL, run_cli
+from conftest import BUNNY_SMALL, run_cli, run_main
 
 pytestmark = pytest.mark.slow
 
@@ -21,7 +21,11 @@ pytestmark = pytest.mark.slow
 # does not depend on which trial finishes first, and a killed-and-resumed run can be
 # compared with an uninterrupted one to the last bit (children are asked at a moment that
 # depends on which results are in; the search tests cover them)
-SMOKE = ["--preset", "smoke", "--target", str(BUNNY_SMALL), "--set", "search.trials=4"]
+#
+# the evaluation scores 3 instances per dataset (not the preset's 8) and validation uses 2
+# pairs: every method and metric still runs on both datasets, each pipeline run ~15 s less
+SMOKE = ["--preset", "smoke", "--target", str(BUNNY_SMALL), "--set", "search.trials=4",
+         "--set", "eval.max_instances=3", "--set", "registration.train.val_pairs=2"]
 KEYS = ("R@5deg", "R@10deg", "R@20deg", "t@1cm", "t@2cm", "t@5cm", "ADD@0.1d", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR")
 BOP_FRACTIONS = np.round(np.arange(0.05, 0.51, 0.05), 3)  # BOP'19 MSSD thresholds (x diameter)
 MSPD_PX = np.arange(5.0, 51.0, 5.0)  # BOP'19 MSPD thresholds, pixels at 640 px image width
@@ -108,7 +112,7 @@ def reference(tmp_path_factory):
     return run, _check_complete(run), _results(run)
 
 
-def test_pipeline_smoke_then_cached(reference):
+def test_pipeline_smoke_then_cached(reference, capsys):
     run, best, results = reference
     # second run: every stage cached. The report is written again (report.md, its marker,
     # the figures it copies, pipeline.json's provenance); no other file may be touched:
@@ -126,11 +130,14 @@ def test_pipeline_smoke_then_cached(reference):
     assert not changed and not touched, f"a cached stage redid work: changed {changed}, rewritten {touched}"
     assert json.loads((run / "best_policy.json").read_text()) == best
     assert _results(run) == results
-    # the same folder without --resume is refused, a different config too
-    r3 = run_cli("pipeline", *SMOKE, "--out", str(run))
-    assert r3.returncode == 2 and "--resume" in r3.stderr
-    r4 = run_cli("pipeline", *SMOKE, "--out", str(run), "--resume", "--set", "seed=5")
-    assert r4.returncode == 2 and "seed" in r4.stderr
+    # the same folder without --resume is refused, a different config too (the entry point
+    # in-process: the refusals come before any work; test_pipeline_bad_input runs real ones)
+    capsys.readouterr()
+    assert run_main("pipeline", *SMOKE, "--out", str(run)) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert run_main("pipeline", *SMOKE, "--out", str(run), "--resume", "--set", "seed=5") == 2
+    assert "seed" in capsys.readouterr().err
+    assert _files(run) == after, "a refused run touched the folder"
 
 
 def _kill_when(cmd, ready, what: str, timeout: float = 600):
