@@ -114,6 +114,7 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     pose: ransac          # svd (weighted Procrustes on the matches, the paper's) | ransac (robust fit)
     ransac_distance: 0.1  # pose: ransac: inlier distance, normalised frame
     ransac_iterations: 20000  # pose: ransac: most hypotheses
+    context: true         # cross-attention between the clouds (BPNet's); false = embeddings from kNN patches only
   idam:
     features: fpfh        # gnn | fpfh
     k: 8

@@ -135,3 +135,36 @@ def test_registrar_with_dense_features_recovers_an_arbitrary_pose_of_a_real_scan
     ang = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3].T @ R) - 1) / 2, -1, 1)))
     assert ang < 5.0 and np.linalg.norm(T[:3, 3] - t) < 0.01, (ang, T[:3, 3] - t)
     assert "features" in res.timings
+
+
+
+def test_context_false_drops_the_attention_and_keeps_the_untrained_scores():
+    """``context: false``: no transformer (fewer parameters, none of its weights in the
+    state), the same untrained scores (gain 0), and, trained, scores made from the DGCNN
+    embeddings directly: worked out here from ``emb`` and the residual FPFH formula."""
+    import math
+
+    g = torch.Generator().manual_seed(3)
+    src = torch.randn(2, 30, 3, generator=g, dtype=torch.float64)
+    tgt = torch.randn(2, 20, 3, generator=g, dtype=torch.float64)
+    feats = (torch.rand(2, 30, 33, generator=g, dtype=torch.float64), torch.rand(2, 20, 33, generator=g, dtype=torch.float64))
+    full = models.init_weights(bpnet.build(SMALL), 0).double().eval()
+    local = models.init_weights(bpnet.build({**SMALL, "context": False}), 0).double().eval()
+    assert full.cfg["context"] is True  # the default: BPNet's attention
+    assert local.pointer is None and not any(k.startswith("pointer.") for k in local.state_dict())
+    assert sum(p.numel() for p in local.parameters()) < sum(p.numel() for p in full.parameters())
+    with torch.no_grad():
+        torch.testing.assert_close(local(src, tgt, feats), full(src, tgt, feats))  # gain 0: FPFH only
+        for net in (full, local):
+            net.gain.fill_(0.7)
+        fs, ft = local.emb(src, tgt, feats)
+        a = torch.nn.functional.normalize(feats[0], dim=-1)
+        b = torch.nn.functional.normalize(feats[1], dim=-1)
+        cos = a @ b.transpose(1, 2)
+        scores = 0.7 * (fs @ ft.transpose(1, 2)) / math.sqrt(fs.shape[-1]) \
+            + local.log_beta.exp() * (cos - cos.mean(dim=(1, 2), keepdim=True))
+        want = bpnet.sinkhorn_log(scores / SMALL.get("lam", 0.5), local.dustbin, SMALL["sinkhorn_iters"])
+        torch.testing.assert_close(local(src, tgt, feats), want)
+        assert not torch.allclose(full(src, tgt, feats), local(src, tgt, feats))  # the attention changes them
+    with pytest.raises(Exception, match="context"):
+        bpnet.build({**SMALL, "context": "no"})

@@ -78,6 +78,7 @@ DEFAULTS: dict[str, Any] = {
     "pose": "svd",
     "ransac_distance": 0.1,
     "ransac_iterations": 20000,
+    "context": True,
 }
 FEATURES = ("xyz", "fpfh", "fpfh_dense")
 POSES = ("svd", "ransac")
@@ -653,12 +654,11 @@ class BPNet(nn.Module):
         self.cfg = dict(cfg)
         self.emb = MatchNormDGCNN(cfg["k"], cfg["widths"], emb, cfg["features"], cfg["fpfh_radius"])
         heads, ff = int(cfg["heads"]), int(cfg["ff"])
-        enc = nn.TransformerEncoder(
-            nn.TransformerEncoderLayer(emb, heads, ff, dropout=0.0, batch_first=True, norm_first=True),
-            num_layers=1, norm=nn.LayerNorm(emb), enable_nested_tensor=False)
-        self.pointer = nn.Transformer(d_model=emb, nhead=heads, num_encoder_layers=1, num_decoder_layers=1,
-                                      dim_feedforward=ff, dropout=0.0, batch_first=True, norm_first=True,
-                                      custom_encoder=enc)
+        if not isinstance(cfg.get("context", True), bool):
+            raise InputError(f"registration.bpnet.context must be true or false, got {cfg['context']!r}")
+        # context: false: no attention between or within the clouds, so each point's embedding
+        # sees only its kNN patches (what can transfer between objects)
+        self.pointer = self._transformer(emb, heads, ff) if cfg.get("context", True) else None
         self.register_buffer("dustbin", torch.tensor(float(cfg["dustbin"])))
         if cfg["features"] == "fpfh_dense":
             # residual matching: scores = gain * learned + exp(log_beta) * centred cosine of the
@@ -668,6 +668,16 @@ class BPNet(nn.Module):
             self.log_beta = nn.Parameter(torch.tensor(math.log(10.0)))
             self.constant_init = ("gain", "log_beta")  # init_parameters keeps these values
         self.naive = False
+
+    @staticmethod
+    def _transformer(emb: int, heads: int, ff: int):
+        """BPNet's cross-attention between the clouds (one encoder and one decoder layer)."""
+        enc = nn.TransformerEncoder(
+            nn.TransformerEncoderLayer(emb, heads, ff, dropout=0.0, batch_first=True, norm_first=True),
+            num_layers=1, norm=nn.LayerNorm(emb), enable_nested_tensor=False)
+        return nn.Transformer(d_model=emb, nhead=heads, num_encoder_layers=1, num_decoder_layers=1,
+                              dim_feedforward=ff, dropout=0.0, batch_first=True, norm_first=True,
+                              custom_encoder=enc)
 
     def set_naive(self, naive: bool) -> None:
         self.naive = bool(naive)
@@ -682,10 +692,11 @@ class BPNet(nn.Module):
         """
         dense = self.cfg["features"] == "fpfh_dense"
         fs, ft = self.emb(src, tgt, features if dense else None)
-        ft_p = self.pointer(fs, ft)  # target queries attend to the source
-        fs_p = self.pointer(ft, fs)
-        fs = torch.relu(fs + fs_p)
-        ft = torch.relu(ft + ft_p)
+        if self.pointer is not None:
+            ft_p = self.pointer(fs, ft)  # target queries attend to the source
+            fs_p = self.pointer(ft, fs)
+            fs = torch.relu(fs + fs_p)
+            ft = torch.relu(ft + ft_p)
         scores = fs @ ft.transpose(1, 2) / math.sqrt(fs.shape[-1])
         if dense:
             a = nn.functional.normalize(features[0].to(scores.dtype), dim=-1)
