@@ -168,3 +168,45 @@ def test_context_false_drops_the_attention_and_keeps_the_untrained_scores():
         assert not torch.allclose(full(src, tgt, feats), local(src, tgt, feats))  # the attention changes them
     with pytest.raises(Exception, match="context"):
         bpnet.build({**SMALL, "context": "no"})
+
+
+def test_fpfh_metric_is_the_identity_untrained_and_the_worked_formula_trained():
+    """``learned: fpfh_metric``: only a per-point residual MLP on the FPFH (no DGCNN, no
+    attention, no gain). Untrained (zero residual) it scores exactly as the dense-FPFH prior
+    of the default network; with the residual set it scores by the formula worked here; a
+    point's metric output depends on that point's histogram only."""
+    g = torch.Generator().manual_seed(5)
+    src = torch.randn(2, 30, 3, generator=g, dtype=torch.float64)
+    tgt = torch.randn(2, 20, 3, generator=g, dtype=torch.float64)
+    feats = (torch.rand(2, 30, 33, generator=g, dtype=torch.float64), torch.rand(2, 20, 33, generator=g, dtype=torch.float64))
+    full = models.init_weights(bpnet.build(SMALL), 0).double().eval()
+    met = models.init_weights(bpnet.build({**SMALL, "learned": "fpfh_metric", "metric_hidden": 8}), 0).double().eval()
+    assert met.emb is None and met.pointer is None and not hasattr(met, "gain")
+    assert sorted(met.state_dict()) == ["dustbin", "log_beta", "metric.inner.bias", "metric.inner.weight", "metric.outer"]
+    assert float(met.metric.inner.weight.detach().abs().sum()) > 0  # drawn from the seed, not left at zero
+    with torch.no_grad():
+        torch.testing.assert_close(met(src, tgt, feats), full(src, tgt, feats))  # identity metric = the prior
+        met.metric.outer.copy_(torch.randn(met.metric.outer.shape, generator=g, dtype=torch.float64))
+        W1, b1, W2 = met.metric.inner.weight, met.metric.inner.bias, met.metric.outer
+
+        def m(a):
+            return a + np.maximum(a @ W1.numpy().T + b1.numpy(), 0) @ W2.numpy().T
+
+        a = m(feats[0].numpy())
+        b = m(feats[1].numpy())
+        a /= np.linalg.norm(a, axis=-1, keepdims=True)
+        b /= np.linalg.norm(b, axis=-1, keepdims=True)
+        cos = a @ b.transpose(0, 2, 1)
+        scores = 10.0 * (cos - cos.mean(axis=(1, 2), keepdims=True))
+        want = bpnet.sinkhorn_log(torch.from_numpy(scores) / 0.5, met.dustbin, SMALL["sinkhorn_iters"])
+        torch.testing.assert_close(met(src, tgt, feats), want)
+        assert not torch.allclose(met(src, tgt, feats), full(src, tgt, feats))
+        # per point: changing one source histogram changes that source row of m only
+        f2 = feats[0].clone()
+        f2[0, 3] += 1.0
+        d = (met.metric(f2) - met.metric(feats[0])).abs().sum(dim=-1)
+        assert d[0, 3] > 0 and float(d.sum() - d[0, 3]) == 0.0
+    with pytest.raises(Exception, match="learned"):
+        bpnet.build({**SMALL, "learned": "mlp"})
+    with pytest.raises(Exception, match="fpfh_dense"):
+        bpnet.build({**SMALL, "features": "xyz", "learned": "fpfh_metric"})

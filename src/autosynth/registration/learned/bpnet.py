@@ -79,8 +79,11 @@ DEFAULTS: dict[str, Any] = {
     "ransac_distance": 0.1,
     "ransac_iterations": 20000,
     "context": True,
+    "learned": "dgcnn",
+    "metric_hidden": 64,
 }
 FEATURES = ("xyz", "fpfh", "fpfh_dense")
+LEARNED = ("dgcnn", "fpfh_metric")
 POSES = ("svd", "ransac")
 
 
@@ -633,6 +636,25 @@ class MatchNormDGCNN(nn.Module):
         return self.out(torch.cat(ps, dim=-1), torch.cat(pt, dim=-1))
 
 
+class FPFHMetric(nn.Module):
+    """A learned metric on the input FPFH: ``m(a) = a + W2 relu(W1 a + b1)``, W2 starting at 0
+    (so the untrained metric is the identity and the network matches as dense FPFH does).
+
+    It sees one point's 33 histogram bins and nothing else: no neighbourhood, no coordinates,
+    no other point of either cloud, so what it learns (which bins to trust, which to merge)
+    cannot encode which object it is looking at.
+    """
+
+    def __init__(self, dim: int, hidden: int):
+        super().__init__()
+        self.inner = nn.Linear(int(dim), int(hidden))
+        self.outer = nn.Parameter(torch.zeros(int(dim), int(hidden)))
+        self.constant_init = ("outer",)  # init_parameters keeps the zero residual
+
+    def forward(self, a):
+        return a + torch.relu(self.inner(a)) @ self.outer.T
+
+
 class BPNet(nn.Module):
     """BPNet on Match-Normalised clouds (`models.normalise`); built from a full config
     (`DEFAULTS`, through `build`).
@@ -651,7 +673,24 @@ class BPNet(nn.Module):
             raise InputError(f"registration.bpnet.features must be one of {', '.join(FEATURES)}, got {cfg['features']!r}")
         if cfg["pose"] not in POSES:
             raise InputError(f"registration.bpnet.pose must be one of {', '.join(POSES)}, got {cfg['pose']!r}")
+        learned = cfg.get("learned", "dgcnn")
+        if learned not in LEARNED:
+            raise InputError(f"registration.bpnet.learned must be one of {', '.join(LEARNED)}, got {learned!r}")
+        if learned == "fpfh_metric" and cfg["features"] != "fpfh_dense":
+            raise InputError("registration.bpnet.learned: fpfh_metric learns a metric on the dense FPFH and needs "
+                             f"features: fpfh_dense, got features: {cfg['features']}")
         self.cfg = dict(cfg)
+        self.register_buffer("dustbin", torch.tensor(float(cfg["dustbin"])))
+        self.naive = False
+        if learned == "fpfh_metric":
+            # the whole learned path is a per-point metric on the FPFH (`FPFHMetric`): no DGCNN,
+            # no attention, no residual gain; scores = exp(log_beta) * centred cosine of m(FPFH)
+            self.emb = self.pointer = None
+            self.metric = FPFHMetric(33, int(cfg.get("metric_hidden", 64)))
+            self.log_beta = nn.Parameter(torch.tensor(math.log(10.0)))
+            self.constant_init = ("log_beta",)
+            return
+        self.metric = None
         self.emb = MatchNormDGCNN(cfg["k"], cfg["widths"], emb, cfg["features"], cfg["fpfh_radius"])
         heads, ff = int(cfg["heads"]), int(cfg["ff"])
         if not isinstance(cfg.get("context", True), bool):
@@ -659,7 +698,6 @@ class BPNet(nn.Module):
         # context: false: no attention between or within the clouds, so each point's embedding
         # sees only its kNN patches (what can transfer between objects)
         self.pointer = self._transformer(emb, heads, ff) if cfg.get("context", True) else None
-        self.register_buffer("dustbin", torch.tensor(float(cfg["dustbin"])))
         if cfg["features"] == "fpfh_dense":
             # residual matching: scores = gain * learned + exp(log_beta) * centred cosine of the
             # input FPFH. gain starts at 0, so the untrained network matches as dense FPFH does
@@ -667,7 +705,6 @@ class BPNet(nn.Module):
             self.gain = nn.Parameter(torch.zeros(()))
             self.log_beta = nn.Parameter(torch.tensor(math.log(10.0)))
             self.constant_init = ("gain", "log_beta")  # init_parameters keeps these values
-        self.naive = False
 
     @staticmethod
     def _transformer(emb: int, heads: int, ff: int):
@@ -681,7 +718,8 @@ class BPNet(nn.Module):
 
     def set_naive(self, naive: bool) -> None:
         self.naive = bool(naive)
-        self.emb.naive = bool(naive)
+        if self.emb is not None:
+            self.emb.naive = bool(naive)
 
     def forward(self, src, tgt, features=None):
         """Log-assignment of src (B, N, 3) to tgt (B, M, 3): (B, N+1, M+1), last row and
@@ -691,6 +729,13 @@ class BPNet(nn.Module):
         (`models.DenseFeatures`), required with ``features: fpfh_dense``, ignored otherwise.
         """
         dense = self.cfg["features"] == "fpfh_dense"
+        sink = sinkhorn_log if self.naive else sinkhorn_scaled
+        if self.metric is not None:
+            a = nn.functional.normalize(self.metric(features[0].to(src.dtype)), dim=-1)
+            b = nn.functional.normalize(self.metric(features[1].to(src.dtype)), dim=-1)
+            cos = a @ b.transpose(1, 2)
+            scores = self.log_beta.exp() * (cos - cos.mean(dim=(1, 2), keepdim=True))
+            return sink(scores / float(self.cfg["lam"]), self.dustbin, int(self.cfg["sinkhorn_iters"]))
         fs, ft = self.emb(src, tgt, features if dense else None)
         if self.pointer is not None:
             ft_p = self.pointer(fs, ft)  # target queries attend to the source
@@ -703,7 +748,6 @@ class BPNet(nn.Module):
             b = nn.functional.normalize(features[1].to(scores.dtype), dim=-1)
             cos = a @ b.transpose(1, 2)
             scores = self.gain * scores + self.log_beta.exp() * (cos - cos.mean(dim=(1, 2), keepdim=True))
-        sink = sinkhorn_log if self.naive else sinkhorn_scaled
         return sink(scores / float(self.cfg["lam"]), self.dustbin, int(self.cfg["sinkhorn_iters"]))
 
 
