@@ -26,6 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..geometry.render import depth_to_dist
+from ..geometry.rigid import transform
 from ..geometry.rotations import rotation_error_deg
 
 #: BOP'19 correctness thresholds.
@@ -56,12 +57,6 @@ def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     Re, te = _Rt(T_est)
     Rg, tg = _Rt(T_gt)
     return float(rotation_error_deg(Re, Rg)), float(translation_error(te, tg))
-
-
-def transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 transform (or a batch (B, 4, 4)) to points (N, 3) -> (N, 3) / (B, N, 3)."""
-    R, t = _Rt(T)
-    return np.asarray(points, np.float64) @ np.swapaxes(R, -1, -2) + t[..., None, :]
 
 
 def add(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> float:

@@ -43,7 +43,10 @@ import numpy as np
 
 from ...errors import InputError
 from ..base import RegistrationResult, Timer, check_cloud, dataclass_from_kwargs, register_method
-from . import features as F
+from .clouds import to_pcd
+from .icp import icp
+from .measure import diameter
+from .parts import Refinement, check_count
 
 
 @dataclasses.dataclass
@@ -67,24 +70,28 @@ class ClassicalParams:
     mutual: bool = False
     fgr_iterations: int = 64
     seed: int = 0
+    #: the refinement part built from ``refine``, ``refine_distance``, ``icp_iterations``
+    #: and ``refine_method`` (not a parameter itself)
+    refinement: Refinement | None = dataclasses.field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def from_kwargs(cls, method: str, **kw: Any) -> ClassicalParams:
-        p = dataclass_from_kwargs(cls, kw, f"{method} parameter")
-        for f in ("voxel", "normal_radius", "feature_radius", "distance", "icp_distance", "refine_distance"):
+        """The checked parameters of ``method`` from its keyword arguments (`InputError`
+        naming a bad or unknown key)."""
+        p = dataclass_from_kwargs(cls, kw, f"{method} parameter", exclude=("refinement",))
+        for f in ("voxel", "normal_radius", "feature_radius", "distance", "icp_distance"):
             v = getattr(p, f)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
-                raise InputError(f"{method}: {f} must be a positive number, got {v!r}")
-        for f in ("max_nn_normal", "max_nn_feature", "icp_iterations", "ransac_iterations", "ransac_n", "fgr_iterations"):
-            if int(getattr(p, f)) < 1:
-                raise InputError(f"{method}: {f} must be >= 1, got {getattr(p, f)!r}")
-        if p.refine_method not in ("point_to_plane", "point_to_point"):
-            raise InputError(f"{method}: refine_method must be point_to_plane or point_to_point, got {p.refine_method!r}")
+                raise InputError(f"{method}.{f} must be a positive number, got {v!r}")
+        for f in ("max_nn_normal", "max_nn_feature", "ransac_iterations", "ransac_n", "fgr_iterations"):
+            check_count(f"{method}.{f}", getattr(p, f))
+        p.refinement = Refinement.parse(method, p.refine, p.refine_distance, p.icp_iterations, p.refine_method,
+                                        ratio_key="refine_distance")
         return p
 
 
 def _features(pc, voxel: float, p: ClassicalParams):
-    from ..._o3d import o3d
+    from ..._o3d import o3d  # lazy: Open3D is heavy
 
     down = pc.voxel_down_sample(voxel)
     down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius * voxel, max_nn=p.max_nn_normal))
@@ -107,26 +114,25 @@ class _Classical:
         source = check_cloud(source, "source")
         target = check_cloud(target, "target")
         timer = Timer()
-        d = F.diameter(source)
+        d = diameter(source)
         if d <= 0:
             raise InputError("source cloud has zero extent")
-        src, tgt = F.to_pcd(source), F.to_pcd(target)
+        src, tgt = to_pcd(source), to_pcd(target)
         pose, score, info, failed = self._solve(src, tgt, d, timer)
         return RegistrationResult.timed(timer, pose=pose, score=score, failed=failed, info=info)
 
     def _refine(self, src, tgt, pose, voxel, timer):
-        p = self.params
-        if not p.refine:
+        p, ref = self.params, self.params.refinement
+        if not ref.enabled:
             return pose, None
-        from ..._o3d import o3d
+        from ..._o3d import o3d  # lazy: Open3D is heavy
 
         with timer("refine"):
-            plane = p.refine_method == "point_to_plane"
-            if plane and not tgt.has_normals():
+            if ref.point_to_plane and not tgt.has_normals():
                 tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
                     radius=p.normal_radius * voxel, max_nn=p.max_nn_normal))
                 tgt.orient_normals_towards_camera_location(np.zeros(3))
-            r = F.icp(src, tgt, pose, p.refine_distance * voxel, p.icp_iterations, point_to_plane=plane)
+            r = ref.run(src, tgt, pose, ref.ratio * voxel)
         return r.pose, r
 
     def _solve(self, src, tgt, d, timer):  # pragma: no cover - abstract
@@ -144,7 +150,7 @@ class ICP(_Classical):
         init = np.eye(4)
         init[:3, 3] = np.asarray(tgt.get_center()) - np.asarray(src.get_center())
         with timer("icp"):
-            r = F.icp(src, tgt, init, p.icp_distance * d, p.icp_iterations)
+            r = icp(src, tgt, init, p.icp_distance * d, p.icp_iterations)
         failed = r.correspondences < 3
         return r.pose, r.fitness, {
             "fitness": float(r.fitness), "inlier_rmse": float(r.inlier_rmse), "diameter": d}, failed
@@ -181,7 +187,7 @@ class FGR(_FeatureMatching):
     name = "fgr"
 
     def _match(self, sd, td, sf, tf, voxel):
-        from ..._o3d import o3d
+        from ..._o3d import o3d  # lazy: Open3D is heavy
 
         p, reg = self.params, o3d.pipelines.registration
         # FGR's tuple test samples from Open3D's global generator: seed it, or the result
@@ -202,7 +208,7 @@ class RANSAC(_FeatureMatching):
         return int(self.params.ransac_n)
 
     def _match(self, sd, td, sf, tf, voxel):
-        from ..._o3d import o3d
+        from ..._o3d import o3d  # lazy: Open3D is heavy
 
         p, reg = self.params, o3d.pipelines.registration
         dist = p.distance * voxel

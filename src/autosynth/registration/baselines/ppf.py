@@ -38,15 +38,16 @@ full overlap and a 60% plane cut each recover the pose (rotation < 2 deg, transl
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ...errors import InputError
 from ...seeding import rng as make_rng
 from ...shapes import check_shape
-from ..base import RegistrationResult, Timer, check_cloud, params_factory, register_method
-from . import features as F
+from ..base import RegistrationResult, Timer, params_factory, register_method
+from .clouds import prepare, target_orientation
+from .parts import Composed, as_float, check_choice, check_count, checked_pair, most_explained
 
 
 # ---------------------------------------------------------------------------- features
@@ -291,8 +292,56 @@ def cluster_poses(poses: np.ndarray, votes: np.ndarray, max_angle_deg: float, ma
 
 
 # ---------------------------------------------------------------------------- method
+class VotingPair(NamedTuple):
+    """A checked (source, target) pair of a voting method with its ``diameter`` (metres),
+    distance ``step`` (metres) and the target's normal orientation ``orient``."""
+
+    source: np.ndarray
+    target: np.ndarray
+    diameter: float
+    step: float
+    orient: str
+
+
 @dataclasses.dataclass
-class PPF:
+class Voting(Composed):
+    """The parameters PPF voting methods share (`PPF`, and OpenCV's `PPFOpenCV`, which mirrors
+    them so that one setting compares the two); see `PPF` for their meaning."""
+
+    dist_ratio: float = 0.05
+    angle_bins: int = 30
+    ref_fraction: float = 0.2
+    normal_ratio: float = 2.0
+    target_normals: str = "auto"
+    cluster_ratio: float = 0.1
+    refine_top: int = 3
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for k in ("dist_ratio", "normal_ratio", "cluster_ratio"):
+            setattr(self, k, as_float(f"{self.name}.{k}", getattr(self, k)))
+        self.ref_fraction = as_float(f"{self.name}.ref_fraction", self.ref_fraction, high=1.0)
+        check_count(f"{self.name}.angle_bins", self.angle_bins, low=4)
+        check_count(f"{self.name}.refine_top", self.refine_top)
+        check_choice(f"{self.name}.target_normals", self.target_normals, ("auto", "camera", "outward"))
+
+    def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
+        """Register ``source`` (model, N x 3) to ``target`` (M x 3), metres (the method's
+        module docstring says how); a degenerate pair fails with the reason."""
+        timer = Timer()
+        src, tgt, why = checked_pair(self.name, source, target)
+        if why:
+            return RegistrationResult.failure(timer, {"reason": why})
+        d = self.verification.object_diameter(src)
+        pair = VotingPair(src, tgt, d, self.dist_ratio * d, target_orientation(self.target_normals, tgt, d))
+        return self._match(pair, timer)
+
+    def _match(self, pair: VotingPair, timer: Timer) -> RegistrationResult:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+@dataclasses.dataclass
+class PPF(Voting):
     """Drost PPF voting + ICP. Lengths are fractions of the source (model) diameter.
 
     Parameters:
@@ -313,67 +362,29 @@ class PPF:
         seed: seed of the reference-point subset.
     """
 
-    diameter: float | None = None
-    dist_ratio: float = 0.05
-    angle_bins: int = 30
-    ref_fraction: float = 0.2
-    normal_ratio: float = 2.0
-    target_normals: str = "auto"
     cluster_angle_deg: float = 24.0
-    cluster_ratio: float = 0.1
-    refine_top: int = 3
     max_model_points: int = 2000
-    icp_ratio: float = 0.03
-    min_score: float = 0.6
-    icp: bool = True
     seed: int = 0
     name: str = "ppf"
 
     def __post_init__(self) -> None:
-        if self.diameter is not None:
-            self.diameter = F.as_float("ppf.diameter", self.diameter)
-        for k in ("dist_ratio", "normal_ratio", "cluster_angle_deg", "cluster_ratio", "icp_ratio"):
-            setattr(self, k, F.as_float(f"ppf.{k}", getattr(self, k)))
-        self.ref_fraction = F.as_float("ppf.ref_fraction", self.ref_fraction, high=1.0)
-        self.min_score = F.as_float("ppf.min_score", self.min_score, low=0.0, low_open=False, high=1.0)
-        if int(self.angle_bins) < 4 or int(self.refine_top) < 1 or int(self.max_model_points) < 3:
-            raise InputError("ppf.angle_bins must be >= 4, ppf.refine_top >= 1 and ppf.max_model_points >= 3")
-        if self.target_normals not in ("auto", "camera", "outward"):
-            raise InputError(f"ppf.target_normals must be auto, camera or outward, got {self.target_normals!r}")
+        super().__post_init__()
+        self.cluster_angle_deg = as_float("ppf.cluster_angle_deg", self.cluster_angle_deg)
+        check_count("ppf.max_model_points", self.max_model_points, low=3)
 
-    def _orient(self, tgt: np.ndarray, d: float) -> str:
-        if self.target_normals != "auto":
-            return self.target_normals
-        c = tgt.mean(axis=0)
-        return "camera" if (tgt[:, 2] > 0).all() and np.linalg.norm(c) > d else "outward"
-
-    def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
-        """Register ``source`` (model, N x 3) to ``target`` (M x 3), metres; see module docstring."""
-        timer = Timer()
-        src = check_cloud(source, "ppf source", min_points=3)
-        tgt = check_cloud(target, "ppf target", min_points=3)
-        why = F.degenerate_pair(src, tgt)
-        if why:
-            return RegistrationResult.failure(timer, {"reason": why})
-        d = self.diameter or F.diameter(src)
-        step = self.dist_ratio * d
-        astep = 2 * np.pi / int(self.angle_bins)
-        orient = self._orient(tgt, d)
+    def _match(self, pair: VotingPair, timer: Timer) -> RegistrationResult:
+        """Vote, cluster, refine and verify on a checked pair (see the module docstring)."""
+        src, tgt, d, step, orient = pair
         with timer("model"):
-            mod = F.prepare(src, step, self.normal_ratio * step, orient="outward", min_distance=step)
-            if len(mod.points) > int(self.max_model_points):
-                keep = np.sort(make_rng(self.seed, "ppf-model").choice(len(mod.points), int(self.max_model_points),
-                                                                        replace=False))
-                mod.points, mod.normals = mod.points[keep], mod.normals[keep]
-            table = build_model(mod.points, mod.normals, step, astep)
+            table, n_model = self._model_table(src, step)
         with timer("scene"):
-            scn = F.prepare(tgt, step, self.normal_ratio * step, orient=orient, min_distance=step)
+            scn = prepare(tgt, step, self.normal_ratio * step, orient=orient, min_distance=step)
             g = make_rng(self.seed, "ppf-refs")
             nref = max(1, int(round(self.ref_fraction * len(scn.points))))
             refs = np.sort(g.choice(len(scn.points), size=min(nref, len(scn.points)), replace=False))
         with timer("vote"):
             poses, votes = vote(table, scn.points, scn.normals, refs, d, int(self.angle_bins))
-        info = {"diameter": d, "model_points": int(len(mod.points)), "scene_points": int(len(scn.points)),
+        info = {"diameter": d, "model_points": n_model, "scene_points": int(len(scn.points)),
                 "references": int(len(refs)), "target_normals": orient}
         if len(poses) == 0:
             info["reason"] = "no model pair matched any scene pair"
@@ -381,19 +392,27 @@ class PPF:
         with timer("cluster"):
             clusters = cluster_poses(poses, votes, self.cluster_angle_deg, self.cluster_ratio * d)
         info.update(clusters=len(clusters), best_votes=clusters[0][0])
-        tol = self.icp_ratio * d
-        best = None
+        tol = self.refinement.ratio * d
+        top = clusters[: int(self.refine_top)]
         with timer("refine"):
-            tgt_pcd = F.prepare(tgt, 0.5 * step, self.normal_ratio * step, orient=orient).pcd if self.icp else None
-            for score, T, size in clusters[: int(self.refine_top)]:
-                if self.icp:
-                    T = F.icp(src, tgt_pcd, T, tol, point_to_plane=True).pose
-                explained = F.explained_fraction(T, src, scn.points, tol)
-                if best is None or explained > best[0]:
-                    best = (explained, T, score, size)
-        explained, T, score, size = best
-        info.update(cluster_votes=score, cluster_size=size)
-        return F.explained_result(timer, T, explained, self.min_score, info)
+            refined = [T for _, T, _ in top]
+            if self.refinement.enabled:
+                tgt_pcd = prepare(tgt, 0.5 * step, self.normal_ratio * step, orient=orient).pcd
+                refined = [self.refinement.run(src, tgt_pcd, T, tol).pose for T in refined]
+            k, explained = most_explained(refined, src, scn.points, tol)
+        info.update(cluster_votes=top[k][0], cluster_size=top[k][2])
+        return self.verification.result(timer, refined[k], explained, info)
+
+    def _model_table(self, src: np.ndarray, step: float) -> tuple[ModelTable, int]:
+        """The hashed pairs of the sampled model (a seeded subset of at most
+        ``max_model_points``) and the number of sampled model points."""
+        mod = prepare(src, step, self.normal_ratio * step, orient="outward", min_distance=step)
+        if len(mod.points) > int(self.max_model_points):
+            keep = np.sort(make_rng(self.seed, "ppf-model").choice(len(mod.points), int(self.max_model_points),
+                                                                    replace=False))
+            mod.points, mod.normals = mod.points[keep], mod.normals[keep]
+        table = build_model(mod.points, mod.normals, step, 2 * np.pi / int(self.angle_bins))
+        return table, int(len(mod.points))
 
 
 @register_method("ppf")

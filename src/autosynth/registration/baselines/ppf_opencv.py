@@ -34,13 +34,16 @@ relative to the scene's own bounding box.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 
 import numpy as np
 
 from ...errors import InputError
 from ...shapes import check_shape
-from ..base import RegistrationResult, Timer, check_cloud, params_factory, register_method
-from . import features as F
+from ..base import RegistrationResult, Timer, params_factory, register_method
+from .clouds import prepare
+from .parts import as_float, check_count, most_explained
+from .ppf import Voting, VotingPair
 
 EXTRA_HINT = ("ppf-opencv needs OpenCV's contrib module ppf_match_3d: install the optional extra "
               "with pip install 'autosynth[opencv]' (package opencv-contrib-python-headless)")
@@ -65,7 +68,7 @@ def bbox_diagonal(points: np.ndarray) -> float:
 
 
 @dataclasses.dataclass
-class PPFOpenCV:
+class PPFOpenCV(Voting):
     """OpenCV PPF3DDetector + ICP. Lengths are fractions of the source (model) diameter.
 
     Parameters (as `autosynth.registration.baselines.ppf.PPF` unless said):
@@ -84,44 +87,22 @@ class PPFOpenCV:
         min_score: explained fraction below which the result is ``failed=True`` (0.6).
     """
 
-    diameter: float | None = None
-    dist_ratio: float = 0.05
-    angle_bins: int = 30
-    ref_fraction: float = 0.2
-    normal_ratio: float = 2.0
-    target_normals: str = "auto"
-    cluster_ratio: float = 0.1
-    refine_top: int = 3
-    icp: bool = True
     icp_iterations: int = 100
     icp_tolerance: float = 0.005
     icp_rejection_scale: float = 2.5
     icp_levels: int = 4
-    icp_ratio: float = 0.03
-    min_score: float = 0.6
     name: str = "ppf-opencv"
 
     def __post_init__(self) -> None:
-        if self.diameter is not None:
-            self.diameter = F.as_float("ppf-opencv.diameter", self.diameter)
-        for k in ("dist_ratio", "normal_ratio", "cluster_ratio", "icp_ratio",
-                  "icp_tolerance", "icp_rejection_scale"):
-            setattr(self, k, F.as_float(f"ppf-opencv.{k}", getattr(self, k)))
-        self.ref_fraction = F.as_float("ppf-opencv.ref_fraction", self.ref_fraction, high=1.0)
-        self.min_score = F.as_float("ppf-opencv.min_score", self.min_score, low=0.0, low_open=False, high=1.0)
-        if int(self.angle_bins) < 4 or int(self.refine_top) < 1:
-            raise InputError("ppf-opencv.angle_bins must be >= 4 and ppf-opencv.refine_top >= 1")
-        if int(self.icp_iterations) < 1 or int(self.icp_levels) < 1:
-            raise InputError("ppf-opencv.icp_iterations and ppf-opencv.icp_levels must be >= 1")
-        if self.target_normals not in ("auto", "camera", "outward"):
-            raise InputError(f"ppf-opencv.target_normals must be auto, camera or outward, got {self.target_normals!r}")
+        super().__post_init__()
+        for k in ("icp_tolerance", "icp_rejection_scale"):
+            setattr(self, k, as_float(f"ppf-opencv.{k}", getattr(self, k)))
+        check_count("ppf-opencv.icp_levels", self.icp_levels)
         self._cv2 = load_cv2()
 
     def _detector(self, model_pc: np.ndarray, rel: float):
         """A trained detector for this model, reused while the same model comes again
         (an evaluation registers many instances of one object)."""
-        import hashlib
-
         key = (hashlib.sha1(model_pc.tobytes()).hexdigest(), float(rel), int(self.angle_bins))
         cache = self.__dict__.setdefault("_trained", {})
         if key not in cache:
@@ -132,40 +113,24 @@ class PPFOpenCV:
             cache[key] = det
         return cache[key]
 
-    def _orient(self, tgt: np.ndarray, d: float) -> str:
-        if self.target_normals != "auto":
-            return self.target_normals
-        return "camera" if (tgt[:, 2] > 0).all() and np.linalg.norm(tgt.mean(axis=0)) > d else "outward"
-
-    def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
-        """Register ``source`` (model, N x 3) to ``target`` (M x 3), metres; see the module docstring."""
-        cv2 = self._cv2
-        timer = Timer()
-        src = check_cloud(source, "ppf-opencv source", min_points=3)
-        tgt = check_cloud(target, "ppf-opencv target", min_points=3)
-        why = F.degenerate_pair(src, tgt)
-        if why:
-            return RegistrationResult.failure(timer, {"reason": why})
-        d = self.diameter or F.diameter(src)
-        step = self.dist_ratio * d
-        orient = self._orient(tgt, d)
+    def _match(self, pair: VotingPair, timer: Timer) -> RegistrationResult:
+        """Vote, cluster, refine and verify on a checked pair (see the module docstring)."""
+        src, tgt, d, step, orient = pair
         with timer("model"):
             # the model is sampled as `ppf` samples it (voxel of one step, thinned to one
             # step): OpenCV's own grid is per axis and finer (846 instead of 318 points on
             # the LM-O ape at 0.05 d), and its training slows down steeply with the count
             # (95 s for those 846 points); its grid then keeps nearly every point
-            mod = F.prepare(src, step, self.normal_ratio * step, orient="outward", min_distance=step)
+            mod = prepare(src, step, self.normal_ratio * step, orient="outward", min_distance=step)
             rel = step / bbox_diagonal(mod.points)
             # OpenCV clusters poses within `rel` in absolute units (setSearchParams is not in
             # the Python binding): work in units where that is cluster_ratio x diameter
             scale = rel / (self.cluster_ratio * d)
-            model_pc = np.ascontiguousarray(np.hstack([scale * mod.points, mod.normals]), dtype=np.float32)
-            det = self._detector(model_pc, rel)
+            det = self._detector(_oriented(scale, mod), rel)
         with timer("scene"):
-            scn = F.prepare(tgt, step, self.normal_ratio * step, orient=orient, min_distance=step)
-            scene_pc = np.ascontiguousarray(np.hstack([scale * scn.points, scn.normals]), dtype=np.float32)
+            scn = prepare(tgt, step, self.normal_ratio * step, orient=orient, min_distance=step)
         with timer("vote"):
-            results = det.match(scene_pc, float(self.ref_fraction),
+            results = det.match(_oriented(scale, scn), float(self.ref_fraction),
                                 min(1.0, step / max(bbox_diagonal(scn.points), 1e-12)))
         info = {"diameter": d, "target_normals": orient, "clusters": len(results)}
         if not results:
@@ -173,28 +138,29 @@ class PPFOpenCV:
             return RegistrationResult.failure(timer, info)
         top = list(results[: int(self.refine_top)])
         info["best_votes"] = float(top[0].numVotes)
-        if self.icp:
+        if self.refinement.enabled:
             with timer("refine"):
-                icp = cv2.ppf_match_3d.ICP(int(self.icp_iterations), float(self.icp_tolerance),
-                                           float(self.icp_rejection_scale), int(self.icp_levels))
-                # on the full clouds (normals as above), not the voting samples
-                full_m = F.prepare(src, 0.0, self.normal_ratio * step, orient="outward")
-                full_s = F.prepare(tgt, 0.0, self.normal_ratio * step, orient=orient)
-                _, top = icp.registerModelToScene(
-                    np.ascontiguousarray(np.hstack([scale * full_m.points, full_m.normals]), dtype=np.float32),
-                    np.ascontiguousarray(np.hstack([scale * full_s.points, full_s.normals]), dtype=np.float32), top)
-        tol = self.icp_ratio * d
-        best = None
+                top = self._refine(src, tgt, orient, step, scale, top)
         with timer("verify"):
-            for k, p in enumerate(top):
-                T = np.asarray(p.pose, dtype=np.float64).copy()
+            poses = [np.asarray(p.pose, dtype=np.float64).copy() for p in top]
+            for T in poses:
                 T[:3, 3] /= scale
-                explained = F.explained_fraction(T, src, scn.points, tol)
-                if best is None or explained > best[0]:
-                    best = (explained, T, float(p.numVotes), k)
-        explained, T, votes, k = best
-        info.update(cluster_votes=votes, cluster_rank=k)
-        return F.explained_result(timer, T, explained, self.min_score, info)
+            k, explained = most_explained(poses, src, scn.points, self.refinement.ratio * d)
+        info.update(cluster_votes=float(top[k].numVotes), cluster_rank=k)
+        return self.verification.result(timer, poses[k], explained, info)
+
+    def _refine(self, src: np.ndarray, tgt: np.ndarray, orient: str, step: float, scale: float, top: list) -> list:
+        """OpenCV's ICP of the poses ``top`` on the full clouds (normals as for voting)."""
+        icp = self._cv2.ppf_match_3d.ICP(self.refinement.iterations, float(self.icp_tolerance),
+                                         float(self.icp_rejection_scale), int(self.icp_levels))
+        full_m = prepare(src, 0.0, self.normal_ratio * step, orient="outward")
+        full_s = prepare(tgt, 0.0, self.normal_ratio * step, orient=orient)
+        return icp.registerModelToScene(_oriented(scale, full_m), _oriented(scale, full_s), top)[1]
+
+
+def _oriented(scale: float, cloud) -> np.ndarray:
+    """OpenCV's oriented cloud (N, 6) float32: ``scale`` x points, then normals, of a `Prepared`."""
+    return np.ascontiguousarray(np.hstack([scale * cloud.points, cloud.normals]), dtype=np.float32)
 
 
 @register_method("ppf-opencv")

@@ -46,8 +46,11 @@ from scipy.spatial import cKDTree
 from ...errors import InputError
 from ...seeding import rng as make_rng
 from ...shapes import check_shape
-from ..base import RegistrationResult, Timer, check_cloud, params_factory, register_method
-from . import features as F
+from ..base import RegistrationResult, Timer, params_factory, register_method
+from .clouds import prepare
+from .measure import diameter, median_spacing
+from .parts import Refinement, Verification, as_float, check_choice, checked_pair
+from .procrustes import kabsch
 
 
 # ---------------------------------------------------------------------------- bases
@@ -339,18 +342,16 @@ class Super4PCS:
     name: str = "super4pcs"
 
     def __post_init__(self) -> None:
-        if self.diameter is not None:
-            self.diameter = F.as_float("super4pcs.diameter", self.diameter)
-        self.overlap = F.as_float("super4pcs.overlap", self.overlap, high=1.0)
-        self.delta_ratio = F.as_float("super4pcs.delta_ratio", self.delta_ratio)
+        self.verification = Verification.parse("super4pcs", self.diameter, self.min_lcp, score_key="min_lcp")
+        self.refinement = Refinement.parse("super4pcs", self.icp)
+        self.overlap = as_float("super4pcs.overlap", self.overlap, high=1.0)
+        self.delta_ratio = as_float("super4pcs.delta_ratio", self.delta_ratio)
         if self.eps_ratio is not None:
-            self.eps_ratio = F.as_float("super4pcs.eps_ratio", self.eps_ratio)
-        self.success_probability = F.as_float("super4pcs.success_probability", self.success_probability, high=0.999999)
-        self.min_lcp = F.as_float("super4pcs.min_lcp", self.min_lcp, low=0.0, low_open=False, high=1.0)
+            self.eps_ratio = as_float("super4pcs.eps_ratio", self.eps_ratio)
+        self.success_probability = as_float("super4pcs.success_probability", self.success_probability, high=0.999999)
         if int(self.sample_size) < 4 or int(self.verify_size) < 4:
             raise InputError("super4pcs.sample_size and verify_size must be at least 4")
-        if self.pair_search not in ("auto", "brute", "grid"):
-            raise InputError(f"super4pcs.pair_search must be auto, brute or grid, got {self.pair_search!r}")
+        check_choice("super4pcs.pair_search", self.pair_search, ("auto", "brute", "grid"))
         if int(self.min_bases) < 1 or int(self.max_bases) < int(self.min_bases):
             raise InputError("super4pcs needs 1 <= min_bases <= max_bases")
 
@@ -363,13 +364,11 @@ class Super4PCS:
     def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
         """Register ``source`` (N, 3) to ``target`` (M, 3), metres; see the module docstring."""
         timer = Timer()
-        src = check_cloud(source, "super4pcs source", min_points=4)
-        tgt = check_cloud(target, "super4pcs target", min_points=4)
-        why = F.degenerate_pair(src, tgt)
+        src, tgt, why = checked_pair("super4pcs", source, target, min_points=4)
         if why:
             return RegistrationResult.failure(timer, {"reason": why})
         g = make_rng(self.seed, "super4pcs")
-        d = self.diameter or F.diameter(src)
+        d = self.verification.object_diameter(src)
         delta = self.delta_ratio * d
         eps = (self.eps_ratio or self.delta_ratio) * d
         with timer("sample"):
@@ -378,8 +377,31 @@ class Super4PCS:
             V = tgt[g.choice(len(tgt), min(len(tgt), int(self.verify_size)), replace=False)]
             tree = cKDTree(src)
             # LCP tolerance: delta, but never below the source's own sampling spacing
-            lcp_tol = max(delta, 2.0 * F.median_spacing(src))
-            base_width = self.overlap * F.diameter(Q)
+            lcp_tol = max(delta, 2.0 * median_spacing(src))
+            base_width = self.overlap * diameter(Q)
+        best_T, best_lcp, n_cand, n_bases = self._search(S, Q, V, tree, lcp_tol, eps, base_width, g, timer)
+        min_lcp = self.verification.min_score
+        info = {"diameter": d, "bases": n_bases, "candidates": int(n_cand), "lcp": float(max(best_lcp, 0.0))}
+        if best_lcp < min_lcp:
+            info["reason"] = f"best LCP {max(best_lcp, 0.0):.3f} below min_lcp {min_lcp}"
+            return RegistrationResult.timed(timer, pose=best_T, score=max(best_lcp, 0.0), failed=True, info=info)
+        T = best_T
+        if self.refinement.enabled:
+            with timer("refine"):
+                tgt_pcd = prepare(tgt, 0.0, max(2.0 * lcp_tol, 0.04 * d), orient="none").pcd
+                T, fit_icp, rmse, _ = self.refinement.run(src, tgt_pcd, T, lcp_tol)
+            info.update(icp_fitness=fit_icp, icp_rmse=rmse)
+        final, _ = self._best_lcp(T[None], V, tree, lcp_tol)
+        info["final_lcp"] = final
+        failed = final < min_lcp
+        if failed:
+            info["reason"] = f"LCP after refinement {final:.3f} below min_lcp {min_lcp}"
+        return RegistrationResult.timed(timer, pose=T, score=final, failed=failed, info=info)
+
+    def _search(self, S: np.ndarray, Q: np.ndarray, V: np.ndarray, tree: cKDTree, lcp_tol: float, eps: float,
+                base_width: float, g: np.random.Generator, timer: Timer) -> tuple[np.ndarray, float, int, int]:
+        """The base loop: ``(best transform, its LCP (-1 when none), candidates, bases)`` over
+        `num_bases` bases of the target sample ``Q`` matched in the source sample ``S``."""
         best_T, best_lcp, n_cand, n_bases = np.eye(4), -1.0, 0, 0
         for _ in range(self.num_bases()):
             with timer("base"):
@@ -394,7 +416,7 @@ class Super4PCS:
                 continue
             n_cand += len(quads)
             with timer("verify"):
-                T = F.kabsch(S[quads], np.broadcast_to(base.points, (len(quads), 4, 3)))
+                T = kabsch(S[quads], np.broadcast_to(base.points, (len(quads), 4, 3)))
                 fit = np.sqrt(np.mean(np.sum((np.einsum("bij,bnj->bni", T[:, :3, :3], S[quads])
                                                   + T[:, None, :3, 3] - base.points) ** 2, -1), -1))
                 T = T[fit <= eps]
@@ -406,22 +428,7 @@ class Super4PCS:
                 best_T, best_lcp = T, lcp
             if best_lcp >= self.terminate_lcp:
                 break
-        info = {"diameter": d, "bases": n_bases, "candidates": int(n_cand), "lcp": float(max(best_lcp, 0.0))}
-        if best_lcp < self.min_lcp:
-            info["reason"] = f"best LCP {max(best_lcp, 0.0):.3f} below min_lcp {self.min_lcp}"
-            return RegistrationResult.timed(timer, pose=best_T, score=max(best_lcp, 0.0), failed=True, info=info)
-        T = best_T
-        if self.icp:
-            with timer("refine"):
-                tgt_pcd = F.prepare(tgt, 0.0, max(2.0 * lcp_tol, 0.04 * d), orient="none").pcd
-                T, fit_icp, rmse, _ = F.icp(src, tgt_pcd, T, lcp_tol, point_to_plane=True)
-            info.update(icp_fitness=fit_icp, icp_rmse=rmse)
-        final, _ = self._best_lcp(T[None], V, tree, lcp_tol)
-        info["final_lcp"] = final
-        failed = final < self.min_lcp
-        if failed:
-            info["reason"] = f"LCP after refinement {final:.3f} below min_lcp {self.min_lcp}"
-        return RegistrationResult.timed(timer, pose=T, score=final, failed=failed, info=info)
+        return best_T, best_lcp, n_cand, n_bases
 
     @staticmethod
     def _lcp(T: np.ndarray, V: np.ndarray, tree: cKDTree, tol: float) -> np.ndarray:

@@ -53,8 +53,12 @@ import numpy as np
 from ...errors import InputError
 from ...seeding import rng as make_rng
 from ...shapes import check_shape
-from ..base import RegistrationResult, Timer, check_cloud, params_factory, register_method
-from . import features as F
+from ..base import RegistrationResult, Timer, params_factory, register_method
+from .clouds import prepare
+from .matching import mutual_nearest, source_nearest
+from .measure import median_spacing
+from .parts import Composed, as_float, check_count, checked_pair, most_explained
+from .procrustes import rotation_from_cross_covariance
 
 
 # ---------------------------------------------------------------------------- stages
@@ -99,15 +103,6 @@ def _bitsets(adj: np.ndarray) -> list[int]:
     """Row i of a boolean adjacency matrix as a Python int bitset."""
     w = np.packbits(adj, axis=1, bitorder="little")
     return [int.from_bytes(row.tobytes(), "little") for row in w]
-
-
-def _bits(x: int) -> list[int]:
-    out = []
-    while x:
-        low = x & -x
-        out.append(low.bit_length() - 1)
-        x ^= low
-    return out
 
 
 def _mcq(adj: list[int], candidates: int, best: list[int], budget: int) -> tuple[list[int], bool]:
@@ -251,7 +246,7 @@ def gnc_tls_rotation(
     it = 0
     R = np.eye(3)
     for it in range(1, max_iterations + 1):
-        R = F.rotation_from_cross_covariance(np.einsum("n,ni,nj->ij", w, a, b))
+        R = rotation_from_cross_covariance(np.einsum("n,ni,nj->ij", w, a, b))
         r2 = np.sum((b - a @ R.T) ** 2, axis=1)
         if it == 1:
             rmax = r2.max() if len(r2) else 0.0
@@ -410,7 +405,7 @@ def solve_correspondences(
 
 # ---------------------------------------------------------------------------- method
 @dataclasses.dataclass
-class Teaser:
+class Teaser(Composed):
     """TEASER++ with FPFH correspondences. Lengths are fractions of the object diameter.
 
     Parameters:
@@ -447,7 +442,6 @@ class Teaser:
         seed: seed for the random subset of rotation TIMs.
     """
 
-    diameter: float | None = None
     voxel_ratio: float = 0.03
     normal_ratio: float = 2.0
     fpfh_ratio: float = 5.0
@@ -460,46 +454,36 @@ class Teaser:
     spacing_floor: float = 0.0
     gnc_factor: float = 1.4
     max_iterations: int = 100
-    icp: bool = True
     icp_ratio: float = 0.02
-    min_score: float = 0.6
     seed: int = 0
     name: str = "teaser"
 
     def __post_init__(self) -> None:
-        if self.diameter is not None:
-            self.diameter = F.as_float("teaser.diameter", self.diameter)
-        for k in ("voxel_ratio", "normal_ratio", "fpfh_ratio", "noise_ratio", "icp_ratio"):
-            setattr(self, k, F.as_float(f"teaser.{k}", getattr(self, k)))
-        self.gnc_factor = F.as_float("teaser.gnc_factor", self.gnc_factor, low=1.0)
-        self.min_score = F.as_float("teaser.min_score", self.min_score, low=0.0, low_open=False, high=1.0)
-        self.rigid_fraction = F.as_float("teaser.rigid_fraction", self.rigid_fraction, high=1.0)
-        self.spacing_floor = F.as_float("teaser.spacing_floor", self.spacing_floor, low=0.0, low_open=False)
-        if int(self.max_cliques) < 1:
-            raise InputError(f"teaser.max_cliques must be at least 1, got {self.max_cliques!r}")
+        super().__post_init__()
+        for k in ("voxel_ratio", "normal_ratio", "fpfh_ratio", "noise_ratio"):
+            setattr(self, k, as_float(f"teaser.{k}", getattr(self, k)))
+        self.gnc_factor = as_float("teaser.gnc_factor", self.gnc_factor, low=1.0)
+        self.rigid_fraction = as_float("teaser.rigid_fraction", self.rigid_fraction, high=1.0)
+        self.spacing_floor = as_float("teaser.spacing_floor", self.spacing_floor, low=0.0, low_open=False)
+        check_count("teaser.max_cliques", self.max_cliques)
         if int(self.max_correspondences) < 3 or int(self.min_inliers) < 3:
             raise InputError("teaser.max_correspondences and teaser.min_inliers must be at least 3")
 
     def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
         """Register ``source`` (N, 3) to ``target`` (M, 3), metres; see the module docstring."""
         timer = Timer()
-        src = check_cloud(source, "teaser source", min_points=3)
-        tgt = check_cloud(target, "teaser target", min_points=3)
-        why = F.degenerate_pair(src, tgt)
+        src, tgt, why = checked_pair("teaser", source, target)
         if why:
             return RegistrationResult.failure(timer, {"reason": why})
         with timer("features"):
-            d = self.diameter or F.diameter(src)
+            d = self.verification.object_diameter(src)
             # never finer than the data: FPFH of a sparse cloud is noise
-            vox = max(self.voxel_ratio * d, self.spacing_floor * F.median_spacing(src))
+            vox = max(self.voxel_ratio * d, self.spacing_floor * median_spacing(src))
             beta = self.noise_ratio / self.voxel_ratio * vox
-            ps = F.prepare(src, vox, self.normal_ratio * vox, self.fpfh_ratio * vox, orient="none")
-            pt = F.prepare(tgt, vox, self.normal_ratio * vox, self.fpfh_ratio * vox, orient="none")
+            ps = prepare(src, vox, self.normal_ratio * vox, self.fpfh_ratio * vox, orient="none")
+            pt = prepare(tgt, vox, self.normal_ratio * vox, self.fpfh_ratio * vox, orient="none")
         with timer("match"):
-            pairs = F.mutual_nearest(ps.fpfh, pt.fpfh) if self.mutual else F.source_nearest(ps.fpfh, pt.fpfh)
-            if len(pairs) > self.max_correspondences:
-                fd = np.linalg.norm(ps.fpfh[pairs[:, 0]] - pt.fpfh[pairs[:, 1]], axis=1)
-                pairs = pairs[np.sort(np.argsort(fd, kind="stable")[: self.max_correspondences])]
+            pairs = self._matches(ps.fpfh, pt.fpfh)
         info = {"diameter": d, "voxel": vox, "noise_bound": beta, "correspondences": int(len(pairs))}
         if len(pairs) < self.min_inliers:
             info["reason"] = f"only {len(pairs)} mutual FPFH correspondences"
@@ -510,7 +494,6 @@ class Teaser:
                 self.gnc_factor, self.max_iterations, seed=self.seed, max_cliques=int(self.max_cliques),
                 rigid_fraction=self.rigid_fraction,
             )
-        tol = max(self.icp_ratio * d, beta)
         # every clique search's solution is a hypothesis; with one search this is plain
         # TEASER++ (+ ICP); with several, the one explaining most of the target wins
         cands = [c for c in sol.candidates if len(c.clique) >= self.min_inliers and len(c.inliers) >= 3]
@@ -519,28 +502,33 @@ class Teaser:
             info["reason"] = (f"maximum clique of {len(sol.clique)} correspondences "
                               f"({len(sol.inliers)} final inliers), {self.min_inliers} needed")
             return RegistrationResult.timed(timer, pose=sol.T, score=len(sol.clique) / max(1, len(pairs)), failed=True, info=info)
-        best = None
-        for c in cands:
-            T = c.T
-            fit = rmse = None
-            if self.icp:
-                with timer("refine"):
-                    T, fit, rmse, _ = F.icp(src, pt.pcd, T, self.icp_ratio * d, point_to_plane=True)
-            with timer("verify"):
-                explained = F.explained_fraction(T, src, pt.points, tol)
-            if best is None or explained > best[0] + 1e-12:
-                best = (explained, T, c, fit, rmse)
-        explained, T, c, fit, rmse = best
+        refined = [c.T for c in cands]
+        if self.refinement.enabled:
+            with timer("refine"):
+                icps = [self.refinement.run(src, pt.pcd, T, self.refinement.ratio * d) for T in refined]
+            refined = [r.pose for r in icps]
+        with timer("verify"):
+            k, explained = most_explained(refined, src, pt.points, max(self.refinement.ratio * d, beta), margin=1e-12)
+        c = cands[k]
         info.update(clique=int(len(c.clique)), inliers=int(len(c.inliers)),
                     gnc_iterations=c.rotation_iterations, clique_exact=c.clique_exact,
                     clique_round=c.round, clique_searches=sol.searches, explained=explained)
-        if fit is not None:
-            info.update(icp_fitness=fit, icp_rmse=rmse)
-        failed = explained < self.min_score
+        if self.refinement.enabled:
+            info.update(icp_fitness=icps[k].fitness, icp_rmse=icps[k].inlier_rmse)
+        failed = explained < self.verification.min_score
         if failed:
-            info["reason"] = f"pose explains {explained:.3f} of the target, min_score {self.min_score}"
+            info["reason"] = f"pose explains {explained:.3f} of the target, min_score {self.verification.min_score}"
         score = len(c.clique) / max(1, len(pairs))
-        return RegistrationResult.timed(timer, pose=T, score=score, failed=failed, info=info)
+        return RegistrationResult.timed(timer, pose=refined[k], score=score, failed=failed, info=info)
+
+    def _matches(self, fs: np.ndarray, ft: np.ndarray) -> np.ndarray:
+        """Putative correspondences (K, 2) of source / target FPFH ``fs`` / ``ft``: mutual or
+        source-nearest, at most ``max_correspondences`` of the lowest descriptor distance."""
+        pairs = mutual_nearest(fs, ft) if self.mutual else source_nearest(fs, ft)
+        if len(pairs) > self.max_correspondences:
+            fd = np.linalg.norm(fs[pairs[:, 0]] - ft[pairs[:, 1]], axis=1)
+            pairs = pairs[np.sort(np.argsort(fd, kind="stable")[: self.max_correspondences])]
+        return pairs
 
 
 @register_method("teaser")

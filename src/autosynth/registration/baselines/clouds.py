@@ -1,0 +1,127 @@
+"""Cloud preparation through Open3D: voxel down-sampling, normals (oriented), FPFH and
+minimum-distance thinning, and the Open3D ``PointCloud`` of an array."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ...errors import InputError
+from ...shapes import check_shape
+
+
+@dataclasses.dataclass
+class Prepared:
+    """A down-sampled cloud with normals (and FPFH when asked).
+
+    Attributes:
+        points: (M, 3) float64 metres.
+        normals: (M, 3) float64 unit normals.
+        fpfh: (M, 33) float64 or None.
+        pcd: the Open3D ``PointCloud`` (points + normals), for ICP.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    fpfh: np.ndarray | None
+    pcd: object
+
+
+def to_pcd(points: np.ndarray, normals: np.ndarray | None = None):
+    """An Open3D ``PointCloud`` of ``points`` (N, 3) (and ``normals`` (N, 3)), float64."""
+    from ..._o3d import o3d  # lazy: Open3D is heavy
+
+    dims = check_shape(points, "N 3", "points")
+    if normals is not None:
+        check_shape(normals, "N 3", "normals", dims)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    if normals is not None:
+        pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+    return pcd
+
+
+def prepare(
+    points: np.ndarray,
+    voxel: float,
+    normal_radius: float,
+    fpfh_radius: float | None = None,
+    orient: str = "outward",
+    viewpoint: np.ndarray | None = None,
+    max_nn: int = 30,
+    min_distance: float = 0.0,
+) -> Prepared:
+    """Voxel down-sample (``voxel`` metres, 0 = keep all), estimate normals, optional FPFH.
+
+    ``min_distance`` > 0 then thins the points (after normals are estimated on the voxel
+    cloud) so that no two are closer than it (`thin`).
+
+    Normal orientation ``orient``: ``"outward"`` (away from the centroid, for a whole
+    model), ``"camera"`` (towards ``viewpoint``, default the origin, for a depth view in
+    the camera frame) or ``"none"``.
+    """
+    check_shape(points, "N 3", "points")
+    from ..._o3d import o3d  # lazy: Open3D is heavy
+
+    pcd = to_pcd(points)
+    if voxel > 0:
+        pcd = pcd.voxel_down_sample(voxel)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=max_nn))
+    pts = np.asarray(pcd.points)
+    nrm = np.asarray(pcd.normals).copy()
+    if orient == "outward":
+        away = pts - pts.mean(axis=0)
+        flip = np.einsum("ij,ij->i", nrm, away) < 0
+        nrm[flip] *= -1
+    elif orient == "camera":
+        vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
+        flip = np.einsum("ij,ij->i", nrm, vp - pts) < 0
+        nrm[flip] *= -1
+    elif orient != "none":
+        raise InputError(f"normal orientation must be outward, camera or none, got {orient!r}")
+    if min_distance > 0:
+        keep = thin(pts, min_distance)
+        pts, nrm = pts[keep], nrm[keep]
+        pcd = to_pcd(pts, nrm)
+    pcd.normals = o3d.utility.Vector3dVector(nrm)
+    feat = None
+    if fpfh_radius is not None:
+        f = o3d.pipelines.registration.compute_fpfh_feature(
+            pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=fpfh_radius, max_nn=100)
+        )
+        feat = np.asarray(f.data).T.copy()
+    return Prepared(pts.copy(), nrm, feat, pcd)
+
+
+def thin(points: np.ndarray, radius: float) -> np.ndarray:
+    """Indices (sorted) of a subset of ``points`` (N, 3) with pairwise distances >= ``radius``.
+
+    Greedy in index order (a point is kept unless an already kept point is closer than
+    ``radius``), so the result is deterministic; every dropped point has a kept one within
+    ``radius``.
+    """
+    check_shape(points, "N 3", "points")
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) == 0 or radius <= 0:
+        return np.arange(len(p))
+    nbrs = cKDTree(p).query_ball_point(p, r=radius * (1 - 1e-9))
+    kept = np.zeros(len(p), dtype=bool)
+    blocked = np.zeros(len(p), dtype=bool)
+    for i in range(len(p)):
+        if not blocked[i]:
+            kept[i] = True
+            blocked[nbrs[i]] = True
+    return np.nonzero(kept)[0]
+
+
+def target_orientation(mode: str, points: np.ndarray, diameter: float) -> str:
+    """Normal orientation (`prepare`'s ``orient``) of a target cloud ``points`` (N, 3): ``mode``
+    itself unless it is ``"auto"``, which is ``"camera"`` when every point has z > 0 and the
+    centroid is farther from the origin than ``diameter`` (a depth view in the camera frame),
+    else ``"outward"`` (a whole object)."""
+    if mode != "auto":
+        return mode
+    check_shape(points, "N 3", "points")
+    c = points.mean(axis=0)
+    return "camera" if (points[:, 2] > 0).all() and np.linalg.norm(c) > diameter else "outward"
