@@ -58,7 +58,8 @@ import numpy as np
 
 from . import seeding
 from .errors import InputError
-from .geometry.render import Camera, backproject
+from .geometry.raycast import ModelRenderer
+from .geometry.render import Camera, backproject, depth_to_dist
 from .io import read_json
 
 MM = 1e-3  # BOP lengths are millimetres
@@ -157,8 +158,6 @@ class ObjectModel:
 
     @functools.cached_property
     def renderer(self):
-        from .geometry.raycast import ModelRenderer
-
         return ModelRenderer(self.vertices, self.faces)
 
     def sample_points(self, n: int, seed: int) -> np.ndarray:
@@ -264,25 +263,19 @@ def read_models_info(path: Path) -> dict[int, dict]:
 
 
 def load_ply_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(vertices (V, 3) float64 in the file's units, faces (F, 3) int64) of a mesh file."""
-    import trimesh
+    """(vertices (V, 3) float64 in the file's units, faces (F, 3) int64) of a mesh file.
 
-    path = Path(path)
-    if not path.exists():
-        raise InputError("object model not found", path)
-    try:
-        mesh = trimesh.load(str(path), force="mesh", process=False)
-    except Exception as e:  # trimesh raises many types on malformed files
-        raise InputError(f"cannot read mesh: {e}", path) from None
-    v = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float64)
-    f = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
-    if v.ndim != 2 or v.shape[0] < 3 or v.shape[1] != 3 or len(f) == 0:
-        raise InputError(f"mesh has no triangles ({len(v)} vertices, {len(f)} faces)", path)
-    if not np.all(np.isfinite(v)):
-        raise InputError("mesh has non-finite vertex coordinates", path)
-    if f.min() < 0 or f.max() >= len(v):
-        raise InputError("mesh faces index missing vertices", path)
-    return v, f
+    Read and validated by the one loader, `autosynth.geometry.meshio.load_object` (not
+    normalised); `InputError` naming the file also when it holds no triangles.
+    """
+    # lazy: meshio imports trimesh (about 2 s), which this module keeps off its own import
+    from .geometry.meshio import load_object
+
+    obj = load_object(path, normalise=False)
+    v = obj.points
+    if obj.mesh is None or len(v) < 3:
+        raise InputError(f"mesh has no triangles ({len(v)} vertices, 0 faces)", obj.path)
+    return v, np.asarray(obj.mesh.faces, dtype=np.int64)
 
 
 def _open_image(path: Path, what: str) -> tuple[np.ndarray, str]:
@@ -548,8 +541,6 @@ class BopDataset:
         pixel it covers is visible where its distance to the camera centre is at most
         `MASK_DELTA_MM` behind the measured distance, or where the depth is missing (0).
         """
-        from .geometry.render import depth_to_dist
-
         cam, _ = self.camera(scene_id, im_id)
         depth = self.depth(scene_id, im_id)
         crop = self.model(gt.obj_id).renderer.render(gt.pose[None], cam)[0]

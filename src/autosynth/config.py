@@ -27,6 +27,7 @@ from typing import Any
 import yaml
 
 from .errors import InputError
+from .io import parse_file
 from .paths import config_dir
 
 PRESETS = ("smoke", "quick", "cpu", "paper")
@@ -42,21 +43,11 @@ def available_presets() -> list[str]:
 
 
 def load_yaml(path: str | Path, what: str = "config file") -> dict[str, Any]:
-    p = Path(path)
-    if not p.exists():
-        raise InputError(f"{what} not found", p)
-    if p.is_dir():
-        raise InputError(f"{what} expected, found a folder", p)
-    try:
-        data = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as e:
-        raise InputError(f"malformed {what}: {e}", p) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read {what}: {e}", p) from None
-    except RecursionError:
-        raise InputError(f"malformed {what}: nested too deeply to read", p) from None
+    """The mapping in the YAML file ``path``; `InputError` naming the file (``what``) when it
+    is missing, a folder, unreadable, malformed or not a mapping."""
+    data = parse_file(path, what, yaml.safe_load, (yaml.YAMLError,))
     if not isinstance(data, dict):
-        raise InputError(f"{what} must hold a mapping at top level, found {type(data).__name__}", p)
+        raise InputError(f"{what} must hold a mapping at top level, found {type(data).__name__}", Path(path))
     return data
 
 

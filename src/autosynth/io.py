@@ -14,7 +14,7 @@ import math
 import os
 import re
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -185,23 +185,37 @@ def sha256_file(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
-    """Read a JSON file, raising `InputError` naming the file when missing or malformed."""
+def parse_file(path: str | os.PathLike, what: str, parse: Callable[[str], Any],
+               errors: tuple[type[Exception], ...] = (), explain: Callable[[Exception], str] = lambda e: f": {e}",
+               encoding: str | None = None) -> Any:
+    """``parse(text)`` of the text file at ``path``, with one `InputError` naming the file for
+    each way opening it fails: ``"{what} not found"``, ``"{what} expected, found a folder"``,
+    ``"cannot read {what}: ..."`` (``encoding`` None = the locale's), and, when ``parse``
+    raises one of ``errors``, ``"malformed {what}"`` + ``explain(error)`` (``": message"``
+    by default), or ``"malformed {what}: nested too deeply to read"`` when it recurses too
+    deep."""
     p = Path(path)
     if not p.exists():
         raise InputError(f"{what} not found", p)
     if p.is_dir():
         raise InputError(f"{what} expected, found a folder", p)
     try:
-        text = p.read_text(encoding="utf-8-sig")  # a byte-order mark (Windows editors write one) is not JSON
+        text = p.read_text(encoding=encoding)
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"cannot read {what}: {e}", p) from None
     try:
-        return json.loads(text)
-    except json.JSONDecodeError as e:
-        raise InputError(f"malformed {what} (line {e.lineno}, column {e.colno}: {e.msg})", p) from None
-    except RecursionError:  # e.g. 10,000 nested arrays: the decoder recurses per level
+        return parse(text)
+    except errors as e:
+        raise InputError(f"malformed {what}{explain(e)}", p) from None
+    except RecursionError:  # e.g. 10,000 nested arrays: the decoders recurse per level
         raise InputError(f"malformed {what}: nested too deeply to read", p) from None
+
+
+def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
+    """Read a JSON file, raising `InputError` naming the file when missing or malformed."""
+    # a byte-order mark (Windows editors write one) is not JSON: utf-8-sig drops it
+    return parse_file(path, what, json.loads, (json.JSONDecodeError,),
+                      lambda e: f" (line {e.lineno}, column {e.colno}: {e.msg})", encoding="utf-8-sig")
 
 
 def provenance(**extra: Any) -> dict[str, Any]:

@@ -39,7 +39,6 @@ from .paths import resolve_data_path
 
 NETS = ("bpnet", "idam")
 SETS = ("searched", "random", "full-range", "designed")
-CLASSICAL = ("icp", "fgr", "ransac", "teaser", "super4pcs", "ppf")
 
 #: rough share of the run's wall time taken by each stage (for the ETA of the stage bar)
 _STAGE_WEIGHTS = {"search": 4.0, "data": 0.3, "train": 6.0, "bop": 0.5, "evaluate": 2.0, "report": 0.2}

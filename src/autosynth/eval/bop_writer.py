@@ -52,10 +52,12 @@ import numpy as np
 from .. import seeding
 from ..bop import MM, load_ply_mesh, read_models_info
 from ..errors import InputError
+from ..geometry.raycast import ModelRenderer
 from ..geometry.render import Camera, render_depth
 from ..geometry.rotations import random_rotation
 from ..geometry.sensor import NoiseModel
 from ..io import dumps_json, provenance, write_text
+from ..paths import resolve_data_path
 
 #: LM / LM-O intrinsics (BOP camera.json), 640 x 480.
 LM_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
@@ -184,8 +186,6 @@ def write_scenes(
     Returns:
         The dataset folder ``out_root/dataset_name``.
     """
-    import trimesh
-
     noise = NoiseModel() if noise is None else noise
     if noise_std_mm is not None:
         noise = dataclasses.replace(noise, depth_std_mm=float(noise_std_mm))
@@ -197,14 +197,7 @@ def write_scenes(
         raise InputError(f"bad scene options: {opt}")
     models_dir = Path(models_dir)
     info = read_models_info(models_dir / "models_info.json")
-    available = [o for o in sorted(info) if (models_dir / f"obj_{o:06d}.ply").exists()]
-    if obj_ids:
-        missing = [o for o in obj_ids if o not in available]
-        if missing:
-            raise InputError(f"objects {missing} have no mesh here; available: {available}", models_dir)
-        available = list(obj_ids)
-    if not available:
-        raise InputError("no object meshes (obj_XXXXXX.ply listed in models_info.json) found", models_dir)
+    available = _scene_objects(models_dir, info, obj_ids)
     check_split_name(split)
     dest = Path(out_root) / dataset_name
     if dest.exists():
@@ -212,10 +205,7 @@ def write_scenes(
         if (dest / split).exists() and not overwrite:
             raise InputError(f"split folder {split!r} exists (pass overwrite / --overwrite)", dest / split)
     Path(out_root).mkdir(parents=True, exist_ok=True)
-    meshes = {}
-    for o in available:
-        v, f = load_ply_mesh(models_dir / f"obj_{o:06d}.ply")
-        meshes[o] = trimesh.Trimesh(v * MM, f, process=False)
+    meshes = _load_meshes(models_dir, available)
     prov = provenance(
         kind="bop_scenes", seed=seed, split=split, models_dir=str(models_dir), obj_ids=available,
         num_scenes=num_scenes, images_per_scene=images_per_scene, noise=noise.to_dict(),
@@ -231,22 +221,54 @@ def write_scenes(
         targets = _write_split(split_dir, split, available, info, meshes, num_scenes, images_per_scene, seed,
                                noise, camera, opt, progress)
         (split_dir / "autosynth_provenance.json").write_text(dumps_json(prov) + "\n")
-        if new_dataset:
-            (tmp / "autosynth_provenance.json").write_text(dumps_json(prov) + "\n")
-            if split == "test":
-                (tmp / "test_targets_bop19.json").write_text(json.dumps(targets, indent=1) + "\n")
-            os.replace(tmp, dest)
-        else:
-            old = dest / split
-            if old.exists():
-                shutil.rmtree(old)
-            os.replace(tmp, old)
-            if split == "test":
-                write_text(dest / "test_targets_bop19.json", json.dumps(targets, indent=1) + "\n")
+        _publish(tmp, dest, split, new_dataset, prov, targets)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return dest
+
+
+def _scene_objects(models_dir: Path, info: dict, obj_ids: list[int] | None) -> list[int]:
+    """The objects to place: ``obj_ids`` (each must have a mesh), default every object of
+    ``models_info.json`` with an ``obj_XXXXXX.ply``; `InputError` when there is none."""
+    available = [o for o in sorted(info) if (models_dir / f"obj_{o:06d}.ply").exists()]
+    if obj_ids:
+        missing = [o for o in obj_ids if o not in available]
+        if missing:
+            raise InputError(f"objects {missing} have no mesh here; available: {available}", models_dir)
+        available = list(obj_ids)
+    if not available:
+        raise InputError("no object meshes (obj_XXXXXX.ply listed in models_info.json) found", models_dir)
+    return available
+
+
+def _load_meshes(models_dir: Path, available: list[int]) -> dict:
+    """``{obj_id: trimesh.Trimesh}`` of the object meshes, in metres."""
+    import trimesh
+
+    meshes = {}
+    for o in available:
+        v, f = load_ply_mesh(models_dir / f"obj_{o:06d}.ply")
+        meshes[o] = trimesh.Trimesh(v * MM, f, process=False)
+    return meshes
+
+
+def _publish(tmp: Path, dest: Path, split: str, new_dataset: bool, prov: dict, targets: list) -> None:
+    """Move the staged folder ``tmp`` into place: the whole dataset ``dest`` when it is new
+    (with its provenance and, for ``test``, ``test_targets_bop19.json``), else its split
+    folder, replacing an old one."""
+    if new_dataset:
+        (tmp / "autosynth_provenance.json").write_text(dumps_json(prov) + "\n")
+        if split == "test":
+            (tmp / "test_targets_bop19.json").write_text(json.dumps(targets, indent=1) + "\n")
+        os.replace(tmp, dest)
+    else:
+        old = dest / split
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(tmp, old)
+        if split == "test":
+            write_text(dest / "test_targets_bop19.json", json.dumps(targets, indent=1) + "\n")
 
 
 #: a split folder name: lower-case letters, digits, underscores (test, train_pbr, ...)
@@ -294,8 +316,6 @@ def _write_split(split_dir, split, available, info, meshes, num_scenes, images_p
                  progress):
     """The scene folders of one split; returns the BOP'19 targets (instances visible enough)."""
     import trimesh
-
-    from ..geometry.raycast import ModelRenderer
 
     K = camera.K
     keys = () if split == "test" else (split,)  # test keeps its historical streams; other splits their own
@@ -392,6 +412,7 @@ def models_from_meshes(mesh_dir: str | os.PathLike, out_dir: str | os.PathLike, 
     from scipy.spatial import ConvexHull
     from scipy.spatial.distance import pdist
 
+    # lazy: pairs.meshes imports trimesh (about 2 s) through geometry.meshio
     from ..registration.pairs.meshes import load_mesh_file, mesh_files
 
     files = mesh_files(mesh_dir)
@@ -455,8 +476,6 @@ def render_from_config(cfg: dict, out_root, models=None, dataset=None, scenes=No
     ``occluders``, ``table``, ``depth_scale``, ``min_visib_fract``, ``noise_std_mm``,
     ``edge_dropout``, ``dropout``.
     """
-    from ..paths import resolve_data_path
-
     check_split_name(split)
     rc = dict(cfg.get("eval", {}).get("render", {}) or {})
     folders = [Path(models)] if models is not None else [resolve_data_path(p) for p in rc.get("objects", [])]
@@ -498,8 +517,6 @@ def render_from_config(cfg: dict, out_root, models=None, dataset=None, scenes=No
 
 def evaluation_model_folders(cfg: dict) -> list[Path]:
     """The object folders a preset evaluates on (``eval.render.objects`` and ``pipeline.render``)."""
-    from ..paths import resolve_data_path
-
     folders = list((cfg.get("eval", {}).get("render", {}) or {}).get("objects", []) or [])
     folders += list(((cfg.get("pipeline", {}) or {}).get("render", {}) or {}).values())
     return [resolve_data_path(f).resolve() for f in folders if f]
@@ -512,8 +529,6 @@ def validation_scene_renderer(cfg: dict, seed: int, progress: bool = True):
     the preset's ``eval.render`` sensor into ``FOLDER/val/test`` (once; a resumed run reuses
     them) and returns ``bop:FOLDER/val/test``. Validation objects must not be evaluation
     objects: a ``val_data`` that is one of the preset's evaluation model folders is refused."""
-    from ..paths import resolve_data_path
-
     tc = (cfg.get("registration", {}) or {}).get("train", {}) or {}
 
     def render(folder: Path, val_data) -> str:

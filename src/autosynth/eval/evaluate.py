@@ -31,8 +31,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ..bop import BopDataset, GroundTruth, Instance
+from ..device import available_cores, set_threads
 from ..errors import InputError
 from ..io import check_writable, provenance
+from ..registration.base import available_methods
 from ..runfolder import owned_folder
 from .results_csv import Estimate, read_results_csv
 from .run import eval_config, method_kwargs, method_label, run_registration
@@ -83,6 +85,44 @@ def evaluate(
 
 def _evaluate(methods, bop_root, dataset, split, out, max_instances, config, seed, progress) -> dict:
     """`evaluate` once the report folder is locked and checked."""
+    ecfg, seed, labels, csv_inputs = _check_methods(methods, max_instances, config, seed)
+    ds = BopDataset(bop_root, dataset, split, model_points=int(ecfg.get("model_points", 2048)),
+                    max_observed=int(ecfg.get("observed_points", 2048)), seed=seed,
+                    targets=str(ecfg.get("targets", "auto")), masks=str(ecfg.get("masks", "file")))
+    if out is not None:
+        check_writable(out.parent / f".{out.name}.probe")  # the report is staged in the parent, beside it
+    inst_count = {(s, im, o): n for s, im, o, n in ds.targets}
+    limit = int(max_instances or 0)
+    selected, count = _select(ds, limit)
+    reg_specs = [(spec, lab) for spec, lab in zip(methods, labels) if not spec.startswith("file:")]
+    bar = _Bar(progress, count * len(reg_specs) + count + len(selected))
+    with bar:
+        instances, n_obs = _load_instances(ds, selected, bar, count, bool(reg_specs))
+        estimates = _csv_estimates(csv_inputs, ds, selected, methods, labels, dataset)
+        skipped: dict[str, list[dict]] = {lab: [] for lab in labels}
+        t_methods = _register_all(reg_specs, instances, ecfg, count, bar, estimates, skipped)
+        estimates = {lab: estimates[lab] for lab in labels}  # the order the methods were given in
+        t0 = time.perf_counter()
+        summary, rows, curves = score(ds, selected, estimates, inst_count, n_obs,
+                                      delta=float(ecfg.get("vsd_delta_mm", 15.0)) * 1e-3,
+                                      on_image=lambda: bar.step("scoring"))
+        t_score = time.perf_counter() - t0
+    prov = provenance(methods=list(methods), labels=labels, seed=seed, eval_config=ecfg,
+                      bop_root=str(bop_root), dataset=dataset, split=split, max_instances=limit or None)
+    result = {spec: {**summary[lab], "label": lab, "skipped": len(skipped[lab]), "dataset": dataset, "split": split,
+                     "provenance": prov}
+              for spec, lab in zip(methods, labels)}
+    meta = {"dataset": dataset, "split": split, "bop_root": str(bop_root), "instances": count,
+            "labels": dict(zip(methods, labels)), "skipped": skipped,
+            "timing": {"registration_s": t_methods, "scoring_s": t_score}, "provenance": prov}
+    if out is not None:
+        write_report(out, dataset, split, estimates, summary, rows, curves, meta, result)
+    return result
+
+
+def _check_methods(methods, max_instances, config, seed) -> tuple[dict, int, list[str], dict[str, list[Estimate]]]:
+    """``(eval config, seed, labels, {label: estimates read from its file:CSV})`` of the
+    arguments, `InputError` on a bad count, no method, repeated names or an unknown method."""
     if max_instances is not None and int(max_instances) < 0:
         raise InputError(f"--max-instances must be >= 0 (0 = all), got {max_instances}")
     if not methods:
@@ -96,21 +136,16 @@ def _evaluate(methods, bop_root, dataset, split, out, max_instances, config, see
     for spec, lab in zip(methods, labels):
         if spec.startswith("file:"):
             csv_inputs[lab] = read_results_csv(spec[5:])
-        else:
-            from ..registration.base import available_methods
+        elif spec.partition(":")[0] not in available_methods():
+            raise InputError(f"unknown method {spec!r}; valid: {', '.join(available_methods())}, file:POSES.csv")
+    return ecfg, seed, labels, csv_inputs
 
-            if spec.partition(":")[0] not in available_methods():
-                raise InputError(f"unknown method {spec!r}; valid: {', '.join(available_methods())}, file:POSES.csv")
-    root = bop_root
-    ds = BopDataset(root, dataset, split, model_points=int(ecfg.get("model_points", 2048)),
-                    max_observed=int(ecfg.get("observed_points", 2048)), seed=seed,
-                    targets=str(ecfg.get("targets", "auto")), masks=str(ecfg.get("masks", "file")))
-    if out is not None:
-        check_writable(out.parent / f".{out.name}.probe")  # the report is staged in the parent, beside it
-    inst_count = {(s, im, o): n for s, im, o, n in ds.targets}
+
+def _select(ds: BopDataset, limit: int) -> tuple[dict[tuple[int, int], list[GroundTruth]], int]:
+    """The target instances to score, ``{(scene_id, im_id): [GroundTruth, ...]}``, and their
+    count: the first ``limit`` (0 = all) by scene, image and GT index."""
     selected: dict[tuple[int, int], list[GroundTruth]] = {}
     count = 0
-    limit = int(max_instances or 0)
     for s, im in ds.images():
         for g in ds.target_gts(s, im):
             if limit and count >= limit:
@@ -119,66 +154,66 @@ def _evaluate(methods, bop_root, dataset, split, out, max_instances, config, see
             count += 1
     if count == 0:
         raise InputError("no target instances to evaluate", ds.split_dir)
-    reg_specs = [(spec, lab) for spec, lab in zip(methods, labels) if not spec.startswith("file:")]
-    steps = count * len(reg_specs) + count + len(selected)
-    bar = _Bar(progress, steps)
+    return selected, count
+
+
+def _load_instances(ds: BopDataset, selected, bar: _Bar, count: int, needed: bool
+                    ) -> tuple[list[Instance], dict[tuple[int, int, int], int]]:
+    """The selected instances (source and observed target clouds) and their observed point
+    counts; none when no method registers (``needed`` False: CSV inputs only)."""
     instances: list[Instance] = []
     n_obs = {}
-    with bar:
-        if reg_specs:
-            for (s, im), gts in sorted(selected.items()):
-                for g in gts:
-                    inst = ds.instance(s, im, g)
-                    instances.append(inst)
-                    n_obs[(s, im, g.gt_id)] = len(inst.observed)
-                    bar.step("loading instances")
-        else:
+    if not needed:
+        bar.advance(count)
+        return instances, n_obs
+    for (s, im), gts in sorted(selected.items()):
+        for g in gts:
+            inst = ds.instance(s, im, g)
+            instances.append(inst)
+            n_obs[(s, im, g.gt_id)] = len(inst.observed)
+            bar.step("loading instances")
+    return instances, n_obs
+
+
+def _csv_estimates(csv_inputs, ds: BopDataset, selected, methods, labels, dataset: str) -> dict[str, list[Estimate]]:
+    """The rows of each results CSV on the selected images; rows naming objects the dataset
+    does not have are left out with one warning."""
+    estimates: dict[str, list[Estimate]] = {}
+    keys = {(s, im) for s, im in selected}
+    for lab in csv_inputs:
+        known = [e for e in csv_inputs[lab] if e.obj_id in ds.models_info]
+        unknown = [e for e in csv_inputs[lab] if e.obj_id not in ds.models_info]
+        if unknown:  # the toolkit cannot score them either: said, not silently dropped
+            first = unknown[0]
+            ids = sorted({e.obj_id for e in unknown})
+            warnings.warn(f"{methods[labels.index(lab)][5:]}: {len(unknown)} row(s) name objects that {dataset} "
+                          f"does not have (obj_id {', '.join(map(str, ids[:10]))}{', ...' if len(ids) > 10 else ''}; "
+                          f"first on line {first.line}); they are left out", stacklevel=3)
+        estimates[lab] = [e for e in known if (e.scene_id, e.im_id) in keys]
+    return estimates
+
+
+def _register_all(reg_specs, instances, ecfg: dict, count: int, bar: _Bar, estimates: dict, skipped: dict
+                  ) -> dict[str, float]:
+    """Run every registering method on ``instances`` (in worker processes when
+    ``eval.workers`` asks), filling ``estimates`` and ``skipped`` per label; returns the
+    seconds each method took."""
+    t_methods = {}
+    workers = eval_workers(ecfg, len(reg_specs))
+    if workers > 1:
+        for lab, done, secs in _register_in_workers(reg_specs, instances, ecfg, workers):
+            estimates[lab], t_methods[lab] = done.estimates, secs
+            skipped[lab] = [dataclasses.asdict(k) for k in done.skipped]
             bar.advance(count)
-        estimates: dict[str, list[Estimate]] = {}
-        skipped: dict[str, list[dict]] = {lab: [] for lab in labels}
-        t_methods = {}
-        keys = {(s, im) for s, im in selected}
-        for lab in csv_inputs:
-            known = [e for e in csv_inputs[lab] if e.obj_id in ds.models_info]
-            unknown = [e for e in csv_inputs[lab] if e.obj_id not in ds.models_info]
-            if unknown:  # the toolkit cannot score them either: said, not silently dropped
-                first = unknown[0]
-                ids = sorted({e.obj_id for e in unknown})
-                warnings.warn(f"{methods[labels.index(lab)][5:]}: {len(unknown)} row(s) name objects that {dataset} "
-                              f"does not have (obj_id {', '.join(map(str, ids[:10]))}{', ...' if len(ids) > 10 else ''}; "
-                              f"first on line {first.line}); they are left out", stacklevel=2)
-            estimates[lab] = [e for e in known if (e.scene_id, e.im_id) in keys]
-        workers = eval_workers(ecfg, len(reg_specs))
-        if workers > 1:
-            for lab, done, secs in _register_in_workers(reg_specs, instances, ecfg, workers):
-                estimates[lab], t_methods[lab] = done.estimates, secs
-                skipped[lab] = [dataclasses.asdict(k) for k in done.skipped]
-                bar.advance(count)
-        else:
-            for spec, lab in reg_specs:
-                t0 = time.perf_counter()
-                done = run_registration(spec, instances, method_kwargs(spec, ecfg),
-                                        on_step=lambda lab=lab: bar.step(f"registering: {lab}"))
-                estimates[lab] = done.estimates
-                skipped[lab] = [dataclasses.asdict(k) for k in done.skipped]
-                t_methods[lab] = time.perf_counter() - t0
-        estimates = {lab: estimates[lab] for lab in labels}  # the order the methods were given in
-        t0 = time.perf_counter()
-        summary, rows, curves = score(ds, selected, estimates, inst_count, n_obs,
-                                      delta=float(ecfg.get("vsd_delta_mm", 15.0)) * 1e-3,
-                                      on_image=lambda: bar.step("scoring"))
-        t_score = time.perf_counter() - t0
-    prov = provenance(methods=list(methods), labels=labels, seed=seed, eval_config=ecfg,
-                      bop_root=str(root), dataset=dataset, split=split, max_instances=limit or None)
-    result = {spec: {**summary[lab], "label": lab, "skipped": len(skipped[lab]), "dataset": dataset, "split": split,
-                     "provenance": prov}
-              for spec, lab in zip(methods, labels)}
-    meta = {"dataset": dataset, "split": split, "bop_root": str(root), "instances": count,
-            "labels": dict(zip(methods, labels)), "skipped": skipped,
-            "timing": {"registration_s": t_methods, "scoring_s": t_score}, "provenance": prov}
-    if out is not None:
-        write_report(out, dataset, split, estimates, summary, rows, curves, meta, result)
-    return result
+    else:
+        for spec, lab in reg_specs:
+            t0 = time.perf_counter()
+            done = run_registration(spec, instances, method_kwargs(spec, ecfg),
+                                    on_step=lambda lab=lab: bar.step(f"registering: {lab}"))
+            estimates[lab] = done.estimates
+            skipped[lab] = [dataclasses.asdict(k) for k in done.skipped]
+            t_methods[lab] = time.perf_counter() - t0
+    return t_methods
 
 
 def eval_workers(ecfg: dict, n_methods: int) -> int:
@@ -187,15 +222,11 @@ def eval_workers(ecfg: dict, n_methods: int) -> int:
     w = int(ecfg.get("workers", 1) or 0)
     if w < 0:
         raise InputError(f"eval.workers must be >= 0, got {w}")
-    from ..device import available_cores
-
     return max(1, min(w or available_cores(), n_methods))
 
 
 def _worker_init(threads: int) -> None:
     import signal
-
-    from ..device import set_threads
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the parent, which terminates the pool
     set_threads(threads)
@@ -213,8 +244,6 @@ def _register_in_workers(reg_specs, instances, ecfg, workers: int):
     spawned processes (torch threads: the cores shared out). An interrupt or error
     terminates the pool."""
     import multiprocessing as mp
-
-    from ..device import available_cores
 
     tasks = [(spec, instances, method_kwargs(spec, ecfg)) for spec, _ in reg_specs]
     with mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(max(1, available_cores() // workers),)) as pool:

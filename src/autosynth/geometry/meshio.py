@@ -18,6 +18,7 @@ import numpy as np
 import trimesh
 
 from ..errors import InputError
+from ..paths import resolve_data_path
 from .sampling import normalise_unit_sphere as _normalise
 
 MESH_EXTS = (".ply", ".obj", ".off", ".stl")
@@ -167,7 +168,7 @@ def _load_mesh_or_ply_cloud(p: Path):
 
 
 def _load_pcd(p: Path) -> np.ndarray:
-    from .._o3d import o3d
+    from .._o3d import o3d  # lazy: Open3D is heavy
 
     head = p.read_bytes()[:11]
     if not head.startswith(b"#") and not head.startswith(b"VERSION") and not head.startswith(b"FIELDS"):
@@ -177,7 +178,7 @@ def _load_pcd(p: Path) -> np.ndarray:
 
 
 def _load_pts(p: Path) -> np.ndarray:
-    from .._o3d import o3d
+    from .._o3d import o3d  # lazy: Open3D is heavy
 
     return np.asarray(o3d.io.read_point_cloud(str(p), format="pts").points, dtype=float)
 
@@ -241,8 +242,6 @@ def load_object(path: str | os.PathLike, normalise: bool = True) -> LoadedObject
         InputError: missing/unreadable/corrupt file, unknown extension, no points, NaN or
             inf coordinates, all points equal.
     """
-    from ..paths import resolve_data_path
-
     p = resolve_data_path(path)
     check_input_file(p, "object file")
     ext = p.suffix.lower()

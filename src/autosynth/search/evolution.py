@@ -72,7 +72,7 @@ contestant loses. When no individual is left to breed from, a random policy is d
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -458,11 +458,7 @@ class Evolution:
         if self.next_trial or self.pending:
             raise RuntimeError("replay needs a fresh object")
         seen: set[int] = set()
-        for r in records:
-            t = int(r["trial"])
-            if t in seen:
-                raise ValueError(f"trial {t} appears twice in the journal")
-            seen.add(t)
+        for t, r in journal_trials(records, seen):
             kind = r["kind"]
             labels = self.space.check(r["labels"])
             pair = tuple(r["tournament"]) if r.get("tournament") else None
@@ -512,6 +508,17 @@ class Evolution:
         for tour in self.open.values():
             tour.unasked = [m for m in tour.pair if m in tour.waiting and m in self.members]
             tour.waiting = set(tour.unasked)
+
+
+def journal_trials(records: Iterable[dict[str, Any]], seen: set[int]) -> Iterator[tuple[int, dict[str, Any]]]:
+    """Journal ``records`` in order as ``(trial number, record)``, each trial number added to
+    ``seen``; `ValueError` when a trial number appears twice (a strategy's ``replay``)."""
+    for r in records:
+        t = int(r["trial"])
+        if t in seen:
+            raise ValueError(f"trial {t} appears twice in the journal")
+        seen.add(t)
+        yield t, r
 
 
 def check_rungs(rungs: Sequence[int] | None, eta: int = 3) -> tuple[int, ...]:

@@ -20,7 +20,7 @@ from typing import Any
 
 from .. import seeding
 from ..errors import InputError
-from .evolution import REMOVALS, Evolution, Job, Member, _finite, as_label_space, check_rungs
+from .evolution import REMOVALS, Evolution, Job, Member, _finite, as_label_space, check_rungs, journal_trials
 
 
 class _Independent:
@@ -72,11 +72,7 @@ class _Independent:
 
     def replay(self, records: Iterable[dict[str, Any]]) -> None:
         seen: set[int] = set()
-        for r in records:
-            t = int(r["trial"])
-            if t in seen:
-                raise ValueError(f"trial {t} appears twice in the journal")
-            seen.add(t)
+        for t, r in journal_trials(records, seen):
             labels = self.space.check(r["labels"])
             self.history[t] = Member(t, labels, None, _finite(r.get("fitness")), True)
             self.told += 1
