@@ -339,10 +339,11 @@ def main(argv=None) -> int:
             # surrogate
             from autosynth import seeding
             from autosynth.config import load_preset
+            from autosynth.policy import Policy
             from autosynth.synth import generate_points
 
             cfg = load_preset(args.surrogate_preset)
-            d_syn = generate_points(POLICY, int(cfg["fitness"]["num_shapes"]), int(cfg["surrogate"]["points"]),
+            d_syn = generate_points(Policy.from_labels(POLICY), int(cfg["fitness"]["num_shapes"]), int(cfg["surrogate"]["points"]),
                                     seeding.derive_int(0, "fitness", "dsyn"))
             np.save(t / "d_syn.npy", d_syn)
             for w in workers.values():

@@ -33,7 +33,11 @@ from typing import Any
 
 import numpy as np
 
+from .config import load_yaml
 from .errors import InputError
+from .geometry.primitives import available_primitives
+from .io import read_json, write_json
+from .paths import resolve_data_path
 
 #: the eleven operations, in canonical order (also the order of ``--labels``)
 OPS: tuple[str, ...] = (
@@ -153,8 +157,6 @@ class SearchSpace:
         _validate_table(ops, path, partial=True)
         table.update({k: tuple(float(x) for x in v) for k, v in ops.items()})
         prims = tuple(d.get("primitives", DEFAULT_PRIMITIVES))
-        from .geometry.primitives import available_primitives
-
         bad = [p for p in prims if p not in available_primitives()]
         if bad:
             raise InputError(
@@ -172,8 +174,6 @@ class SearchSpace:
     def from_yaml(cls, path: str | os.PathLike) -> SearchSpace:
         """Load a table from YAML: ``{ops: {rotation: [9 values], ...}, primitives: [...],
         truncation_depth: [lo, hi]}``; operations left out keep the built-in values."""
-        from .config import load_yaml
-
         return cls.from_dict(load_yaml(path, "search-space file"), path)
 
     @classmethod
@@ -274,13 +274,9 @@ class Policy:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> Policy:
-        from .io import read_json
-
         return cls.from_dict(read_json(path, "policy file"), path)
 
     def save(self, path: str | os.PathLike) -> Path:
-        from .io import write_json
-
         return write_json(path, self.to_dict())
 
     def to_json(self) -> str:
@@ -315,7 +311,9 @@ class Policy:
 
 
 def as_policy(p: Policy | Mapping[str, Any] | str | Sequence[int]) -> Policy:
-    """Accept a `Policy`, a ``{op: label}`` dict, a ``"l1,...,l11"`` string or 11 ints."""
+    """Parse a policy where it enters (a fitness function's argument, a config or journal
+    value): a `Policy`, a ``{op: label}`` dict, a ``"l1,...,l11"`` string or 11 ints.
+    Everything past that boundary (`autosynth.synth`) takes the `Policy`."""
     if isinstance(p, Policy):
         return p
     if isinstance(p, Mapping):
@@ -325,7 +323,5 @@ def as_policy(p: Policy | Mapping[str, Any] | str | Sequence[int]) -> Policy:
 
 def space_from_config(cfg: Mapping[str, Any]) -> SearchSpace:
     """The search space a config names (``synth.space``: a YAML path), else the built-in one."""
-    from .paths import resolve_data_path
-
     path = (cfg.get("synth") or {}).get("space")
     return SearchSpace.from_yaml(resolve_data_path(path)) if path else SearchSpace.default()

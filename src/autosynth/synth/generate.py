@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator, Mapping
+import multiprocessing as mp
+import pickle
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 
@@ -14,10 +16,11 @@ import trimesh
 from .. import seeding
 from ..errors import InputError
 from ..geometry.compose import UNIONS
-from ..policy import Policy, SearchSpace, as_policy
+from ..geometry.primitives import install_primitives, user_primitive_entries
+from ..policy import Policy, SearchSpace
 from .mesh import build_mesh
 from .points import sample_points
-from .spec import sample_shape_spec
+from .spec import require_policy, sample_shape_spec
 
 
 @dataclass
@@ -38,9 +41,9 @@ def _generate_range(policy: Policy, start: int, stop: int, points: int, seed: in
         r = seeding.rng(seed, i)
         spec = sample_shape_spec(policy, r, space)
         if normals:
-            P[k], N[k] = sample_points(spec, points, r, normals=True, union=union, _trusted=True)
+            P[k], N[k] = sample_points(spec, points, r, normals=True, union=union)
         else:
-            P[k] = sample_points(spec, points, r, union=union, _trusted=True)
+            P[k] = sample_points(spec, points, r, union=union)
         specs.append(json.dumps(spec, separators=(",", ":")))
     return start, P, N, specs
 
@@ -48,11 +51,6 @@ def _generate_range(policy: Policy, start: int, stop: int, points: int, seed: in
 def _pool(workers: int, space: SearchSpace | None) -> ProcessPoolExecutor:
     """Worker processes (forkserver where available, else spawn); primitives a user
     registered in this process are re-registered in each worker."""
-    import multiprocessing as mp
-    import pickle
-
-    from ..geometry.primitives import install_primitives, user_primitive_entries
-
     methods = mp.get_all_start_methods()
     if "forkserver" in methods:
         ctx = mp.get_context("forkserver")
@@ -71,7 +69,7 @@ def _pool(workers: int, space: SearchSpace | None) -> ProcessPoolExecutor:
                                initargs=(entries,))
 
 
-def generate_dataset(policy: Policy | Mapping[str, int] | str, num_shapes: int, points: int, seed: int,
+def generate_dataset(policy: Policy, num_shapes: int, points: int, seed: int,
                      workers: int = 1, space: SearchSpace | None = None, normals: bool = False,
                      union: str = "fast", progress: bool = False) -> SynthData:
     """Generate D_syn(P): ``num_shapes`` shapes of ``points`` points each.
@@ -80,10 +78,11 @@ def generate_dataset(policy: Policy | Mapping[str, int] | str, num_shapes: int, 
     points), so the arrays are byte-identical for any ``workers``.
 
     Args:
+        policy: the policy, a `Policy` (parsed where it enters; see `synth.spec.require_policy`).
         workers: processes (1 = in this process).
         progress: show a rich progress bar.
     """
-    policy = as_policy(policy)
+    require_policy(policy)
     num_shapes, points, workers = int(num_shapes), int(points), int(workers)
     if num_shapes < 1:
         raise InputError(f"number of shapes must be >= 1, got {num_shapes}")
@@ -145,7 +144,7 @@ class _progress:
         return False
 
 
-def generate_points(policy: Policy | Mapping[str, int] | str, num_shapes: int, points: int, seed: int,
+def generate_points(policy: Policy, num_shapes: int, points: int, seed: int,
                     workers: int = 1, space: SearchSpace | None = None, normals: bool = False,
                     union: str = "fast", progress: bool = False):
     """D_syn(P) as arrays: ``(N, P, 3) float32`` points, or ``(points, normals)`` when ``normals``.
@@ -157,13 +156,13 @@ def generate_points(policy: Policy | Mapping[str, int] | str, num_shapes: int, p
     return (d.points, d.normals) if normals else d.points
 
 
-def generate_meshes(policy: Policy | Mapping[str, int] | str, num_shapes: int, seed: int,
+def generate_meshes(policy: Policy, num_shapes: int, seed: int,
                     space: SearchSpace | None = None, union: str = "fast") -> Iterator[trimesh.Trimesh]:
     """Meshes of the shapes of D_syn(P) with the same ``seed``: mesh ``i`` is shape ``i``.
 
     Yields normalised `trimesh.Trimesh` objects (spec in ``metadata["autosynth_spec"]``).
     """
-    policy = as_policy(policy)
+    require_policy(policy)
     for i in range(int(num_shapes)):
         yield build_mesh(sample_shape_spec(policy, seeding.rng(seed, i), space), union=union)
 

@@ -12,7 +12,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import trimesh
 
+from .. import __version__
 from ..errors import InputError
+from ..io import atomic_path, dumps_json, provenance
 from ..policy import Policy, SearchSpace
 from ..shapes import ShapeError, check_shape
 from .mesh import build_mesh
@@ -78,8 +80,6 @@ def write_dataset(path: str | os.PathLike, points: np.ndarray, normals: np.ndarr
     """
     import h5py
 
-    from ..io import atomic_path, dumps_json, provenance
-
     dims: dict[str, int] = {}
     pts = _check_cloud_array(points, "points", path, dims)
     if normals is not None:
@@ -95,8 +95,6 @@ def write_dataset(path: str | os.PathLike, points: np.ndarray, normals: np.ndarr
             if specs is not None:
                 f.create_dataset("specs", data=np.array(specs, dtype=object), dtype=h5py.string_dtype("utf-8"))
             f.attrs["format"] = DATASET_FORMAT
-            from .. import __version__
-
             f.attrs["autosynth_version"] = __version__
             f.attrs["provenance"] = dumps_json(provenance(**{k: attrs[k] for k in ("policy", "seed", "union") if k in attrs}), None)
             for k, v in attrs.items():

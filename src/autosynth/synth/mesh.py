@@ -21,7 +21,7 @@ from ..geometry.compose import union as union_meshes
 from ..geometry.primitives import get_primitive
 from ..geometry.sampling import normalise_unit_sphere
 from ..geometry.transforms import Transform
-from .spec import check_spec
+from .spec import as_spec
 
 
 def build_mesh(spec: Mapping[str, Any] | str, union: str = "fast", normalise: bool = True) -> trimesh.Trimesh:
@@ -35,7 +35,7 @@ def build_mesh(spec: Mapping[str, Any] | str, union: str = "fast", normalise: bo
         union: ``"fast"`` (merge, the paper's) or ``"boolean"`` (manifold3d).
         normalise: centre and scale into the unit sphere.
     """
-    spec = check_spec(spec)
+    spec = as_spec(spec)
     if union not in UNIONS:
         raise InputError(f"unknown union {union!r}; valid: {', '.join(UNIONS)}")
     parts = []

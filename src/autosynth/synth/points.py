@@ -23,7 +23,7 @@ from ..geometry.primitives import get_primitive
 from ..geometry.sampling import normalise_unit_sphere
 from ..geometry.transforms import Transform, transform_plane
 from .mesh import sample_points_mesh
-from .spec import check_spec
+from .spec import as_spec
 
 
 class _TypeArrays:
@@ -176,7 +176,7 @@ def _draw_group(g, k: int, rng: np.random.Generator, normals: bool):
 
 
 def sample_points(spec: Mapping[str, Any] | str, n: int, rng: np.random.Generator, normals: bool = False,
-                  union: str = "fast", _trusted: bool = False):
+                  union: str = "fast"):
     """``n`` area-uniform surface points of a spec's (normalised) shape.
 
     Uses the mesh-free point path for ``union="fast"`` (see module docstring) and the
@@ -191,8 +191,7 @@ def sample_points(spec: Mapping[str, Any] | str, n: int, rng: np.random.Generato
         if union not in UNIONS:
             raise InputError(f"unknown union {union!r}; valid: {', '.join(UNIONS)}")
         return sample_points_mesh(spec, n, rng, union=union, normals=normals)
-    if not _trusted:
-        spec = check_spec(spec)
+    spec = as_spec(spec)  # checked unless it is a ShapeSpec already (one drawn by sample_shape_spec)
     n = int(n)
     groups, areas, centre, scale = _plan(spec)
     ncap = sum(isinstance(g, _Cap) for g in groups)

@@ -34,7 +34,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.primitives import get_primitive
 from ..geometry.transforms import Transform
-from ..policy import Policy, SearchSpace, as_policy
+from ..policy import Policy, SearchSpace
 
 SPEC_VERSION = 1
 
@@ -47,18 +47,40 @@ def _unit_vector(rng: np.random.Generator) -> np.ndarray:
             return v / n
 
 
-def sample_shape_spec(policy: Policy | Mapping[str, int] | str, rng: np.random.Generator,
-                      space: SearchSpace | None = None) -> dict[str, Any]:
+class ShapeSpec(dict):
+    """A spec known to be well-formed: what `sample_shape_spec` draws and `check_spec`
+    returns (a plain dict otherwise, JSON-serialisable as one). The samplers
+    (`autosynth.synth.points.sample_points`, `autosynth.synth.mesh.build_mesh`) check
+    any other spec first (`as_spec`); change a ShapeSpec's contents only through
+    `check_spec`."""
+
+
+def as_spec(spec: Mapping[str, Any] | str) -> ShapeSpec:
+    """``spec`` itself when it is a `ShapeSpec`, else `check_spec` of it."""
+    return spec if isinstance(spec, ShapeSpec) else check_spec(spec)
+
+
+def require_policy(policy: Policy) -> Policy:
+    """``policy``, which must be a parsed `Policy`: D_syn's generators take one, parsed once
+    where it enters (``Policy.from_labels`` / ``from_dict`` / ``load``,
+    `autosynth.policy.as_policy`); TypeError for anything else."""
+    if not isinstance(policy, Policy):
+        raise TypeError(f"expected a Policy, got {type(policy).__name__} (parse it with Policy.from_labels, "
+                        "Policy.from_dict or autosynth.policy.as_policy)")
+    return policy
+
+
+def sample_shape_spec(policy: Policy, rng: np.random.Generator, space: SearchSpace | None = None) -> ShapeSpec:
     """Draw one shape's spec from ``policy`` (see module docstring and `autosynth.policy`).
 
     Args:
-        policy: the policy (or anything `autosynth.policy.as_policy` accepts).
+        policy: the policy, a `Policy` (see `require_policy`).
         rng: the generator every parameter is drawn from.
         space: label -> magnitude table; the built-in one when None.
     Returns:
-        a JSON-serialisable dict.
+        a JSON-serialisable dict (a `ShapeSpec`).
     """
-    policy = as_policy(policy)
+    require_policy(policy)
     space = space or SearchSpace.default()
     mag = space.magnitudes(policy)
     m = int(rng.integers(1, int(round(mag["num_primitives"])) + 1))
@@ -84,11 +106,11 @@ def sample_shape_spec(policy: Policy | Mapping[str, int] | str, rng: np.random.G
             "translation": [float(v) for v in t],
             "truncation": trunc,
         })
-    return {"version": SPEC_VERSION, "primitives": prims}
+    return ShapeSpec(version=SPEC_VERSION, primitives=prims)
 
 
-def check_spec(spec: Mapping[str, Any] | str) -> dict[str, Any]:
-    """The spec (JSON text or a mapping) as a dict; `InputError` saying what is malformed."""
+def check_spec(spec: Mapping[str, Any] | str) -> ShapeSpec:
+    """The spec (JSON text or a mapping) as a `ShapeSpec`; `InputError` saying what is malformed."""
     if isinstance(spec, str):
         try:
             spec = json.loads(spec)
@@ -109,5 +131,5 @@ def check_spec(spec: Mapping[str, Any] | str) -> dict[str, Any]:
             raise InputError(f"malformed primitive in shape spec ({type(e).__name__}: {e})") from None
         if not all(math.isfinite(v) for v in vals) or tr.alpha <= 0 or min(tr.stretch) <= 0:
             raise InputError("shape spec has non-finite values or non-positive scale/stretch")
-    return dict(spec)
+    return ShapeSpec(spec)
 
