@@ -15,23 +15,39 @@ variable says otherwise.
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import math
 import multiprocessing
 import os
+import pickle
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from . import seeding
-from .device import peak_rss_mb  # noqa: F401  (re-exported: part of this module's API)
+from .checkpoint_io import write_checkpoint
+from .config import config_hash
+from .device import available_cores, peak_rss_mb, pick_device, set_threads  # peak_rss_mb: also this module's API
 from .errors import InputError
+from .io import provenance
+from .nn.chamfer import chamfer
+from .nn.surrogate import SurrogateAE, SurrogateSpec, count_parameters, init_parameters
+from .paths import resolve_data_path
+from .policy import Policy, SearchSpace, as_policy
+from .synth import generate_points
+from .target import make_target
 
 #: progress callback: (phase, done, total, info) with phase in generate/train/evaluate
 Progress = Callable[[str, int, int, dict], None]
 
 SCALE = 1e3  # Chamfer is reported x 10^3
+
+#: the format tag of a fitness trial's checkpoint (`save_checkpoint`)
+CHECKPOINT_FORMAT = "autosynth-fitness-checkpoint-1"
 
 
 def _section(config: Mapping[str, Any], name: str) -> Mapping[str, Any]:
@@ -64,8 +80,6 @@ def trial_threads(config: Mapping[str, Any]) -> int:
         raise InputError(f"threads must be >= 0, got {want}")
     if want > 0:
         return want
-    from .device import available_cores
-
     cores = available_cores()
     env = os.environ.get("AUTOSYNTH_PARALLEL_TRIALS", "")
     if env.strip():
@@ -80,6 +94,66 @@ def trial_threads(config: Mapping[str, Any]) -> int:
 
 
 # ----------------------------------------------------------------------------- training
+class _Batches:
+    """The batch stream of `train_surrogate`: ``bs`` indices at a time, epoch by epoch from
+    permutations of ``range(n)`` drawn from ``seeding.rng(seed, "batches")`` (without
+    replacement within an epoch)."""
+
+    def __init__(self, n: int, bs: int, seed: int):
+        self.n, self.bs = n, bs
+        self.rng = seeding.rng(seed, "batches")
+        self.order = np.empty(0, dtype=np.int64)
+
+    def _fill(self) -> None:
+        while len(self.order) < self.bs:
+            self.order = np.concatenate([self.order, self.rng.permutation(self.n)])
+
+    def skip(self, count: int) -> None:
+        """Replay the batches of ``count`` iterations already done (index draws only)."""
+        for _ in range(count):
+            self._fill()
+            self.order = self.order[self.bs:]
+
+    def take(self) -> np.ndarray:
+        """The next batch's indices."""
+        self._fill()
+        take, self.order = self.order[:self.bs], self.order[self.bs:]
+        return take
+
+
+class _Average:
+    """The weight average of `train_surrogate`: ``update(t)`` moves ``averaged``'s weights and
+    floating-point buffers towards ``model``'s with decay ``min(decay, 1 - 1/t)`` and copies
+    the integer buffers (BatchNorm's batch counts)."""
+
+    def __init__(self, model, averaged, decay: float):
+        self.live = list(model.parameters()) + [b for b in model.buffers() if b.is_floating_point()]
+        self.avg = list(averaged.parameters()) + [b for b in averaged.buffers() if b.is_floating_point()]
+        self.live_int = [b for b in model.buffers() if not b.is_floating_point()]
+        self.avg_int = [b for b in averaged.buffers() if not b.is_floating_point()]
+        if len(self.live) != len(self.avg) or any(a.shape != b.shape for a, b in zip(self.live, self.avg)):
+            raise InputError("the averaged model does not match the trained one")
+        self.decay = decay
+
+    def update(self, it: int) -> None:
+        import torch
+
+        with torch.no_grad():
+            torch._foreach_lerp_(self.avg, [x.detach() for x in self.live], 1.0 - min(self.decay, 1.0 - 1.0 / it))
+            for a, b in zip(self.avg_int, self.live_int):
+                a.copy_(b)
+
+
+def _training_data(data: np.ndarray) -> np.ndarray:
+    """``data`` as an array, checked: (N, P, 3) with N > 0, finite."""
+    data = np.asarray(data)
+    if data.ndim != 3 or data.shape[2] != 3 or len(data) == 0:
+        raise InputError(f"training data must be (N, P, 3) with N > 0, got shape {data.shape}")
+    if not np.isfinite(data).all():
+        raise InputError("training data holds NaN or infinite coordinates")
+    return data
+
+
 def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int, lr: float, seed: int,
                     device: str = "cpu", log_every: int = 25, progress: Progress | None = None,
                     score_at: Sequence[int] = (), on_score: Callable[[int, Any], None] | None = None,
@@ -113,15 +187,7 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
     """
     import torch
 
-    from .nn.chamfer import chamfer
-
-    data = np.asarray(data)
-    if data.ndim != 3 or data.shape[2] != 3 or len(data) == 0:
-        raise InputError(f"training data must be (N, P, 3) with N > 0, got shape {data.shape}")
-    if not np.isfinite(data).all():
-        raise InputError("training data holds NaN or infinite coordinates")
-    n = len(data)
-    bs = int(batch_size)
+    data = _training_data(data)
     x_all = torch.from_numpy(np.array(data, dtype=np.float32)).to(device)
     # foreach: one multi-tensor update per step instead of a dozen small ops per parameter
     opt = torch.optim.Adam(model.parameters(), lr=float(lr), foreach=True)
@@ -132,54 +198,17 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
         raise InputError("continuing a run (start_iteration > 0) needs its optimizer_state")
     if optimizer_state is not None:
         opt.load_state_dict(optimizer_state)
-    scores = {int(t) for t in score_at}
-    rng = seeding.rng(seed, "batches")
-    order = np.empty(0, dtype=np.int64)
-    # replay the batch stream of the iterations already done (index draws only)
-    for _ in range(start):
-        while len(order) < bs:
-            order = np.concatenate([order, rng.permutation(n)])
-        order = order[bs:]
+    batches = _Batches(len(data), int(batch_size), seed)
+    batches.skip(start)
     decay = float(ema)
     if averaged is not None and not 0.0 < decay < 1.0:
         raise InputError(f"fitness.ema must be in (0, 1) when averaging weights, got {ema}")
-    if averaged is not None:
-        live = list(model.parameters()) + [b for b in model.buffers() if b.is_floating_point()]
-        avg = list(averaged.parameters()) + [b for b in averaged.buffers() if b.is_floating_point()]
-        live_int = [b for b in model.buffers() if not b.is_floating_point()]
-        avg_int = [b for b in averaged.buffers() if not b.is_floating_point()]
-        if len(live) != len(avg) or any(a.shape != b.shape for a, b in zip(live, avg)):
-            raise InputError("the averaged model does not match the trained one")
+    average = _Average(model, averaged, decay) if averaged is not None else None
     model.train()
-    curve: list[dict[str, float]] = []
-    window: list[float] = []
     t0 = time.perf_counter()
-    for it in range(start + 1, int(iterations) + 1):
-        while len(order) < bs:
-            order = np.concatenate([order, rng.permutation(n)])
-        take, order = order[:bs], order[bs:]
-        batch = x_all[torch.from_numpy(take).to(device)]
-        loss = chamfer(model(batch), batch).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if averaged is not None:
-            with torch.no_grad():
-                torch._foreach_lerp_(avg, [x.detach() for x in live], 1.0 - min(decay, 1.0 - 1.0 / it))
-                for a, b in zip(avg_int, live_int):
-                    a.copy_(b)
-        window.append(float(loss.detach()))
-        if it % log_every == 0 or it == iterations:
-            value = float(np.mean(window)) * SCALE
-            curve.append({"iteration": it, "train_chamfer": value})
-            window = []
-            if not math.isfinite(value):
-                raise FloatingPointError(f"training diverged at iteration {it} (loss {value})")
-            if progress:
-                progress("train", it, int(iterations), {"train_chamfer": value})
-        if on_score is not None and it in scores:
-            on_score(it, model)
-            model.train()
+    curve = _train_steps(model, opt, x_all, batches, range(start + 1, int(iterations) + 1), iterations,
+                         device=device, average=average, log_every=log_every, progress=progress,
+                         scores={int(t) for t in score_at}, on_score=on_score)
     seconds = time.perf_counter() - t0
     done = int(iterations) - start
     out = {
@@ -193,11 +222,40 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
     return out
 
 
+def _train_steps(model, opt, x_all, batches: _Batches, steps: range, iterations: int, *, device: str,
+                 average: _Average | None, log_every: int, progress: Progress | None, scores: set[int],
+                 on_score: Callable[[int, Any], None] | None) -> list[dict[str, float]]:
+    """The iterations ``steps`` of `train_surrogate`; returns the loss curve (x1e3 per window)."""
+    import torch
+
+    curve: list[dict[str, float]] = []
+    window: list[float] = []
+    for it in steps:
+        batch = x_all[torch.from_numpy(batches.take()).to(device)]
+        loss = chamfer(model(batch), batch).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if average is not None:
+            average.update(it)
+        window.append(float(loss.detach()))
+        if it % log_every == 0 or it == iterations:
+            value = float(np.mean(window)) * SCALE
+            curve.append({"iteration": it, "train_chamfer": value})
+            window = []
+            if not math.isfinite(value):
+                raise FloatingPointError(f"training diverged at iteration {it} (loss {value})")
+            if progress:
+                progress("train", it, int(iterations), {"train_chamfer": value})
+        if on_score is not None and it in scores:
+            on_score(it, model)
+            model.train()
+    return curve
+
+
 def evaluate_chamfer(model, data: np.ndarray, batch_size: int = 25, device: str = "cpu") -> np.ndarray:
     """Per-cloud Chamfer (not scaled) of the model's reconstructions of ``data`` (R, P, 3) -> (R,)."""
     import torch
-
-    from .nn.chamfer import chamfer
 
     model.eval()
     out = []
@@ -208,7 +266,7 @@ def evaluate_chamfer(model, data: np.ndarray, batch_size: int = 25, device: str 
     return np.concatenate(out)
 
 
-# ----------------------------------------------------------------------------- one trial
+# ----------------------------------------------------------------------------- checkpoints
 def fit_tail(config: Mapping[str, Any]) -> int:
     try:
         return int(dict(config.get("fitness") or {}).get("tail", 1))
@@ -216,10 +274,8 @@ def fit_tail(config: Mapping[str, Any]) -> int:
         return 0
 
 
-def _checkpoint_key(pol, seed: int, config: Mapping[str, Any]) -> str:
+def _checkpoint_key(pol: Policy, seed: int, config: Mapping[str, Any]) -> str:
     """What a checkpoint must match to be continued: everything but fitness.iterations."""
-    from .config import config_hash
-
     # crn / ema at their defaults (off) are left out: checkpoints of earlier versions still match
     fit = {k: v for k, v in dict(config.get("fitness") or {}).items()
            if k != "iterations" and not (k in ("crn", "ema") and not v)
@@ -232,21 +288,18 @@ def _checkpoint_key(pol, seed: int, config: Mapping[str, Any]) -> str:
 
 def save_checkpoint(path, *, key: str, iteration: int, model, optimizer_state, d_syn: np.ndarray,
                     ema: Mapping[str, Any] | None = None, scores: Mapping[str, float] | None = None) -> None:
-    """Write a trial's training state (atomically: a temporary file renamed into place);
+    """Write a trial's training state (atomically, through `autosynth.checkpoint_io`);
     ``ema``: the state of the weight average (fitness.ema > 0), else not stored."""
     import torch
 
-    path = os.fspath(path)
-    tmp = f"{path}.tmp{os.getpid()}"
-    state = {"format": "autosynth-fitness-checkpoint-1", "key": key, "iteration": int(iteration),
+    state = {"format": CHECKPOINT_FORMAT, "key": key, "iteration": int(iteration),
              "model": model.state_dict(), "optimizer": optimizer_state,
              "d_syn": torch.from_numpy(np.ascontiguousarray(d_syn))}  # a tensor: loadable with weights_only
     if ema is not None:
         state["ema"] = ema
     if scores is not None:  # fitness.tail: D_tgt scores so far, {iteration: score}
         state["scores"] = dict(scores)
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    write_checkpoint(path, state)
 
 
 def _legacy_array_globals() -> list:
@@ -267,8 +320,6 @@ def load_checkpoint(path, key: str) -> dict[str, Any]:
     Loaded with ``weights_only=True`` (tensors and plain containers only): a checkpoint
     may come from someone else's run folder, and a pickle that names any other callable
     is refused before anything in it runs."""
-    import pickle
-
     import torch
 
     path = os.fspath(path)
@@ -288,12 +339,288 @@ def load_checkpoint(path, key: str) -> dict[str, Any]:
             text = text.split("WeightsUnpickler error:", 1)[1].strip()
         msg = text.splitlines()[0].strip()[:200] if text.strip() else ""
         raise InputError(f"{path}: not a readable fitness checkpoint ({type(e).__name__}: {msg})") from None
-    if not isinstance(ck, dict) or ck.get("format") != "autosynth-fitness-checkpoint-1":
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"{path}: not a fitness checkpoint")
     if ck.get("key") != key:
         raise InputError(f"{path}: checkpoint of another policy, seed or config "
                          f"({ck.get('key')!r}, expected {key!r})")
     return ck
+
+
+# ----------------------------------------------------------------------------- one trial
+@dataclass(frozen=True)
+class TrialConfig:
+    """The validated settings of one trial, read from a preset by `trial_config`."""
+
+    synth: Mapping[str, Any]
+    target: Mapping[str, Any]
+    fitness: Mapping[str, Any]
+    spec: SurrogateSpec
+    num_shapes: int
+    iterations: int
+    batch_size: int
+    log_every: int
+    eval_batch: int
+    train_eval: int
+    crn: bool
+    ema: float
+    tail: int
+    tail_every: int
+    stream: int  # the seed D_syn, initialisation and batches are drawn from
+    lr: float
+    target_path: Any
+    rotations: int
+    target_points: int
+    target_seed: int
+    space: SearchSpace | None
+
+    def tail_points(self, t: int) -> list[int]:
+        """The iterations whose scores a t-iteration trial's fitness averages: t and up to
+        tail - 1 more every tail_every before it, none in the first half of the trial (a
+        short trial, e.g. a multi-fidelity rung, averages fewer)."""
+        return [t - j * self.tail_every for j in range(self.tail) if 2 * (t - j * self.tail_every) >= t]
+
+
+def _fitness_options(fit: Mapping[str, Any]) -> tuple[bool, float, int, int]:
+    """(crn, ema, tail, tail_every) of a fitness section, checked."""
+    crn = fit.get("crn", False)
+    if not isinstance(crn, bool):
+        raise InputError(f"fitness.crn must be true or false, got {crn!r}")
+    try:
+        ema = float(fit.get("ema", 0.0) or 0.0)
+    except (TypeError, ValueError):
+        raise InputError(f"fitness.ema must be a number in [0, 1), got {fit.get('ema')!r}") from None
+    if not 0.0 <= ema < 1.0:
+        raise InputError(f"fitness.ema must be in [0, 1) (0 = score the last weights), got {ema}")
+    tail = _pos_int(fit, "tail", "fitness") if "tail" in fit else 1
+    tail_every = _pos_int(fit, "tail_every", "fitness") if "tail_every" in fit else 100
+    return crn, ema, tail, tail_every
+
+
+def _stream_seed(config: Mapping[str, Any], seed: int, crn: bool) -> int:
+    """The seed of a trial's random streams: common random numbers (``fitness.crn``) draw
+    D_syn's shapes, the initial weights and the batch order of every trial of a search
+    from the search's seed, not from the trial's own seed."""
+    if not crn:
+        return seed
+    try:
+        stream = int(config.get("seed", 0) or 0)
+    except (TypeError, ValueError):
+        raise InputError(f"seed must be an integer, got {config.get('seed')!r}") from None
+    if stream < 0:
+        raise InputError(f"seed must be >= 0, got {stream}")
+    return stream
+
+
+def trial_config(config: Mapping[str, Any], seed: int, target=None) -> TrialConfig:
+    """The settings of a trial with ``seed`` under ``config`` (target: as in `run_trial`),
+    checked; `InputError` saying which key is wrong."""
+    syn = _section(config, "synth")
+    tgt = _section(config, "target")
+    fit = _section(config, "fitness")
+    spec = SurrogateSpec.from_config(_section(config, "surrogate"))
+    num_shapes = _pos_int(fit, "num_shapes", "fitness")
+    iterations = _pos_int(fit, "iterations", "fitness")
+    batch_size = _pos_int(fit, "batch_size", "fitness")
+    log_every = _pos_int(fit, "log_every", "fitness") if "log_every" in fit else 25
+    eval_batch = _pos_int(fit, "eval_batch", "fitness") if "eval_batch" in fit else 25
+    train_eval = _pos_int(fit, "train_eval_shapes", "fitness", 0) if "train_eval_shapes" in fit else 0
+    crn, ema, tail, tail_every = _fitness_options(fit)
+    stream = _stream_seed(config, seed, crn)
+    try:
+        lr = float(fit["lr"])
+    except (KeyError, TypeError, ValueError):
+        raise InputError(f"fitness.lr must be a number, got {fit.get('lr')!r}") from None
+    if not lr > 0:
+        raise InputError(f"fitness.lr must be > 0, got {lr}")
+    target_path = target or tgt.get("path")
+    if not target_path:
+        raise InputError("no target object given (pass one or set target.path)")
+    rotations = _pos_int(tgt, "rotations", "target")
+    tpoints = _pos_int(tgt, "points", "target")
+    tseed = int(tgt.get("seed", 0) or 0)
+    space = SearchSpace.from_yaml(resolve_data_path(syn["space"])) if syn.get("space") else None
+    return TrialConfig(syn, tgt, fit, spec, num_shapes, iterations, batch_size, log_every, eval_batch, train_eval,
+                       crn, ema, tail, tail_every, stream, lr, target_path, rotations, tpoints, tseed, space)
+
+
+@contextlib.contextmanager
+def _torch_settings(device: str, threads: int) -> Iterator[None]:
+    """Torch's thread count ``threads`` (and, on CUDA, deterministic algorithms and fresh
+    peak-memory statistics) for the block; the previous settings are restored after it."""
+    import torch
+
+    old_threads = torch.get_num_threads()
+    set_threads(threads)
+    prev_det = torch.are_deterministic_algorithms_enabled()
+    prev_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+    if device.startswith("cuda"):
+        # index_add_/scatter_add_ use atomics on CUDA unless deterministic mode is on
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.cuda.reset_peak_memory_stats(device)
+    try:
+        yield
+    finally:
+        set_threads(old_threads)
+        if device.startswith("cuda"):
+            torch.use_deterministic_algorithms(prev_det, warn_only=prev_warn)
+
+
+def _initial_state(pol: Policy, tc: TrialConfig, ck: Mapping[str, Any] | None,
+                   progress: Progress | None) -> tuple[Any, np.ndarray, float]:
+    """(model, D_syn, seconds generating it): fresh (D_syn generated, weights seeded) or
+    those of the checkpoint ``ck`` a trial continues."""
+    model = SurrogateAE(tc.spec)
+    if ck is not None:
+        d_syn = np.asarray(ck["d_syn"])
+        model.load_state_dict(ck["model"])
+        return model, d_syn, 0.0
+    if progress:
+        progress("generate", 0, tc.num_shapes, {})
+    t0 = time.perf_counter()
+    d_syn = generate_points(pol, tc.num_shapes, tc.spec.points, seeding.derive_int(tc.stream, "fitness", "dsyn"),
+                            workers=int(tc.synth.get("workers", 1) or 1), space=tc.space,
+                            union=str(tc.synth.get("union", "fast")))
+    t_gen = time.perf_counter() - t0
+    if progress:
+        progress("generate", tc.num_shapes, tc.num_shapes, {})
+    init_parameters(model, seeding.torch_generator(tc.stream, "fitness", "init"))
+    return model, d_syn, t_gen
+
+
+def _initial_average(model, tc: TrialConfig, ck: Mapping[str, Any] | None, resume, device: str):
+    """The weight average a trial starts from (``fitness.ema`` > 0; else None): the initial
+    weights, or the average stored in the checkpoint it continues."""
+    if not tc.ema > 0:
+        return None
+    averaged = copy.deepcopy(model)
+    if ck is not None:
+        if ck.get("ema") is None:
+            raise InputError(f"{resume}: checkpoint holds no weight average (fitness.ema)")
+        averaged.load_state_dict(ck["ema"])
+    averaged.to(device)
+    return averaged
+
+
+def _score_plan(tc: TrialConfig, start: int, score_at: Sequence[int], ck: Mapping[str, Any] | None,
+                resume) -> tuple[dict[int, float], list[int], list[int]]:
+    """(scores known so far, the iterations whose fitness is reported on the way, the
+    iterations D_tgt must be scored at): a resumed trial gets the scores of the run it
+    continues (a tail may reach back into it)."""
+    scores: dict[int, float] = {int(k): float(v) for k, v in ((ck or {}).get("scores") or {}).items()}
+    wanted = sorted({int(t) for t in score_at if start < int(t) < tc.iterations})
+    needed = sorted({p for t in [*wanted, tc.iterations] for p in tc.tail_points(t)})
+    missing = [p for p in needed if p <= start and p not in scores]
+    if missing:
+        raise InputError(f"{resume}: fitness.tail needs D_tgt scores at iterations {missing}, before the "
+                         f"checkpoint's iteration {start}, which it does not hold")
+    return scores, wanted, needed
+
+
+class _Scorer:
+    """``on_score`` of a trial's training: scores D_tgt on the way (the scored model: the
+    average with fitness.ema, else the last weights) into ``scores``; for the iterations
+    reported, also the last weights' score (``last_at``) and the seconds a trial stopping
+    there would have taken (``seconds_at``, scoring on the way excluded)."""
+
+    def __init__(self, d_tgt: np.ndarray, tc: TrialConfig, device: str, averaged, scores: dict[int, float],
+                 reported: set[int], t_start: float):
+        self.d_tgt, self.eval_batch, self.device, self.averaged = d_tgt, tc.eval_batch, device, averaged
+        self.scores, self.reported, self.t_start = scores, reported, t_start
+        self.last_at: dict[str, float] = {}
+        self.seconds_at: dict[str, float] = {}
+        self.scoring = 0.0  # seconds spent scoring on the way (not part of a shorter trial)
+
+    def chamfer(self, model) -> float:
+        """Mean Chamfer x1e3 of ``model`` on D_tgt."""
+        return float((evaluate_chamfer(model, self.d_tgt, self.eval_batch, self.device) * SCALE).mean())
+
+    def __call__(self, it: int, m) -> None:
+        s0 = time.perf_counter()
+        last = self.chamfer(m)
+        self.scores[it] = self.chamfer(self.averaged) if self.averaged is not None else last
+        s1 = time.perf_counter()
+        if it in self.reported:
+            self.last_at[str(it)] = last
+            # what an `it`-iteration trial would have taken (without train_fitness)
+            self.seconds_at[str(it)] = s1 - self.t_start - self.scoring
+        self.scoring += s1 - s0
+
+    def fitness(self, t: int, tc: TrialConfig) -> float:
+        """The fitness at t: the mean of the scores at the tail points of t (t itself when tail = 1)."""
+        pts = tc.tail_points(t)
+        return float(sum(self.scores[p] for p in pts) / len(pts))
+
+
+@dataclass
+class _TrialRun:
+    """What training and scoring one trial produced (`_train_and_score`)."""
+
+    start: int  # the iteration it continued from (0: from scratch)
+    wanted: list[int]  # iterations (< fitness.iterations) whose fitness is reported too
+    scorer: _Scorer
+    train: dict[str, Any]  # `train_surrogate`'s result
+    per_rot: np.ndarray  # the final D_tgt scores, one per rotation (x1e3)
+    train_fit: float | None
+    timings: dict[str, float]
+    peak_cuda: float | None
+    num_params: int
+
+
+def _final_scores(model, averaged, d_syn: np.ndarray, tc: TrialConfig, scorer: _Scorer, device: str,
+                  checkpoint, key: str, optimizer_state) -> tuple[np.ndarray, float | None]:
+    """(the final D_tgt scores per rotation x1e3, the score on D_syn's first shapes or None)
+    after training; writes the checkpoint when one is asked for."""
+    it = tc.iterations
+    scored = averaged if averaged is not None else model
+    per_rot = evaluate_chamfer(scored, scorer.d_tgt, tc.eval_batch, device) * SCALE
+    scorer.scores[it] = float(per_rot.mean())
+    scorer.last_at[str(it)] = scorer.chamfer(model) if averaged is not None else scorer.scores[it]
+    if checkpoint is not None:
+        save_checkpoint(checkpoint, key=key, iteration=it, model=model, optimizer_state=optimizer_state,
+                        d_syn=d_syn, ema=averaged.state_dict() if averaged is not None else None,
+                        scores={str(k): v for k, v in sorted(scorer.scores.items())} if tc.tail > 1 else None)
+    train_fit = (float(evaluate_chamfer(scored, d_syn[:tc.train_eval], tc.eval_batch, device).mean() * SCALE)
+                 if tc.train_eval else None)
+    return per_rot, train_fit
+
+
+def _train_and_score(pol: Policy, tc: TrialConfig, config: Mapping[str, Any], seed: int, device: str,
+                     t_start: float, progress: Progress | None, score_at: Sequence[int], checkpoint,
+                     resume) -> _TrialRun:
+    """`run_trial`'s work under its torch settings: target, D_syn, training, scores."""
+    import torch
+
+    # the target first: a bad target file fails before any long work
+    t0 = time.perf_counter()
+    d_tgt = make_target(tc.target_path, tc.rotations, tc.target_points, tc.target_seed)
+    t_target = time.perf_counter() - t0
+    key = _checkpoint_key(pol, seed, config)
+    ck = load_checkpoint(resume, key) if resume else None
+    start = int(ck["iteration"]) if ck else 0
+    if start > tc.iterations:
+        raise InputError(f"{resume}: checkpoint at iteration {start}, beyond fitness.iterations={tc.iterations}")
+    model, d_syn, t_gen = _initial_state(pol, tc, ck, progress)
+    averaged = _initial_average(model, tc, ck, resume, device)
+    model.to(device)
+    scores, wanted, needed = _score_plan(tc, start, score_at, ck, resume)
+    scorer = _Scorer(d_tgt, tc, device, averaged, scores, set(wanted), t_start)
+    tr = train_surrogate(model, d_syn, iterations=tc.iterations, batch_size=tc.batch_size, lr=tc.lr,
+                         seed=seeding.derive_int(tc.stream, "fitness", "train"), device=device,
+                         log_every=tc.log_every, progress=progress,
+                         score_at=[p for p in needed if start < p < tc.iterations], on_score=scorer,
+                         start_iteration=start, optimizer_state=ck["optimizer"] if ck else None,
+                         keep_optimizer=checkpoint is not None, averaged=averaged, ema=tc.ema)
+    t0 = time.perf_counter()
+    per_rot, train_fit = _final_scores(model, averaged, d_syn, tc, scorer, device, checkpoint, key,
+                                       tr.get("optimizer_state"))
+    t_eval = time.perf_counter() - t0
+    if progress:  # the fitness (tail mean), not only the last score
+        progress("evaluate", len(d_tgt), len(d_tgt), {"fitness": scorer.fitness(tc.iterations, tc)})
+    peak_cuda = (torch.cuda.max_memory_allocated(device) / 1e6) if device.startswith("cuda") else None
+    timings = {"target_s": t_target, "generate_s": t_gen, "train_s": tr["seconds"], "evaluate_s": t_eval}
+    return _TrialRun(start, wanted, scorer, tr, per_rot, train_fit, timings, peak_cuda, count_parameters(model))
 
 
 def run_trial(policy, target, config: Mapping[str, Any], seed: int,
@@ -342,209 +669,57 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
     (fewer in a short trial); the scoring adds up to n - 1 evaluations of D_tgt, and
     ``fitness_at[t]`` is that mean ending at t, a t-iteration trial's fitness.
     """
-    import torch
-
-    from .config import config_hash
-    from .device import pick_device, set_threads
-    from .io import provenance
-    from .nn.surrogate import SurrogateAE, SurrogateSpec, count_parameters, init_parameters
-    from .paths import resolve_data_path
-    from .policy import SearchSpace, as_policy
-    from .synth import generate_points
-    from .target import make_target
-
     t_start = time.perf_counter()
-    pol = as_policy(policy)
+    pol = as_policy(policy)  # the one parse: a search passes {op: label}, the CLI a Policy
     seed = int(seed)
     if seed < 0:
         raise InputError(f"trial seed must be >= 0, got {seed}")
-    syn = _section(config, "synth")
-    tgt = _section(config, "target")
-    fit = _section(config, "fitness")
-    spec = SurrogateSpec.from_config(_section(config, "surrogate"))
-    num_shapes = _pos_int(fit, "num_shapes", "fitness")
-    iterations = _pos_int(fit, "iterations", "fitness")
-    batch_size = _pos_int(fit, "batch_size", "fitness")
-    log_every = _pos_int(fit, "log_every", "fitness") if "log_every" in fit else 25
-    eval_batch = _pos_int(fit, "eval_batch", "fitness") if "eval_batch" in fit else 25
-    train_eval = _pos_int(fit, "train_eval_shapes", "fitness", 0) if "train_eval_shapes" in fit else 0
-    crn = fit.get("crn", False)
-    if not isinstance(crn, bool):
-        raise InputError(f"fitness.crn must be true or false, got {crn!r}")
-    try:
-        ema = float(fit.get("ema", 0.0) or 0.0)
-    except (TypeError, ValueError):
-        raise InputError(f"fitness.ema must be a number in [0, 1), got {fit.get('ema')!r}") from None
-    if not 0.0 <= ema < 1.0:
-        raise InputError(f"fitness.ema must be in [0, 1) (0 = score the last weights), got {ema}")
-    tail = _pos_int(fit, "tail", "fitness") if "tail" in fit else 1
-    tail_every = _pos_int(fit, "tail_every", "fitness") if "tail_every" in fit else 100
-
-    def tail_points(t: int) -> list[int]:
-        """The iterations whose scores a t-iteration trial's fitness averages: t and up to
-        tail - 1 more every tail_every before it, none in the first half of the trial (a
-        short trial, e.g. a multi-fidelity rung, averages fewer)."""
-        return [t - j * tail_every for j in range(tail) if 2 * (t - j * tail_every) >= t]
-    # common random numbers: every trial of a search draws D_syn's shapes, the initial
-    # weights and the batch order from the search's seed, not from its own trial seed
-    if crn:
-        try:
-            stream = int(config.get("seed", 0) or 0)
-        except (TypeError, ValueError):
-            raise InputError(f"seed must be an integer, got {config.get('seed')!r}") from None
-        if stream < 0:
-            raise InputError(f"seed must be >= 0, got {stream}")
-    else:
-        stream = seed
-    try:
-        lr = float(fit["lr"])
-    except (KeyError, TypeError, ValueError):
-        raise InputError(f"fitness.lr must be a number, got {fit.get('lr')!r}") from None
-    if not lr > 0:
-        raise InputError(f"fitness.lr must be > 0, got {lr}")
-    target_path = target or tgt.get("path")
-    if not target_path:
-        raise InputError("no target object given (pass one or set target.path)")
-    rotations = _pos_int(tgt, "rotations", "target")
-    tpoints = _pos_int(tgt, "points", "target")
-    tseed = int(tgt.get("seed", 0) or 0)
-    space = SearchSpace.from_yaml(resolve_data_path(syn["space"])) if syn.get("space") else None
-
+    tc = trial_config(config, seed, target)
     device = pick_device(config.get("device", "auto"))
     threads = trial_threads(config)
-    old_threads = torch.get_num_threads()
-    set_threads(threads)
-    prev_det = torch.are_deterministic_algorithms_enabled()
-    prev_warn = torch.is_deterministic_algorithms_warn_only_enabled()
-    if device.startswith("cuda"):
-        # index_add_/scatter_add_ use atomics on CUDA unless deterministic mode is on
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-        torch.use_deterministic_algorithms(True, warn_only=True)
-        torch.cuda.reset_peak_memory_stats(device)
-    try:
-        # the target first: a bad target file fails before any long work
-        t0 = time.perf_counter()
-        d_tgt = make_target(target_path, rotations, tpoints, tseed)
-        t_target = time.perf_counter() - t0
-        key = _checkpoint_key(pol, seed, config)
-        ck = load_checkpoint(resume, key) if resume else None
-        start = int(ck["iteration"]) if ck else 0
-        if start > iterations:
-            raise InputError(f"{resume}: checkpoint at iteration {start}, beyond fitness.iterations={iterations}")
-        model = SurrogateAE(spec)
-        if ck is None:
-            if progress:
-                progress("generate", 0, num_shapes, {})
-            t0 = time.perf_counter()
-            d_syn = generate_points(pol, num_shapes, spec.points, seeding.derive_int(stream, "fitness", "dsyn"),
-                                    workers=int(syn.get("workers", 1) or 1), space=space,
-                                    union=str(syn.get("union", "fast")))
-            t_gen = time.perf_counter() - t0
-            if progress:
-                progress("generate", num_shapes, num_shapes, {})
-            init_parameters(model, seeding.torch_generator(stream, "fitness", "init"))
-        else:
-            d_syn, t_gen = np.asarray(ck["d_syn"]), 0.0
-            model.load_state_dict(ck["model"])
-        averaged = None
-        if ema > 0:
-            import copy
+    with _torch_settings(device, threads):
+        run = _train_and_score(pol, tc, config, seed, device, t_start, progress, score_at, checkpoint, resume)
+    return _trial_record(pol, tc, config, seed, device, threads, t_start, run)
 
-            averaged = copy.deepcopy(model)
-            if ck is not None:
-                if ck.get("ema") is None:
-                    raise InputError(f"{resume}: checkpoint holds no weight average (fitness.ema)")
-                averaged.load_state_dict(ck["ema"])
-            averaged.to(device)
-        model.to(device)
-        last_at: dict[str, float] = {}
-        seconds_at: dict[str, float] = {}
-        scoring = [0.0]  # seconds spent scoring on the way (not part of a shorter trial)
-        # scores of the scored model (the average with fitness.ema) at each scored iteration;
-        # a resumed trial gets those of the run it continues (a tail may reach back into it)
-        scores: dict[int, float] = {int(k): float(v) for k, v in ((ck or {}).get("scores") or {}).items()}
-        wanted = sorted({int(t) for t in score_at if start < int(t) < iterations})
-        needed = sorted({p for t in [*wanted, iterations] for p in tail_points(t)})
-        missing = [p for p in needed if p <= start and p not in scores]
-        if missing:
-            raise InputError(f"{resume}: fitness.tail needs D_tgt scores at iterations {missing}, before the "
-                             f"checkpoint's iteration {start}, which it does not hold")
-        reported = set(wanted)
 
-        def score(it: int, m) -> None:
-            s0 = time.perf_counter()
-            last = float((evaluate_chamfer(m, d_tgt, eval_batch, device) * SCALE).mean())
-            scores[it] = (float((evaluate_chamfer(averaged, d_tgt, eval_batch, device) * SCALE).mean())
-                          if averaged is not None else last)
-            s1 = time.perf_counter()
-            if it in reported:
-                last_at[str(it)] = last
-                # what an `it`-iteration trial would have taken (without train_fitness)
-                seconds_at[str(it)] = s1 - t_start - scoring[0]
-            scoring[0] += s1 - s0
-
-        tr = train_surrogate(model, d_syn, iterations=iterations, batch_size=batch_size, lr=lr,
-                             seed=seeding.derive_int(stream, "fitness", "train"), device=device,
-                             log_every=log_every, progress=progress,
-                             score_at=[p for p in needed if start < p < iterations], on_score=score,
-                             start_iteration=start, optimizer_state=ck["optimizer"] if ck else None,
-                             keep_optimizer=checkpoint is not None, averaged=averaged, ema=ema)
-        t0 = time.perf_counter()
-        scored = averaged if averaged is not None else model
-        per_rot = evaluate_chamfer(scored, d_tgt, eval_batch, device) * SCALE
-        scores[iterations] = float(per_rot.mean())
-        last_at[str(iterations)] = (float((evaluate_chamfer(model, d_tgt, eval_batch, device) * SCALE).mean())
-                                    if averaged is not None else scores[iterations])
-        if checkpoint is not None:
-            save_checkpoint(checkpoint, key=key, iteration=iterations, model=model,
-                            optimizer_state=tr["optimizer_state"], d_syn=d_syn,
-                            ema=averaged.state_dict() if averaged is not None else None,
-                            scores={str(k): v for k, v in sorted(scores.items())} if tail > 1 else None)
-        train_fit = (float(evaluate_chamfer(scored, d_syn[:train_eval], eval_batch, device).mean() * SCALE)
-                     if train_eval else None)
-        t_eval = time.perf_counter() - t0
-        if progress:
-            pts = tail_points(iterations)  # the fitness (tail mean), not only the last score
-            progress("evaluate", len(d_tgt), len(d_tgt), {"fitness": float(sum(scores[p] for p in pts) / len(pts))})
-        peak_cuda = (torch.cuda.max_memory_allocated(device) / 1e6) if device.startswith("cuda") else None
-        n_params = count_parameters(model)
-    finally:
-        set_threads(old_threads)
-        if device.startswith("cuda"):
-            torch.use_deterministic_algorithms(prev_det, warn_only=prev_warn)
+def _trial_record(pol: Policy, tc: TrialConfig, config: Mapping[str, Any], seed: int, device: str, threads: int,
+                  t_start: float, run: _TrialRun) -> dict[str, Any]:
+    """`run_trial`'s JSON-ready result (see there)."""
+    import torch
 
     used = {k: config.get(k) for k in ("preset", "device", "threads")}
-    used.update({"synth": dict(syn), "target": dict(tgt), "surrogate": spec.to_dict(), "fitness": dict(fit)})
-    # the fitness at t: the mean of the scores at the tail points of t (t itself when tail = 1)
-    fitness_at = {str(t): float(sum(scores[p] for p in tail_points(t)) / len(tail_points(t)))
-                  for t in [*wanted, iterations]}
-    fitness = fitness_at[str(iterations)]
+    used.update({"synth": dict(tc.synth), "target": dict(tc.target), "surrogate": tc.spec.to_dict(),
+                 "fitness": dict(tc.fitness)})
+    fitness_at = {str(t): run.scorer.fitness(t, tc) for t in [*run.wanted, tc.iterations]}
+    fitness = fitness_at[str(tc.iterations)]
     if not math.isfinite(fitness):
         raise FloatingPointError("the fitness is not finite (training diverged)")
-    seconds_at[str(iterations)] = time.perf_counter() - t_start - scoring[0]
+    seconds_at = run.scorer.seconds_at
+    seconds_at[str(tc.iterations)] = time.perf_counter() - t_start - run.scorer.scoring
     return {
         "fitness": fitness,
         "fitness_at": fitness_at,
-        "fitness_last_at": last_at,
+        "fitness_last_at": run.scorer.last_at,
         "seconds_at": seconds_at,
-        "crn": crn,
-        "stream_seed": stream,
-        "resumed_from": start,
-        "fitness_std": float(per_rot.std()),
+        "crn": tc.crn,
+        "stream_seed": tc.stream,
+        "resumed_from": run.start,
+        "fitness_std": float(run.per_rot.std()),
         "policy": pol.to_dict(),
         "labels": str(pol),
         "seed": seed,
         "seconds": time.perf_counter() - t_start,
-        "curve": tr["curve"],
-        "train_fitness": train_fit,
+        "curve": run.train["curve"],
+        "train_fitness": run.train_fit,
         "peak_rss_mb": peak_rss_mb(),
-        "peak_cuda_mb": peak_cuda,
-        "iters_per_s": tr["iters_per_s"],
-        "timings": {"target_s": t_target, "generate_s": t_gen, "train_s": tr["seconds"], "evaluate_s": t_eval},
+        "peak_cuda_mb": run.peak_cuda,
+        "iters_per_s": run.train["iters_per_s"],
+        "timings": run.timings,
         "device": device,
         "threads": threads,
-        "num_params": n_params,
-        "target": {"path": str(target_path), "rotations": rotations, "points": tpoints, "seed": tseed},
+        "num_params": run.num_params,
+        "target": {"path": str(tc.target_path), "rotations": tc.rotations, "points": tc.target_points,
+                   "seed": tc.target_seed},
         "config": used,
         "provenance": provenance(kind="fitness_trial", policy=pol.to_dict(), seed=seed,
                                  config_hash=config_hash(dict(config)), torch=torch.__version__),
