@@ -16,7 +16,7 @@ call (the order alternating) and reports medians of wall-clock and CPU time:
 * Training pairs of the ``--preset`` (default ``cpu``) with the dense features of
   ``features: fpfh_dense`` (`PairDataset` with `models.DenseFeatures`, as
   benchmarks/profile_steps.py builds it): seconds per pair with
-  ``models.FPFH_IMPL = "open3d"`` (before) and ``"numba"`` (after), the same pairs
+  ``descriptors.FPFH_IMPL = "open3d"`` (before) and ``"numba"`` (after), the same pairs
   without features (what the features cost), and how far apart the two forms' float32
   features are.
 * The machine's dense matmul rate and load average at the start and the end
@@ -96,7 +96,7 @@ def bench_pairs(preset: str, pairs: int) -> dict:
     from bench_registration import _meshes
 
     from autosynth.config import load_preset
-    from autosynth.registration.learned import models
+    from autosynth.registration.learned import descriptors, models
     from autosynth.registration.pairs.datasets import PairDataset
     from autosynth.registration.pairs.make import PairConfig
 
@@ -112,10 +112,10 @@ def bench_pairs(preset: str, pairs: int) -> dict:
     wall: dict = {k: [] for k in forms}
     cpu: dict = {k: [] for k in forms}
     diffs, equal = [], []
-    old = models.FPFH_IMPL
+    old = descriptors.FPFH_IMPL
     try:
         for k in forms[:2]:  # warm-up
-            models.FPFH_IMPL = k
+            descriptors.FPFH_IMPL = k
             ds[10**6]
         plain[10**6]
         for i in range(pairs):
@@ -125,7 +125,7 @@ def bench_pairs(preset: str, pairs: int) -> dict:
                 if k == "none":
                     w, c, _ = _timed(lambda: plain[i])
                 else:
-                    models.FPFH_IMPL = k
+                    descriptors.FPFH_IMPL = k
                     w, c, item = _timed(lambda: ds[i])
                     feats[k] = (item["source_features"].numpy(), item["target_features"].numpy())
                 wall[k].append(w)
@@ -134,7 +134,7 @@ def bench_pairs(preset: str, pairs: int) -> dict:
                 diffs.append(float(np.abs(a - b).max()))
                 equal.append(float((a == b).mean()))
     finally:
-        models.FPFH_IMPL = old
+        descriptors.FPFH_IMPL = old
     res = _summary(wall, cpu)
     none, none_cpu = float(np.median(wall["none"])), float(np.median(cpu["none"]))
     res.update(preset=preset, pairs=pairs, points=[pcfg.source_points, pcfg.target_points], source_dense=pcfg.source_dense,

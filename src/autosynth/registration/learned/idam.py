@@ -155,22 +155,9 @@ class IDAM(nn.Module):
         ss = self.significance(fs).squeeze(-1)  # (B, N)
         st = self.significance(ft).squeeze(-1)
         bidx = torch.arange(B, device=src.device)[:, None]
+        labels = None
         if training:
-            with torch.no_grad():
-                src_gt = src @ R_gt.transpose(1, 2) + t_gt[:, None]
-                d = torch.cdist(src_gt, tgt)
-                min_d, min_idx = d.min(dim=2)
-                pos = (min_d < float(self.cfg["match_radius"])).to(src.dtype)
-                n_pos = n_keep // 2
-                p_pos = (pos + 1e-5).cpu()
-                p_neg = (1 - pos + 1e-5).cpu()
-                i_pos = torch.multinomial(p_pos, n_pos, replacement=False, generator=generator)
-                # negatives: from the points not already taken
-                p_neg = p_neg.scatter(1, i_pos, 0.0)
-                i_neg = torch.multinomial(p_neg, n_keep - n_pos, replacement=False, generator=generator)
-                si = torch.cat([i_pos, i_neg], dim=1).to(src.device)
-                ti = torch.gather(min_idx, 1, si)
-                labels = torch.gather(pos, 1, si)
+            si, ti, labels = self._training_points(src, tgt, R_gt, t_gt, n_keep, generator)
         else:
             si = ss.topk(n_keep, dim=1).indices
             ti = st.topk(n_keep, dim=1).indices
@@ -180,49 +167,79 @@ class IDAM(nn.Module):
         t = torch.zeros(B, 3, dtype=src.dtype, device=src.device)
         loss = src.new_zeros(())
         stats: dict[str, float] = {}
-        eye = torch.arange(n_keep, device=src.device)
-        w = None
+        wl = None
         for i in range(len(self.sim1)):
-            diff = p[:, :, None] - q[:, None]  # (B, n, n, 3)
-            dist = diff.norm(dim=-1, keepdim=True)
-            feat = torch.cat([fs[:, :, None].expand(-1, -1, n_keep, -1), ft[:, None].expand(-1, n_keep, -1, -1),
-                              dist, diff / (dist + 1e-8)], dim=-1)
-            h = self.sim1[i](feat)  # (B, n, n, 64)
-            wl = self.weight[i](h.amax(dim=2)).squeeze(-1)  # (B, n) logits
-            sim = self.sim2[i](h).squeeze(-1).clamp(-20.0, 20.0)  # (B, n, n)
-            if training:
-                if i == 0:
-                    with torch.no_grad():
-                        pr = torch.log_softmax(sim, dim=2)
-                        ent_s = (pr.exp() * pr).sum(2)
-                        pc = torch.log_softmax(sim, dim=1)
-                        ent_t = (pc.exp() * pc).sum(1)
-                    l_sig = F.mse_loss(ss, ent_s) + F.mse_loss(st, ent_t)
-                    loss = loss + l_sig
-                    stats["sig"] = float(l_sig.detach())
-                logp = torch.log_softmax(sim, dim=2)[:, eye, eye]  # (B, n)
-                l_match = -(logp * labels).sum() / labels.sum().clamp_min(1.0)
-                loss = loss + l_match
-                stats[f"match{i}"] = float(l_match.detach())
-            corr = sim.argmax(dim=2)  # (B, n)
-            if training:
-                l_w = F.binary_cross_entropy_with_logits(wl, (corr == eye[None]).to(wl.dtype))
-                loss = loss + l_w
-                stats[f"weight{i}"] = float(l_w.detach())
-            q_corr = torch.gather(q, 1, corr[..., None].expand(-1, -1, 3))
-            w = torch.sigmoid(wl).detach()
-            w = w * (w >= w.median(dim=1, keepdim=True).values).to(w.dtype)
-            w = w / (w.sum(dim=1, keepdim=True) + 1e-8)
-            with torch.no_grad():
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", DegenerateAlignmentWarning)
-                    dR, dt = weighted_procrustes(p.detach(), q_corr.detach(), w)
-            p = p @ dR.transpose(1, 2) + dt[:, None]
-            R = dR @ R
-            t = (dR @ t[..., None]).squeeze(-1) + dt
+            p, R, t, loss, wl = self._iteration(i, p, q, fs, ft, ss, st, R, t, loss, stats, labels)
         stats["loss"] = float(loss.detach())
         conf = torch.sigmoid(wl).detach().mean(dim=1)
         return R, t, loss, stats, conf
+
+    def _training_points(self, src, tgt, R_gt, t_gt, n_keep: int, generator):
+        """Training-time points: half positives (a true match within ``match_radius``) and half
+        negatives, drawn with ``generator``; returns source and target indices (B, n) and the
+        positive labels (B, n)."""
+        with torch.no_grad():
+            src_gt = src @ R_gt.transpose(1, 2) + t_gt[:, None]
+            d = torch.cdist(src_gt, tgt)
+            min_d, min_idx = d.min(dim=2)
+            pos = (min_d < float(self.cfg["match_radius"])).to(src.dtype)
+            n_pos = n_keep // 2
+            p_pos = (pos + 1e-5).cpu()
+            p_neg = (1 - pos + 1e-5).cpu()
+            i_pos = torch.multinomial(p_pos, n_pos, replacement=False, generator=generator)
+            # negatives: from the points not already taken
+            p_neg = p_neg.scatter(1, i_pos, 0.0)
+            i_neg = torch.multinomial(p_neg, n_keep - n_pos, replacement=False, generator=generator)
+            si = torch.cat([i_pos, i_neg], dim=1).to(src.device)
+            ti = torch.gather(min_idx, 1, si)
+            labels = torch.gather(pos, 1, si)
+        return si, ti, labels
+
+    def _iteration(self, i: int, p, q, fs, ft, ss, st, R, t, loss, stats: dict[str, float], labels):
+        """Iteration ``i``: similarities of the current source points ``p`` to ``q``, their
+        correspondences and weights, and a weighted Procrustes step moving ``p``. In training
+        mode adds the losses of the iteration to ``loss`` (and ``stats``). Returns
+        ``(p, R, t, loss, weight logits (B, n))`` after the step."""
+        n_keep = p.shape[1]
+        eye = torch.arange(n_keep, device=p.device)
+        diff = p[:, :, None] - q[:, None]  # (B, n, n, 3)
+        dist = diff.norm(dim=-1, keepdim=True)
+        feat = torch.cat([fs[:, :, None].expand(-1, -1, n_keep, -1), ft[:, None].expand(-1, n_keep, -1, -1),
+                          dist, diff / (dist + 1e-8)], dim=-1)
+        h = self.sim1[i](feat)  # (B, n, n, 64)
+        wl = self.weight[i](h.amax(dim=2)).squeeze(-1)  # (B, n) logits
+        sim = self.sim2[i](h).squeeze(-1).clamp(-20.0, 20.0)  # (B, n, n)
+        if self.training:
+            if i == 0:
+                with torch.no_grad():
+                    pr = torch.log_softmax(sim, dim=2)
+                    ent_s = (pr.exp() * pr).sum(2)
+                    pc = torch.log_softmax(sim, dim=1)
+                    ent_t = (pc.exp() * pc).sum(1)
+                l_sig = F.mse_loss(ss, ent_s) + F.mse_loss(st, ent_t)
+                loss = loss + l_sig
+                stats["sig"] = float(l_sig.detach())
+            logp = torch.log_softmax(sim, dim=2)[:, eye, eye]  # (B, n)
+            l_match = -(logp * labels).sum() / labels.sum().clamp_min(1.0)
+            loss = loss + l_match
+            stats[f"match{i}"] = float(l_match.detach())
+        corr = sim.argmax(dim=2)  # (B, n)
+        if self.training:
+            l_w = F.binary_cross_entropy_with_logits(wl, (corr == eye[None]).to(wl.dtype))
+            loss = loss + l_w
+            stats[f"weight{i}"] = float(l_w.detach())
+        q_corr = torch.gather(q, 1, corr[..., None].expand(-1, -1, 3))
+        w = torch.sigmoid(wl).detach()
+        w = w * (w >= w.median(dim=1, keepdim=True).values).to(w.dtype)
+        w = w / (w.sum(dim=1, keepdim=True) + 1e-8)
+        with torch.no_grad():
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DegenerateAlignmentWarning)
+                dR, dt = weighted_procrustes(p.detach(), q_corr.detach(), w)
+        p = p @ dR.transpose(1, 2) + dt[:, None]
+        R = dR @ R
+        t = (dR @ t[..., None]).squeeze(-1) + dt
+        return p, R, t, loss, wl
 
 
 def build(cfg: dict):

@@ -32,8 +32,10 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 import os
+import signal
 import time
 from pathlib import Path
 from typing import Any
@@ -41,10 +43,12 @@ from typing import Any
 import numpy as np
 
 from ... import seeding
-from ...device import peak_rss_mb
+from ...device import available_cores, peak_rss_mb, pick_device, set_threads
 from ...errors import InputError
 from ...geometry.rotations import rotation_error_deg  # one definition, shared with the evaluation
+from ...io import check_writable, dumps_json, provenance, sha256_file, write_json, write_text
 from ...shapes import check_shape
+from ...viz import learning_curve
 from ..pairs.bop_items import load_bop_items, parse_bop_split
 from ..pairs.cache import read_pairs, write_pairs
 from ..pairs.datasets import BopPairDataset, PairDataset
@@ -192,8 +196,6 @@ def _worker_quiet_sigterm(_worker_id: int) -> None:
     -PGID``, a batch scheduler) otherwise kills the workers by signal before the main process
     has stopped, and torch reports their death (a traceback) instead of the interruption.
     The DataLoader's own ``terminate()`` of a stuck worker still ends it."""
-    import signal
-
     def stop(signum, frame):
         raise KeyboardInterrupt
 
@@ -201,8 +203,6 @@ def _worker_quiet_sigterm(_worker_id: int) -> None:
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
-    from ...io import write_text
-
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore")
     w.writeheader()
@@ -224,10 +224,6 @@ def _read_csv(path: Path) -> list[dict]:
 def _read_init(init: str | os.PathLike, net: str, ncfg: dict) -> tuple[dict, dict]:
     """(checkpoint, provenance record) of a fine-tuning start; `InputError` unless it holds
     ``net`` with exactly the network config ``ncfg``."""
-    import json
-
-    from ...io import dumps_json, sha256_file
-
     ck = models.read_checkpoint(init)  # a run folder means its best.pt; missing / unreadable files fail here
     path = Path(ck["path"])
     if ck["net"] != net:
@@ -274,11 +270,7 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     prefixed ``scenes_`` in the history and log), else on the held-out D_syn pairs. Both
     curves are logged and drawn in ``learning_curve.png``.
     """
-    import torch
     import yaml
-
-    from ...device import available_cores, pick_device, set_threads
-    from ...io import check_writable, dumps_json, provenance, write_json, write_text
 
     spec = models.get_net(net)
     reg = dict(config.get("registration") or {})
@@ -287,6 +279,39 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     dense = models.dense_features_for(ncfg)  # features: fpfh_dense: FPFH of the dense clouds, made with each pair
     tcfg = train_config(reg.get("train"))
     device = pick_device(config.get("device", "auto"))
+    _set_train_threads(config, device, tcfg)
+    out = Path(out)
+    resume = _check_run_folder(out, resume, init)
+    init_ck, init_info = (None, None) if init is None else _read_init(init, net, ncfg)
+
+    # everything that can fail on bad input happens before the run folder is made
+    bop = parse_bop_split(data) if meshes is None else None
+    if bop is not None:
+        train_ds, val_ds, sizes = _bop_datasets(bop, pcfg, tcfg, seed, dense, progress)
+    else:
+        train_ds, val_ds, sizes = _mesh_datasets(data, meshes, pcfg, tcfg, seed, dense)
+    model = _initial_model(spec, net, ncfg, seed, init_ck).to(device)
+    out.mkdir(parents=True, exist_ok=True)
+    check_writable(out / "metrics.json")
+
+    run = _Run(net, spec, model, tcfg, pcfg, ncfg, out, seed, data, device, init_info)
+    if resume:
+        run.resume()
+    prov = provenance(kind="registration_training", net=net, data=str(data), seed=int(seed),
+                      **({"init": run.init_info} if run.init_info else {}))
+    write_text(out / "config.yaml", "# " + dumps_json(prov, indent=None) + "\n" + yaml.safe_dump(dict(config), sort_keys=False))
+    if tcfg.get("val_data"):
+        run.scene_pairs = _scene_val_pairs(out, tcfg, pcfg, seed, dense, progress, val_scenes)
+        sizes["scenes_val_instances"] = len(run.scene_pairs)
+    run.val_pairs = _val_pairs(out, val_ds, tcfg, seed, data, dense)
+    run.fit(train_ds, progress)
+    run.finish(sizes, prov)
+    return out
+
+
+def _set_train_threads(config: dict, device: str, tcfg: dict) -> None:
+    """Torch's threads for a training run: the config's ``threads``, else (0) all cores but
+    the DataLoader workers' on CPU."""
     threads = int(config.get("threads", 0) or 0)
     if not threads and device == "cpu" and int(tcfg["workers"]):
         # the DataLoader workers render pairs on cores of their own: torch's threads on every core
@@ -295,7 +320,10 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         threads = max(1, available_cores() - int(tcfg["workers"]))
     set_threads(threads)
 
-    out = Path(out)
+
+def _check_run_folder(out: Path, resume: bool, init) -> bool:
+    """Whether the run continues ``out`` (``resume`` and a ``last.pt`` to resume from);
+    `InputError` for a folder that can be neither started nor resumed."""
     last_path = out / models.LAST
     if init is not None and resume:
         raise InputError("--init and --resume are mutually exclusive (--resume continues a run, weights included; "
@@ -308,31 +336,39 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         resume = False  # nothing to resume yet: start the run
     if not resume and out.is_dir() and any(out.iterdir()):
         raise InputError("output run folder is not empty (use --resume to continue it, or another --out)", out)
-    init_ck, init_info = (None, None) if init is None else _read_init(init, net, ncfg)
+    return resume
 
-    # everything that can fail on bad input happens before the run folder is made
-    bop = parse_bop_split(data) if meshes is None else None
-    if bop is not None:
-        items, model_pts = load_bop_items(bop, pcfg, seed, progress=progress)
-        images = sorted({(it.scene_id, it.im_id) for it in items})
-        train_im, val_im = (set(x) for x in split_meshes(images, seed, float(tcfg["val_fraction"])))
-        train_items = [it for it in items if (it.scene_id, it.im_id) in train_im]
-        val_items = [it for it in items if (it.scene_id, it.im_id) in val_im]
-        train_ds = BopPairDataset(train_items, model_pts, pcfg, seed, split="train", features=dense)
-        val_ds = BopPairDataset(val_items, model_pts, pcfg, seed, split="val", features=dense)
-        held_out = val_im != train_im  # False with fewer than 5 images: same instances, other subsets
-        sizes = {"train_shapes": len({it.obj_id for it in train_items}),
-                 "val_shapes": len({it.obj_id for it in val_items}) if held_out else 0,
-                 "train_instances": len(train_items), "val_instances": len(val_items) if held_out else 0,
-                 "train_images": len(train_im), "val_images": len(val_im) if held_out else 0}
-    else:
-        if meshes is None:
-            meshes = load_training_meshes(data, int(tcfg["num_shapes"]), seed)
-        train_meshes, val_meshes = split_meshes(list(meshes), seed, float(tcfg["val_fraction"]))
-        train_ds = PairDataset(train_meshes, pcfg, seed, split="train", features=dense)
-        val_ds = PairDataset(val_meshes, pcfg, seed, split="val", features=dense)
-        sizes = {"train_shapes": len(train_meshes), "val_shapes": len(val_meshes) if val_meshes is not train_meshes else 0}
 
+def _bop_datasets(bop, pcfg: PairConfig, tcfg: dict, seed: int, dense, progress: bool):
+    """(training, validation datasets, sizes) of a BOP split: its images split by `split_meshes`."""
+    items, model_pts = load_bop_items(bop, pcfg, seed, progress=progress)
+    images = sorted({(it.scene_id, it.im_id) for it in items})
+    train_im, val_im = (set(x) for x in split_meshes(images, seed, float(tcfg["val_fraction"])))
+    train_items = [it for it in items if (it.scene_id, it.im_id) in train_im]
+    val_items = [it for it in items if (it.scene_id, it.im_id) in val_im]
+    train_ds = BopPairDataset(train_items, model_pts, pcfg, seed, split="train", features=dense)
+    val_ds = BopPairDataset(val_items, model_pts, pcfg, seed, split="val", features=dense)
+    held_out = val_im != train_im  # False with fewer than 5 images: same instances, other subsets
+    sizes = {"train_shapes": len({it.obj_id for it in train_items}),
+             "val_shapes": len({it.obj_id for it in val_items}) if held_out else 0,
+             "train_instances": len(train_items), "val_instances": len(val_items) if held_out else 0,
+             "train_images": len(train_im), "val_images": len(val_im) if held_out else 0}
+    return train_ds, val_ds, sizes
+
+
+def _mesh_datasets(data, meshes: list | None, pcfg: PairConfig, tcfg: dict, seed: int, dense):
+    """(training, validation datasets, sizes) of training meshes (``meshes``, else loaded from ``data``)."""
+    if meshes is None:
+        meshes = load_training_meshes(data, int(tcfg["num_shapes"]), seed)
+    train_meshes, val_meshes = split_meshes(list(meshes), seed, float(tcfg["val_fraction"]))
+    train_ds = PairDataset(train_meshes, pcfg, seed, split="train", features=dense)
+    val_ds = PairDataset(val_meshes, pcfg, seed, split="val", features=dense)
+    sizes = {"train_shapes": len(train_meshes), "val_shapes": len(val_meshes) if val_meshes is not train_meshes else 0}
+    return train_ds, val_ds, sizes
+
+
+def _initial_model(spec, net: str, ncfg: dict, seed: int, init_ck: dict | None):
+    """The network to train: seeded initial weights, or those of the ``--init`` checkpoint."""
     model = models.init_weights(spec.build(ncfg), seed)
     if init_ck is not None:
         try:
@@ -340,167 +376,207 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         except RuntimeError as e:
             raise InputError(f"--init: checkpoint weights do not fit a {net} network with this preset's "
                              f"registration.{net}: {str(e).splitlines()[0][:200]}", init_ck["path"]) from None
-    model = model.to(device)
-    out.mkdir(parents=True, exist_ok=True)
-    check_writable(out / "metrics.json")
+    return model
 
-    opt = torch.optim.Adam(model.parameters(), lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"]),
-                           foreach=True)  # the multi-tensor update: one kernel per op for all parameters
-    step, best, history = 0, None, []
-    rows: list[dict] = []
-    if resume:
-        ck = models.read_checkpoint(last_path)
-        if ck["net"] != net:
-            raise InputError(f"--resume: run folder holds a {ck['net']!r} run, not {net!r}", out)
-        if ck["net_config"] != ncfg:
-            raise InputError(f"--resume: network config differs from the run's ({ck['net_config']} vs {ncfg})", out)
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        step = int(ck["step"])
-        best = ck["best"].get("val") or None
-        history = list(ck["extra"].get("history", []))
-        init_info = ck["extra"].get("init") or None  # a resumed fine-tuning run keeps its init record
-        rows = [r for r in _read_csv(out / "log.csv") if int(r["step"]) <= step]
 
-    full_cfg = dict(config)
-    prov = provenance(kind="registration_training", net=net, data=str(data), seed=int(seed),
-                      **({"init": init_info} if init_info else {}))
-    write_text(out / "config.yaml", "# " + dumps_json(prov, indent=None) + "\n" + yaml.safe_dump(full_cfg, sort_keys=False))
-
+def _scene_val_pairs(out: Path, tcfg: dict, pcfg: PairConfig, seed: int, dense, progress: bool,
+                     val_scenes) -> list[Pair]:
+    """The validation pairs of ``registration.train.val_data`` (rendered by ``val_scenes`` when it
+    names no BOP split), read from the run folder when it holds them already."""
     val_data = tcfg.get("val_data")
-    scene_pairs: list[Pair] = []
-    if val_data:
-        if not str(val_data).startswith("bop:") and parse_bop_split(val_data) is None:
-            if val_scenes is None:
-                raise InputError("registration.train.val_data names no BOP split (bop:ROOT/DATASET/SPLIT) and no "
-                                 "renderer was given to make one from it", str(val_data))
-            val_data = val_scenes(out / "val_scenes", val_data)
-        scene_file = out / "scenes_val_pairs.h5"
-        if scene_file.is_file():
-            scene_pairs = read_pairs(scene_file)
-        else:
-            scene_pairs = bop_val_pairs(val_data, pcfg, seed, int(tcfg["val_instances"]), dense, progress)
-            write_pairs(scene_file, scene_pairs, {"seed": int(seed), "data": str(val_data)})
-        sizes["scenes_val_instances"] = len(scene_pairs)
+    if not str(val_data).startswith("bop:") and parse_bop_split(val_data) is None:
+        if val_scenes is None:
+            raise InputError("registration.train.val_data names no BOP split (bop:ROOT/DATASET/SPLIT) and no "
+                             "renderer was given to make one from it", str(val_data))
+        val_data = val_scenes(out / "val_scenes", val_data)
+    scene_file = out / "scenes_val_pairs.h5"
+    if scene_file.is_file():
+        return read_pairs(scene_file)
+    scene_pairs = bop_val_pairs(val_data, pcfg, seed, int(tcfg["val_instances"]), dense, progress)
+    write_pairs(scene_file, scene_pairs, {"seed": int(seed), "data": str(val_data)})
+    return scene_pairs
 
+
+def _val_pairs(out: Path, val_ds, tcfg: dict, seed: int, data, dense) -> list[Pair]:
+    """The held-out validation pairs: made from ``val_ds`` once, then read from the run folder."""
     val_file = out / "val_pairs.h5"
     if val_file.is_file():
         val_pairs = read_pairs(val_file)
         if dense is not None and val_pairs[0].features is None:
             raise InputError("validation pairs have no point features, but features: fpfh_dense needs them: "
                              "this run folder was started with other features", val_file)
-    else:
-        val_pairs = [val_ds.pair(i) for i in range(int(tcfg["val_pairs"]))]
-        write_pairs(val_file, val_pairs, {"seed": int(seed), "data": str(data)})
+        return val_pairs
+    val_pairs = [val_ds.pair(i) for i in range(int(tcfg["val_pairs"]))]
+    write_pairs(val_file, val_pairs, {"seed": int(seed), "data": str(data)})
+    return val_pairs
 
-    def save(path: Path, with_opt: bool) -> None:
-        models.save_checkpoint(path, net=net, net_cfg=ncfg, pair_cfg=vars(pcfg) | {"object_size": list(pcfg.object_size), "image_fill": list(pcfg.image_fill)},
-                               model=model, optimizer=opt if with_opt else None, step=step,
-                               best={"val": best} if best else {},
-                               extra={"history": history, "seed": int(seed), "data": str(data)}
-                               | ({"init": init_info} if init_info else {}))
 
-    def validate() -> dict:
-        nonlocal best
-        m, _ = evaluate_pairs(spec, model, val_pairs, device)
-        if scene_pairs:
-            m |= {BOP_VAL + k: v for k, v in evaluate_pairs(spec, model, scene_pairs, device)[0].items()}
-        m["step"] = step
-        history.append(m)
-        if step > 0 and _better(best, m, BOP_VAL if scene_pairs else ""):
-            best = dict(m)
-            save(out / models.BEST, with_opt=False)
+class _Run:
+    """One training run's state (model, optimizer, step, best, validation history, log
+    rows) and the files it writes into its folder ``out``."""
+
+    def __init__(self, net: str, spec, model, tcfg: dict, pcfg: PairConfig, ncfg: dict, out: Path, seed: int,
+                 data, device: str, init_info: dict | None):
+        import torch
+
+        self.net, self.spec, self.model, self.tcfg, self.pcfg, self.ncfg = net, spec, model, tcfg, pcfg, ncfg
+        self.out, self.seed, self.data, self.device, self.init_info = out, seed, data, device, init_info
+        self.opt = torch.optim.Adam(model.parameters(), lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"]),
+                                    foreach=True)  # the multi-tensor update: one kernel per op for all parameters
+        self.step, self.best, self.history = 0, None, []
+        self.rows: list[dict] = []
+        self.val_pairs: list[Pair] = []
+        self.scene_pairs: list[Pair] = []
+        self.losses: list[float] = []
+        self.skipped = 0
+        self.steps_run = 0
+        self.t_start = self.loop_s = 0.0
+
+    @property
+    def last_path(self) -> Path:
+        return self.out / models.LAST
+
+    def resume(self) -> None:
+        """Continue from ``last.pt``: weights, optimizer, step, best, history, log rows."""
+        ck = models.read_checkpoint(self.last_path)
+        if ck["net"] != self.net:
+            raise InputError(f"--resume: run folder holds a {ck['net']!r} run, not {self.net!r}", self.out)
+        if ck["net_config"] != self.ncfg:
+            raise InputError(f"--resume: network config differs from the run's ({ck['net_config']} vs {self.ncfg})", self.out)
+        self.model.load_state_dict(ck["model"])
+        self.opt.load_state_dict(ck["optimizer"])
+        self.step = int(ck["step"])
+        self.best = ck["best"].get("val") or None
+        self.history = list(ck["extra"].get("history", []))
+        self.init_info = ck["extra"].get("init") or None  # a resumed fine-tuning run keeps its init record
+        self.rows = [r for r in _read_csv(self.out / "log.csv") if int(r["step"]) <= self.step]
+
+    def save(self, path: Path, with_opt: bool) -> None:
+        pcfg = self.pcfg
+        models.save_checkpoint(path, net=self.net, net_cfg=self.ncfg,
+                               pair_cfg=vars(pcfg) | {"object_size": list(pcfg.object_size), "image_fill": list(pcfg.image_fill)},
+                               model=self.model, optimizer=self.opt if with_opt else None, step=self.step,
+                               best={"val": self.best} if self.best else {},
+                               extra={"history": self.history, "seed": int(self.seed), "data": str(self.data)}
+                               | ({"init": self.init_info} if self.init_info else {}))
+
+    def validate(self) -> dict:
+        """Validation metrics at the current step (appended to the history); a better
+        result than the best so far (after step 0) is saved as ``best.pt``."""
+        m, _ = evaluate_pairs(self.spec, self.model, self.val_pairs, self.device)
+        if self.scene_pairs:
+            m |= {BOP_VAL + k: v for k, v in evaluate_pairs(self.spec, self.model, self.scene_pairs, self.device)[0].items()}
+        m["step"] = self.step
+        self.history.append(m)
+        if self.step > 0 and _better(self.best, m, BOP_VAL if self.scene_pairs else ""):
+            self.best = dict(m)
+            self.save(self.out / models.BEST, with_opt=False)
         return m
 
-    iterations = int(tcfg["iterations"])
-    B = int(tcfg["batch_size"])
-    t_start = time.perf_counter()
-    if not history:
-        m0 = validate()  # the untrained network
-        rows.append({"step": 0, "loss": None, "seconds": 0.0, **m0})
-    loader = torch.utils.data.DataLoader(
-        train_ds, batch_size=B, sampler=range(step * B, iterations * B), num_workers=int(tcfg["workers"]),
-        persistent_workers=False, prefetch_factor=2 if int(tcfg["workers"]) else None,
-        generator=seeding.torch_generator(seed, "loader"),  # its workers' base seed: not from the global RNG
-        worker_init_fn=_worker_quiet_sigterm if int(tcfg["workers"]) else None,
-    )
-    model.train()
-    losses: list[float] = []
-    skipped = 0
-    steps_run = 0
-    t_loop = time.perf_counter()
-    from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    def fit(self, train_ds, progress: bool) -> None:
+        """Train from the current step to ``iterations`` (batch ``s``: pairs ``s*B ...`` of ``train_ds``)."""
+        import torch
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    bar = Progress(TextColumn(f"train {net}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                   TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-                   disable=not progress, transient=False, console=Console(stderr=True))
-    with bar:
-        task = bar.add_task("train", total=iterations, completed=step, loss="-")
-        for batch in loader:
-            src, tgt, pose = _batch_to_device(batch, device)
-            n = models.normalise(src, tgt)
-            R = pose[:, :3, :3]
-            t_n = models.normalise_pose(R, pose[:, :3, 3], n)
-            gen = seeding.torch_generator(seed, "step", step)
-            extra = {}
-            if "source_features" in batch:
-                extra["features"] = (batch["source_features"].to(device), batch["target_features"].to(device))
-            value, stats = spec.loss(model, n.src, n.tgt, R, t_n, gen, **extra)
-            opt.zero_grad(set_to_none=True)
-            if torch.isfinite(value):
-                value.backward()
-                opt.step()
-                losses.append(float(value.detach()))
-            else:
-                skipped += 1
-            step += 1
-            steps_run += 1
-            bar.update(task, completed=step, loss=f"{losses[-1]:.3f}" if losses else "nan")
-            row = None
-            if step % int(tcfg["log_every"]) == 0 or step == iterations:
-                recent = losses[-int(tcfg["log_every"]):]
-                row = {"step": step, "loss": float(np.mean(recent)) if recent else None,
-                       "seconds": time.perf_counter() - t_start}
-            if step % int(tcfg["val_every"]) == 0 or step == iterations:
-                m = validate()
-                row = (row or {"step": step, "loss": None, "seconds": time.perf_counter() - t_start}) | m
-            if row:
-                rows.append(row)
-            if step % int(tcfg["checkpoint_every"]) == 0 or step == iterations:
-                save(last_path, with_opt=True)
-                _write_csv(out / "log.csv", rows)
-    loop_s = time.perf_counter() - t_loop
-    if best is None and history:
-        best = dict(history[-1])
-        save(out / models.BEST, with_opt=False)
-    save(last_path, with_opt=True)
-    _write_csv(out / "log.csv", rows)
-    summary = {
-        "net": net,
-        "data": str(data),
-        "seed": int(seed),
-        "steps": step,
-        "steps_this_run": steps_run,
-        "skipped_nonfinite": skipped,
-        "seconds": time.perf_counter() - t_start,
-        "iters_per_s": steps_run / loop_s if loop_s > 0 and steps_run else None,
-        "threads": torch.get_num_threads(),
-        **sizes,
-        "init": init_info,
-        "untrained": history[0] if history else None,
-        "final": history[-1] if history else None,
-        "best": best,
-        "history": history,
-        "net_config": ncfg,
-        "pair_config": vars(pcfg),
-        "train_config": tcfg,
-        "peak_rss_mb": peak_rss_mb(),
-        "device": device,
-        "provenance": prov,
-    }
-    write_json(out / "metrics.json", summary)
-    from ...viz import learning_curve
+        iterations = int(self.tcfg["iterations"])
+        B = int(self.tcfg["batch_size"])
+        workers = int(self.tcfg["workers"])
+        self.t_start = time.perf_counter()
+        if not self.history:
+            m0 = self.validate()  # the untrained network
+            self.rows.append({"step": 0, "loss": None, "seconds": 0.0, **m0})
+        loader = torch.utils.data.DataLoader(
+            train_ds, batch_size=B, sampler=range(self.step * B, iterations * B), num_workers=workers,
+            persistent_workers=False, prefetch_factor=2 if workers else None,
+            generator=seeding.torch_generator(self.seed, "loader"),  # its workers' base seed: not from the global RNG
+            worker_init_fn=_worker_quiet_sigterm if workers else None,
+        )
+        self.model.train()
+        t_loop = time.perf_counter()
+        bar = Progress(TextColumn(f"train {self.net}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                       TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                       disable=not progress, transient=False, console=Console(stderr=True))
+        with bar:
+            task = bar.add_task("train", total=iterations, completed=self.step, loss="-")
+            for batch in loader:
+                self._train_step(batch)
+                bar.update(task, completed=self.step, loss=f"{self.losses[-1]:.3f}" if self.losses else "nan")
+                self._after_step(iterations)
+        self.loop_s = time.perf_counter() - t_loop
 
-    learning_curve(history, out / "learning_curve.png", title=f"{net} on {Path(str(data)).name}")
-    return out
+    def _train_step(self, batch: dict) -> None:
+        """One optimizer step on ``batch`` (skipped, and counted, when the loss is not finite)."""
+        import torch
+
+        src, tgt, pose = _batch_to_device(batch, self.device)
+        n = models.normalise(src, tgt)
+        R = pose[:, :3, :3]
+        t_n = models.normalise_pose(R, pose[:, :3, 3], n)
+        gen = seeding.torch_generator(self.seed, "step", self.step)
+        extra = {}
+        if "source_features" in batch:
+            extra["features"] = (batch["source_features"].to(self.device), batch["target_features"].to(self.device))
+        value, stats = self.spec.loss(self.model, n.src, n.tgt, R, t_n, gen, **extra)
+        self.opt.zero_grad(set_to_none=True)
+        if torch.isfinite(value):
+            value.backward()
+            self.opt.step()
+            self.losses.append(float(value.detach()))
+        else:
+            self.skipped += 1
+        self.step += 1
+        self.steps_run += 1
+
+    def _after_step(self, iterations: int) -> None:
+        """The log row, validation and checkpoint due after the current step."""
+        step, log_every = self.step, int(self.tcfg["log_every"])
+        row = None
+        if step % log_every == 0 or step == iterations:
+            recent = self.losses[-log_every:]
+            row = {"step": step, "loss": float(np.mean(recent)) if recent else None,
+                   "seconds": time.perf_counter() - self.t_start}
+        if step % int(self.tcfg["val_every"]) == 0 or step == iterations:
+            m = self.validate()
+            row = (row or {"step": step, "loss": None, "seconds": time.perf_counter() - self.t_start}) | m
+        if row:
+            self.rows.append(row)
+        if step % int(self.tcfg["checkpoint_every"]) == 0 or step == iterations:
+            self.save(self.last_path, with_opt=True)
+            _write_csv(self.out / "log.csv", self.rows)
+
+    def finish(self, sizes: dict, prov: dict) -> None:
+        """The final checkpoints, ``log.csv``, ``metrics.json`` and ``learning_curve.png``."""
+        import torch
+
+        if self.best is None and self.history:
+            self.best = dict(self.history[-1])
+            self.save(self.out / models.BEST, with_opt=False)
+        self.save(self.last_path, with_opt=True)
+        _write_csv(self.out / "log.csv", self.rows)
+        history = self.history
+        summary = {
+            "net": self.net,
+            "data": str(self.data),
+            "seed": int(self.seed),
+            "steps": self.step,
+            "steps_this_run": self.steps_run,
+            "skipped_nonfinite": self.skipped,
+            "seconds": time.perf_counter() - self.t_start,
+            "iters_per_s": self.steps_run / self.loop_s if self.loop_s > 0 and self.steps_run else None,
+            "threads": torch.get_num_threads(),
+            **sizes,
+            "init": self.init_info,
+            "untrained": history[0] if history else None,
+            "final": history[-1] if history else None,
+            "best": self.best,
+            "history": history,
+            "net_config": self.ncfg,
+            "pair_config": vars(self.pcfg),
+            "train_config": self.tcfg,
+            "peak_rss_mb": peak_rss_mb(),
+            "device": self.device,
+            "provenance": prov,
+        }
+        write_json(self.out / "metrics.json", summary)
+        learning_curve(history, self.out / "learning_curve.png", title=f"{self.net} on {Path(str(self.data)).name}")

@@ -1,0 +1,131 @@
+"""Point descriptors of the learned networks: FPFH of the clouds, oriented and dense.
+
+`fpfh_features` gives rotation-invariant FPFH of the clouds a network sees (BPNet's and
+IDAM's ``features: fpfh``); `dense_fpfh` computes FPFH on a dense cloud and reads it at
+a network's few points (``features: fpfh_dense``, made with each pair by
+`DenseFeatures`). Histograms by `autosynth.geometry.fpfh.fpfh` (`FPFH_IMPL` selects
+Open3D's reference instead).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from ...geometry.fpfh import fpfh
+from ...shapes import check_shape
+from ..sampling import voxel_downsample
+
+#: how `_oriented_fpfh` computes the histograms: ``"numba"`` (`autosynth.geometry.fpfh.fpfh`,
+#: the default) or ``"open3d"`` (``compute_fpfh_feature``, its reference: the same numbers
+#: to ~1e-13, about three times slower; for benchmarks and tests)
+FPFH_IMPL = "numba"
+
+
+def _oriented_fpfh(pts: np.ndarray, r_n: float, r_f: float, centre: np.ndarray) -> np.ndarray:
+    """(N, 33) float32 FPFH (Open3D's definition) of one cloud (N, 3), normals oriented away from ``centre``.
+
+    Points with fewer than 4 neighbours in the normal ball take the normal of their 8
+    nearest points (Open3D gives them a fixed (0, 0, 1), which no rotation moves), and
+    every normal is flipped to point away from ``centre``, because the eigen-solver's
+    sign is not rotation invariant. For a whole object that is the outward side; for a
+    depth view the centroid lies behind the visible surface, so its normals also point
+    outward (to the camera). Normals by Open3D's ``estimate_normals``; histograms by
+    `autosynth.geometry.fpfh.fpfh` (hybrid search, radius ``r_f``, at most 100
+    neighbours), which equals ``compute_fpfh_feature`` (`FPFH_IMPL` selects that one).
+    """
+    from scipy.spatial import cKDTree
+
+    from ..._o3d import o3d  # lazy: _o3d imports Open3D (heavy), as `autosynth.geometry.fpfh` does
+
+    pts = np.asarray(pts, dtype=np.float64)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=float(r_n), max_nn=30))
+    n = np.asarray(pcd.normals).copy()
+    sparse = cKDTree(pts).query_ball_point(pts, float(r_n), return_length=True) < 4
+    if sparse.any():
+        knn = o3d.geometry.PointCloud(pcd.points)
+        knn.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=8))
+        n[sparse] = np.asarray(knn.normals)[sparse]
+    n[np.einsum("ij,ij->i", n, pts - centre) < 0] *= -1.0
+    if FPFH_IMPL == "numba":
+        return fpfh(pts, n, float(r_f), 100).astype(np.float32)
+    if FPFH_IMPL != "open3d":
+        raise ValueError(f"FPFH_IMPL must be 'numba' or 'open3d', got {FPFH_IMPL!r}")
+    pcd.normals = o3d.utility.Vector3dVector(n)
+    f = o3d.pipelines.registration.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=float(r_f), max_nn=100))
+    return np.asarray(f.data, dtype=np.float32).T
+
+
+def fpfh_features(x, radii=(0.1, 0.2)) -> Any:
+    """(B, N, 33) float32 FPFH descriptors (Open3D's) of clouds x (B, N, 3), no gradient.
+
+    Invariant to rotations of x about its origin, so networks fed with them see the
+    same input under any pose: neighbourhoods are radius balls and normals are oriented
+    away from the origin (the clouds' centroid in the Match-Normalised frame), see
+    `_oriented_fpfh`. ``radii`` = (normal radius, feature radius) in the units of x.
+    """
+    check_shape(x, "B N 3", "x")
+    import torch
+
+    pts = x.detach().cpu().double().numpy()
+    out = np.stack([_oriented_fpfh(p, radii[0], radii[1], np.zeros(3)) for p in pts])
+    return torch.from_numpy(out).to(x.device)
+
+
+def dense_fpfh(dense: np.ndarray, points: np.ndarray, radius: float, radii=(0.12, 0.3)) -> np.ndarray:
+    """(len(points), 33) float32 FPFH computed on the *dense* cloud, read at ``points``.
+
+    The network sees a few hundred points, too sparse for stable normals and
+    histograms; the classical RANSAC(FPFH) baseline computes them on a fine voxel grid.
+    Here ``dense`` (D, 3) (metres: the model's surface samples, or the observed points) is
+    thinned with a voxel of half the normal radius, FPFH is computed there
+    (`_oriented_fpfh`, normals away from the dense cloud's centroid) and every point of
+    ``points`` (P, 3) takes the descriptor of its nearest dense point. ``radii`` =
+    (normal, feature) radius as fractions of ``radius`` (the object radius: 0.12 / 0.3
+    are the RANSAC baseline's 0.06 / 0.15 of the diameter). Rotating both clouds changes
+    the result only through the voxel grid's alignment, as for the baseline.
+    """
+    check_shape(points, "P 3", "points")
+    return read_fpfh(dense_fpfh_table(dense, radius, radii), points)
+
+
+def dense_fpfh_table(dense: np.ndarray, radius: float, radii=(0.12, 0.3)):
+    """(kd-tree of the thinned dense cloud, its (T, 33) FPFH): the part of `dense_fpfh`
+    that depends on the dense cloud only, for callers that read one cloud many times."""
+    from scipy.spatial import cKDTree
+
+    check_shape(dense, "D 3", "dense")
+    r_n, r_f = float(radii[0]) * float(radius), float(radii[1]) * float(radius)
+    dense = np.asarray(dense, dtype=np.float64)
+    thin = voxel_downsample(dense, 0.5 * r_n)
+    thin = thin if len(thin) >= 16 else dense
+    return cKDTree(thin), _oriented_fpfh(thin, r_n, r_f, thin.mean(0))
+
+
+def read_fpfh(table, points: np.ndarray) -> np.ndarray:
+    """Descriptors of a `dense_fpfh_table` at ``points`` (P, 3): each its nearest dense point's."""
+    tree, f = table
+    return f[tree.query(np.asarray(points, dtype=np.float64))[1]]
+
+
+@dataclasses.dataclass(frozen=True)
+class DenseFeatures:
+    """Per-pair dense FPFH for networks with ``features: fpfh_dense`` (`dense_fpfh` on both
+    clouds; picklable, so DataLoader workers compute them beside the pair rendering)."""
+
+    radii: tuple[float, float] = (0.12, 0.3)
+
+    def __call__(self, source_dense, target_dense, source, target, radius: float):
+        return (dense_fpfh(source_dense, source, radius, self.radii),
+                dense_fpfh(target_dense, target, radius, self.radii))
+
+
+def dense_features_for(net_cfg: dict) -> DenseFeatures | None:
+    """The `DenseFeatures` a network config asks for (``features: fpfh_dense``), or None."""
+    if net_cfg.get("features") != "fpfh_dense":
+        return None
+    r = net_cfg.get("fpfh_radius", (0.12, 0.3))
+    return DenseFeatures((float(r[0]), float(r[1])))
