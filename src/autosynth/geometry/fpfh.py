@@ -214,6 +214,7 @@ def fpfh_open3d(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: 
 
 
 @njit(cache=True, nogil=True)
+# long because: one Numba kernel, its passes share the count/fill/key arrays; split into kernels they would pass them around and re-read the pair arrays
 def _rows_from_pairs(p, pairs, r2, keep):
     """CSR rows (both directions) of the pairs at squared distance < r2, in pair order,
     rows longer than ``keep`` cut to their ``keep`` nearest (ties at the cut in pair

@@ -28,7 +28,9 @@ the README section "Search".
 from __future__ import annotations
 
 import copy
+import inspect
 import os
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -42,9 +44,11 @@ from ..config import diff_configs
 from ..errors import InputError
 from ..io import provenance, write_json, write_text
 from ..paths import require_data_path, resolve_data_path
+from ..policy import SearchSpace  # the search-space YAML is the shape engine's format
 from ..runfolder import owned_folder, write_marker
+from ..target import check_target
 from .evolution import Job, as_label_space
-from .executors import Executor, make_executor, resolve_fitness
+from .executors import EXECUTORS, Executor, make_executor, ray_task_options, resolve_fitness
 from .journal import JOURNAL_NAME, Journal, read_journal
 from .plots import plot_gallery, plot_search
 from .strategies import check_search_config, make_strategy
@@ -101,8 +105,6 @@ def _search_space(cfg: dict[str, Any]):
     path = (cfg.get("synth") or {}).get("space")
     if not path:
         return as_label_space(None)
-    from ..policy import SearchSpace  # the search-space YAML is the shape engine's format
-
     return as_label_space(SearchSpace.from_yaml(resolve_data_path(path)))
 
 
@@ -126,13 +128,9 @@ def prepare_config(config: dict[str, Any], target: str | os.PathLike | None = No
     check_search_config(s)
     if int(cfg.get("seed", 0)) < 0:
         raise InputError(f"--seed must be non-negative, got {cfg.get('seed')}")
-    from .executors import EXECUTORS
-
     if s.get("executor") not in EXECUTORS:
         raise InputError(f"unknown executor {s.get('executor')!r}; valid executors: {', '.join(sorted(EXECUTORS))}")
     if s.get("executor") == "ray":
-        from .executors import ray_task_options
-
         ray_task_options(s.get("ray_resources"))
     if int(s.get("workers", 1)) < 1:
         raise InputError(f"--workers must be at least 1, got {s.get('workers')}")
@@ -202,8 +200,6 @@ def _individual(r: dict[str, Any]) -> bool:
 
 
 def _accepts_options(fn: Callable) -> bool:
-    import inspect
-
     try:
         params = inspect.signature(fn).parameters.values()
     except (TypeError, ValueError):
@@ -261,8 +257,6 @@ def run_search(config: dict[str, Any], target: str | os.PathLike | None = None, 
     out = Path(out)
     tpath = (cfg.get("target") or {}).get("path")
     if tpath is not None:  # a NaN or flat target would fail every trial: refuse it before the first
-        from ..target import check_target
-
         check_target(tpath)
     # one writer at a time (a stale lock is taken over by --resume), and only a search run folder
     with owned_folder(out, "search", resume=resume):
@@ -301,119 +295,143 @@ def _run_search(cfg: dict[str, Any], out: Path, resume: bool, ex_obj: Executor |
     except BaseException:
         ex.shutdown()
         raise
-    tcfg = copy.deepcopy(cfg)
-    if not tcfg.get("threads"):  # 0 = "all cores": split them between the workers
-        if ex.name == "local":
-            tcfg["threads"] = ex.threads
-        elif ex.name == "ray":  # the CPUs each Ray task reserves
-            tcfg["threads"] = max(1, int(getattr(ex, "options", {}).get("num_cpus", 1)))
-    tpath = (cfg.get("target") or {}).get("path")
-    tstr = None if tpath is None else str(resolve_data_path(tpath))
-    to_policy = lambda labels: dict(zip(space.ops, (int(v) for v in labels)))  # noqa: E731
-    retries = int(s.get("retries", 0))
-    total = int(s["trials"])
-
-    ready: list[_Task] = []
-    running: dict[int, _Task] = {}
-    attempts: dict[int, list[dict]] = {}
-    exclusive = [False]
-    t_start, done_here = time.perf_counter(), 0
-
-    top_rung = len(strat.rungs) - 1 if getattr(strat, "rungs", None) else None
-    ckdir = out / "checkpoints"
-    seeds = {int(r["trial"]): int(r["seed"]) for r in records if r.get("seed") is not None}
-
-    def ckpt(member: int, rung: int) -> str:
-        return str(ckdir / f"{member}-r{rung}.ckpt")
-
-    def job_seed(task: _Task) -> int:
-        if task.job.kind == "promote":  # the member's training goes on: its seed
-            return seeds[task.job.member]
-        return trial_seed(run_seed, task.job.trial, task.attempt)
-
-    def submit(task: _Task) -> None:
-        job = task.job
-        seed_i = job_seed(task)
-        running[job.trial] = task
-        if task.exclusive:
-            exclusive[0] = True
-        if job.rung is None:
-            ex.submit(job.trial, s["fitness"], to_policy(job.labels), tstr, tcfg, seed_i)
-            return
-        jcfg = copy.deepcopy(tcfg)
-        jcfg.setdefault("fitness", {})["iterations"] = int(job.iterations)
-        member = job.member if job.kind == "promote" else job.trial
-        options = {}
-        if job.rung < top_rung:
-            ckdir.mkdir(parents=True, exist_ok=True)
-            options["checkpoint"] = ckpt(member, job.rung)
-        if job.rung > 0:
-            options["resume"] = ckpt(member, job.rung - 1)
-        ex.submit(job.trial, s["fitness"], to_policy(job.labels), tstr, jcfg, seed_i, options)
-
-    def fill() -> None:
-        while ex.in_flight() < ex.capacity and not exclusive[0]:
-            if ready:
-                if ready[0].exclusive and ex.in_flight() > 0:
-                    return
-                submit(ready.pop(0))
-                continue
-            job = strat.ask()
-            if job is None:
-                return
-            submit(_Task(job))
-
-    def report() -> None:
-        if progress is None:
-            return
-        ind = [r for r in records if _individual(r)]
-        b = best_record(records)
-        el = time.perf_counter() - t_start
-        left = total - len(ind)
-        eta = el / done_here * left if done_here else None
-        progress({"done": len(ind), "total": total, "failed": sum(r["status"] == "failed" for r in ind),
-                  "best": None if b is None else b["fitness"], "eta_s": eta, "running": ex.in_flight()})
-
+    loop = _SearchLoop(cfg, out, strat, space, ex, journal, records, progress)
     finished = False
     try:
-        report()
-        while not strat.finished():
-            fill()
-            if ex.in_flight() == 0:
-                raise RuntimeError("search stalled: no job to run and none in flight")
-            for trial, outcome in ex.wait():
-                task = running.pop(trial)
-                if task.exclusive:
-                    exclusive[0] = False
-                seed_i = job_seed(task)
-                if outcome.get("died") and not outcome.get("alone"):
-                    # several tasks died with the pool: find the culprit by running each alone
-                    ready.insert(0, _Task(task.job, task.attempt, exclusive=True))
-                    continue
-                if not outcome.get("ok"):
-                    attempts.setdefault(trial, []).append({
-                        "attempt": task.attempt, "seed": seed_i, "error": outcome.get("error"),
-                        "seconds": outcome.get("seconds"), "worker": outcome.get("worker")})
-                    if task.attempt < retries:
-                        ready.insert(0, _Task(task.job, task.attempt + 1))
-                        continue
-                rec = _record(task.job, to_policy, seed_i, outcome, attempts.pop(trial, []))
-                journal.append(rec)  # durable before the search moves on
-                records.append(rec)
-                seeds[trial] = seed_i
-                strat.tell(trial, rec["fitness"])
-                if task.job.kind == "promote":  # the rung below is never continued again
-                    Path(ckpt(task.job.member, task.job.rung - 1)).unlink(missing_ok=True)
-                done_here += 1
-                report()
+        loop.run()
         finished = True
-        if top_rung is not None and ckdir.is_dir():
-            import shutil
-
-            shutil.rmtree(ckdir, ignore_errors=True)  # nothing is continued after the end
+        if loop.top_rung is not None and loop.ckdir.is_dir():
+            shutil.rmtree(loop.ckdir, ignore_errors=True)  # nothing is continued after the end
     finally:
         ex.shutdown()
         journal.close()
         if records:
             notes += write_outputs(out, cfg, records, gallery=finished)
     return SearchResult(out, records, best_record(records), finished, notes)
+
+
+def _trial_config(cfg: dict[str, Any], ex: Executor) -> dict[str, Any]:
+    """The config the trials get: ``threads`` 0 ("all cores") split between the executor's workers."""
+    tcfg = copy.deepcopy(cfg)
+    if not tcfg.get("threads"):  # 0 = "all cores": split them between the workers
+        if ex.name == "local":
+            tcfg["threads"] = ex.threads
+        elif ex.name == "ray":  # the CPUs each Ray task reserves
+            tcfg["threads"] = max(1, int(getattr(ex, "options", {}).get("num_cpus", 1)))
+    return tcfg
+
+
+class _SearchLoop:
+    """The ask / submit / wait / tell loop of a search: keeps the executor full, retries
+    failed trials, isolates the culprit of a pool crash, journals every finished trial
+    (durably, before the strategy is told) and reports progress."""
+
+    def __init__(self, cfg: dict[str, Any], out: Path, strat, space, ex: Executor, journal: Journal,
+                 records: list[dict[str, Any]], progress: Callable[[dict[str, Any]], None] | None):
+        s = cfg["search"]
+        self.fitness, self.strat, self.ex, self.journal, self.records = s["fitness"], strat, ex, journal, records
+        self.progress = progress
+        self.run_seed = int(cfg.get("seed", 0))
+        self.tcfg = _trial_config(cfg, ex)
+        tpath = (cfg.get("target") or {}).get("path")
+        self.tstr = None if tpath is None else str(resolve_data_path(tpath))
+        self.to_policy = lambda labels: dict(zip(space.ops, (int(v) for v in labels)))
+        self.retries = int(s.get("retries", 0))
+        self.total = int(s["trials"])
+        self.ready: list[_Task] = []
+        self.running: dict[int, _Task] = {}
+        self.attempts: dict[int, list[dict]] = {}
+        self.exclusive = False
+        self.t_start, self.done_here = time.perf_counter(), 0
+        self.top_rung = len(strat.rungs) - 1 if getattr(strat, "rungs", None) else None
+        self.ckdir = out / "checkpoints"
+        self.seeds = {int(r["trial"]): int(r["seed"]) for r in records if r.get("seed") is not None}
+
+    def ckpt(self, member: int, rung: int) -> str:
+        return str(self.ckdir / f"{member}-r{rung}.ckpt")
+
+    def job_seed(self, task: _Task) -> int:
+        if task.job.kind == "promote":  # the member's training goes on: its seed
+            return self.seeds[task.job.member]
+        return trial_seed(self.run_seed, task.job.trial, task.attempt)
+
+    def submit(self, task: _Task) -> None:
+        job = task.job
+        seed_i = self.job_seed(task)
+        self.running[job.trial] = task
+        if task.exclusive:
+            self.exclusive = True
+        if job.rung is None:
+            self.ex.submit(job.trial, self.fitness, self.to_policy(job.labels), self.tstr, self.tcfg, seed_i)
+            return
+        jcfg = copy.deepcopy(self.tcfg)
+        jcfg.setdefault("fitness", {})["iterations"] = int(job.iterations)
+        member = job.member if job.kind == "promote" else job.trial
+        options = {}
+        if job.rung < self.top_rung:
+            self.ckdir.mkdir(parents=True, exist_ok=True)
+            options["checkpoint"] = self.ckpt(member, job.rung)
+        if job.rung > 0:
+            options["resume"] = self.ckpt(member, job.rung - 1)
+        self.ex.submit(job.trial, self.fitness, self.to_policy(job.labels), self.tstr, jcfg, seed_i, options)
+
+    def fill(self) -> None:
+        ex = self.ex
+        while ex.in_flight() < ex.capacity and not self.exclusive:
+            if self.ready:
+                if self.ready[0].exclusive and ex.in_flight() > 0:
+                    return
+                self.submit(self.ready.pop(0))
+                continue
+            job = self.strat.ask()
+            if job is None:
+                return
+            self.submit(_Task(job))
+
+    def report(self) -> None:
+        if self.progress is None:
+            return
+        ind = [r for r in self.records if _individual(r)]
+        b = best_record(self.records)
+        el = time.perf_counter() - self.t_start
+        left = self.total - len(ind)
+        eta = el / self.done_here * left if self.done_here else None
+        self.progress({"done": len(ind), "total": self.total, "failed": sum(r["status"] == "failed" for r in ind),
+                       "best": None if b is None else b["fitness"], "eta_s": eta, "running": self.ex.in_flight()})
+
+    def run(self) -> None:
+        """Until the strategy is finished (Ctrl-C and errors propagate; finished trials stay recorded)."""
+        self.report()
+        while not self.strat.finished():
+            self.fill()
+            if self.ex.in_flight() == 0:
+                raise RuntimeError("search stalled: no job to run and none in flight")
+            for trial, outcome in self.ex.wait():
+                self.finish(trial, outcome)
+
+    def finish(self, trial: int, outcome: dict) -> None:
+        """Handle one finished job: requeue it (pool crash, retry) or record it and tell the strategy."""
+        task = self.running.pop(trial)
+        if task.exclusive:
+            self.exclusive = False
+        seed_i = self.job_seed(task)
+        if outcome.get("died") and not outcome.get("alone"):
+            # several tasks died with the pool: find the culprit by running each alone
+            self.ready.insert(0, _Task(task.job, task.attempt, exclusive=True))
+            return
+        if not outcome.get("ok"):
+            self.attempts.setdefault(trial, []).append({
+                "attempt": task.attempt, "seed": seed_i, "error": outcome.get("error"),
+                "seconds": outcome.get("seconds"), "worker": outcome.get("worker")})
+            if task.attempt < self.retries:
+                self.ready.insert(0, _Task(task.job, task.attempt + 1))
+                return
+        rec = _record(task.job, self.to_policy, seed_i, outcome, self.attempts.pop(trial, []))
+        self.journal.append(rec)  # durable before the search moves on
+        self.records.append(rec)
+        self.seeds[trial] = seed_i
+        self.strat.tell(trial, rec["fitness"])
+        if task.job.kind == "promote":  # the rung below is never continued again
+            Path(self.ckpt(task.job.member, task.job.rung - 1)).unlink(missing_ok=True)
+        self.done_here += 1
+        self.report()
