@@ -33,9 +33,22 @@ from pathlib import Path
 from typing import Any
 
 from . import io as aio
+from . import seeding
+from .bop import check_bop_root
 from .config import config_hash, diff_configs
 from .errors import InputError
+from .eval.bop_writer import scene_kwargs, validation_scene_renderer, write_scenes
+from .eval.evaluate import evaluate
+from .geometry.meshio import load_object
 from .paths import resolve_data_path
+from .pipeline_summary import write_report
+from .policy import Policy, space_from_config
+from .registration.learned.train import train
+from .runfolder import KINDS, MARKER, RunLock, folder_kind, write_marker
+from .search.run import run_search
+from .synth import generate_dataset, write_generated
+from .target import check_target
+from .viz import gallery
 
 NETS = ("bpnet", "idam")
 SETS = ("searched", "random", "full-range", "designed")
@@ -95,7 +108,6 @@ def prepare_run_folder(cfg: dict[str, Any], opts: PipelineOptions) -> dict[str, 
     meta_path = out / "pipeline.json"
     if out.exists() and not out.is_dir():
         raise InputError("output path exists and is not a folder", out)
-    from .runfolder import KINDS, MARKER, folder_kind, write_marker
 
     if out.is_dir() and any(out.iterdir()):
         kind = folder_kind(out)
@@ -178,14 +190,11 @@ def run_pipeline(
     if not target.exists():
         raise InputError("target object not found", target)
     # load once up front: a target that does not load fails before any work is done
-    from .geometry.meshio import load_object
 
     load_object(target)
-    from .target import check_target
 
     check_target(target)  # a flat or collinear target would fail every search trial
     if opts.bop_root is not None:
-        from .bop import check_bop_root
 
         check_bop_root(Path(opts.bop_root), opts.dataset or "", opts.split)
     designed = Path(opts.designed) if opts.designed else resolve_data_path(cfg["pipeline"]["designed"])
@@ -193,7 +202,6 @@ def run_pipeline(
         raise InputError("designed mesh folder not found", designed)
     opts = dataclasses.replace(opts, designed=designed)
 
-    from .runfolder import RunLock
 
     # one writer at a time; a lock left by a killed pipeline is taken over by --resume (and
     # the locks of its stages' folders with it: they are below this one)
@@ -233,7 +241,6 @@ def _run_stages(cfg: dict[str, Any], opts: PipelineOptions, log: Callable[[str],
 
 
 def _stage_search(cfg, opts, out, stages, sets, log) -> None:
-    from .search.run import run_search
 
     search_dir = out / "search"
     t0 = time.perf_counter()
@@ -260,8 +267,6 @@ def _stage_search(cfg, opts, out, stages, sets, log) -> None:
 
 
 def _policy_for(set_name: str, out: Path, cfg: dict[str, Any]):
-    from . import seeding
-    from .policy import Policy
 
     if set_name == "searched":
         return Policy.from_dict(aio.read_json(out / "best_policy.json", "best policy")["policy"])
@@ -273,10 +278,6 @@ def _policy_for(set_name: str, out: Path, cfg: dict[str, Any]):
 
 
 def _stage_data(cfg, opts, out, stages, sets, log) -> None:
-    from . import seeding
-    from .policy import space_from_config
-    from .synth import generate_dataset, write_generated
-    from .viz import gallery
 
     space = space_from_config(cfg)
     for s in sets:
@@ -299,9 +300,6 @@ def _stage_data(cfg, opts, out, stages, sets, log) -> None:
 
 
 def _stage_train(cfg, opts, out, stages, sets, log) -> None:
-    from . import seeding
-    from .eval.bop_writer import validation_scene_renderer
-    from .registration.learned.train import train
 
     for s in sets:
         data = opts.designed if s == "designed" else out / "data" / f"{s}.h5"
@@ -332,8 +330,6 @@ def _stage_bop(cfg, opts, out, stages, sets, log) -> None:
     if opts.bop_root is not None:
         stages.mark("bop", root=str(opts.bop_root), datasets=[opts.dataset])
         return
-    from . import seeding
-    from .eval.bop_writer import scene_kwargs, write_scenes
 
     r = cfg["eval"]["render"]
     t0 = time.perf_counter()
@@ -364,7 +360,6 @@ def method_specs(cfg, out: Path, sets: list[str]) -> dict[str, str]:
 
 
 def _stage_evaluate(cfg, opts, out, stages, sets, log) -> None:
-    from .eval.evaluate import evaluate
 
     specs = method_specs(cfg, out, sets)
     for root, name in _bop_datasets(cfg, opts, out):
@@ -386,7 +381,6 @@ def _stage_evaluate(cfg, opts, out, stages, sets, log) -> None:
 
 
 def _stage_report(cfg, opts, out, stages, sets, log) -> None:
-    from .pipeline_summary import write_report
 
     write_report(cfg, opts, out, sets, method_specs(cfg, out, sets), _bop_datasets(cfg, opts, out))
     stages.mark("report")
