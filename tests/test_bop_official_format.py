@@ -614,7 +614,10 @@ def _parse_like_the_bop_toolkit(path, root=None, expect=None):
 
 
 @pytest.mark.parametrize("spec, label", [
-    ("bpnet:runs/my_run/models/bpnet-searched_v2/", "bpnet-bpnet-searched-v2"),
+    ("bpnet:runs/my_run/models/bpnet-searched_v2/", "bpnet-searched-v2"),  # the net named once
+    ("idam:runs/demo/models/idam-searched", "idam-searched"),
+    ("idam:runs/demo/models/bpnet-searched", "idam-bpnet-searched"),  # another net's name stays
+    ("bpnet:runs/bpnetx", "bpnet-bpnetx"),  # not the name followed by "-": unchanged
     ("idam:runs/x/best_model.pt", "idam-best-model"),
     ("file:out/poses.final_v3.csv", "file-poses-final-v3"),
     ("icp", "icp"),

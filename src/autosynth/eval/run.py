@@ -26,13 +26,30 @@ def method_label(spec: str) -> str:
     Letters, digits and ``-`` only: it is the METHOD of the BOP'19 results file name
     ``METHOD_DATASET-SPLIT.csv``, where an ``_`` (or anything the toolkit splits at) would
     break the toolkit's parsing (`results_csv.results_file_name`).
+
+    The label is ``NAME-STEM``: the method name, ``-``, then the last path component of
+    the argument without a ``.pt``/``.pth``/``.ckpt``/``.csv`` suffix, with every run of
+    other characters replaced by one ``-``. When the stem already names the method (the
+    label would begin ``NAME-NAME`` followed by ``-`` or its end, as for the pipeline's
+    run folders ``bpnet-searched`` and ``idam-searched``) the doubled name is written
+    once: ``bpnet:runs/demo/models/bpnet-searched`` -> ``bpnet-searched``, not
+    ``bpnet-bpnet-searched``. Every other spec keeps the label it always had
+    (``idam:runs/bpnet-searched`` -> ``idam-bpnet-searched``, ``bpnet:runs/bpnetx`` ->
+    ``bpnet-bpnetx``), so result files keyed by those labels keep their keys. Two specs
+    whose labels coincide (``bpnet:a/searched`` and ``bpnet:b/bpnet-searched``) are
+    refused together by `autosynth.eval.evaluate`, which needs distinct labels.
     """
     name, _, arg = spec.partition(":")
     if arg:
         stem = Path(arg.rstrip("/")).name
         stem = re.sub(r"\.(pt|pth|ckpt|csv)$", "", stem)
         name = f"{name}-{stem}"
-    return re.sub(r"[^A-Za-z0-9-]+", "-", name).strip("-") or "method"
+    label = re.sub(r"[^A-Za-z0-9-]+", "-", name).strip("-") or "method"
+    head = re.sub(r"[^A-Za-z0-9-]+", "-", spec.partition(":")[0]).strip("-")
+    doubled = f"{head}-{head}"
+    if arg and head and label.startswith(doubled) and label[len(doubled):][:1] in ("", "-"):
+        label = label[len(head) + 1:]
+    return label
 
 
 def eval_config(config: dict | None) -> dict:
