@@ -47,8 +47,16 @@ def instances_csv(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
+def _legend_outside(ax) -> None:
+    """The methods' legend to the right of the axes, where it cannot cover a curve."""
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+
+
 def recall_plots(out: Path, curves: dict[str, dict], dataset: str) -> list[Path]:
-    """Recall-vs-threshold plots of every method; returns the PNG paths."""
+    """Recall-vs-threshold plots of every method; returns the PNG paths.
+
+    The legend (one entry per method label) sits outside the axes, to their right (on
+    the last panel of the BOP recall figure), so no curve is drawn under it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -64,13 +72,13 @@ def recall_plots(out: Path, curves: dict[str, dict], dataset: str) -> list[Path]
         ax.set_ylabel("recall")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        _legend_outside(ax)
 
     specs = [("recall_rotation.png", "rot", np.linspace(0, 30, 121), 1.0, "rotation error threshold (deg)"),
              ("recall_translation.png", "trans", np.linspace(0, 0.10, 101), 100.0, "translation error threshold (cm)"),
              ("recall_add.png", "add", np.linspace(0, 0.3, 121), 1.0, "ADD(-S) threshold (fraction of diameter)")]
     for name, key, xs, scale, xlabel in specs:
-        fig, ax = plt.subplots(figsize=(5, 3.6))
+        fig, ax = plt.subplots(figsize=(6.8, 3.6))  # the axes and the legend beside them
         cdf(ax, key, xs, scale, xlabel)
         ax.set_title(f"{dataset}: recall vs threshold")
         fig.tight_layout()
@@ -78,7 +86,7 @@ def recall_plots(out: Path, curves: dict[str, dict], dataset: str) -> list[Path]
         fig.savefig(p, dpi=110)
         plt.close(fig)
         written.append(p)
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    fig, axes = plt.subplots(1, 3, figsize=(13.8, 3.6))
     for ax, key, ths, xlabel in ((axes[0], "vsd", M.VSD_THRESHOLDS, "VSD threshold (mean over taus)"),
                                  (axes[1], "mssd", M.MSSD_THRESHOLDS, "MSSD threshold (fraction of diameter)"),
                                  (axes[2], "mspd", M.MSPD_THRESHOLDS_PX, "MSPD threshold (px at 640 wide)")):
@@ -88,7 +96,7 @@ def recall_plots(out: Path, curves: dict[str, dict], dataset: str) -> list[Path]
         ax.set_ylabel("recall")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+    _legend_outside(axes[2])  # one legend for the three panels (the same methods, the same colours)
     fig.suptitle(f"{dataset}: BOP'19 recalls")
     fig.tight_layout()
     p = out / "recall_bop.png"
