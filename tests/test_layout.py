@@ -137,3 +137,71 @@ def test_registration_does_not_reach_eval_through_other_modules():
 def test_reachability_sees_an_indirect_import():
     g = {"a": {"b"}, "b": {"c"}, "c": set()}
     assert reachable(g, "a") == {"a": "", "b": "a", "c": "b"}
+
+
+# ----------------------------------------------------------------------------- layer rules
+GEOMETRY = sorted(m for m in _modules() if m == "autosynth.geometry" or m.startswith("autosynth.geometry."))
+#: the search core: it decides what to evaluate and records it (docs/search.md); the
+#: runner, executors and plots around it may use heavy libraries, the core may not
+SEARCH_CORE = ["autosynth.search.evolution", "autosynth.search.strategies", "autosynth.search.journal",
+               "autosynth.policy"]
+
+
+def _first_importer(modules: list[str], banned: tuple[str, ...]) -> dict[str, list[str]]:
+    """Import ``modules`` one by one in a fresh interpreter; for each banned library that
+    ends up in ``sys.modules``, the module whose import brought it in, and the rest."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import importlib, json, sys\n"
+        f"banned = {list(banned)!r}\n"
+        "seen = {b: [] for b in banned}\n"
+        f"for m in {modules!r}:\n"
+        "    importlib.import_module(m)\n"
+        "    for b in banned:\n"
+        "        if b in sys.modules and not seen[b]:\n"
+        "            seen[b].append(m)\n"
+        "print(json.dumps(seen))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(SRC), os.environ.get("PYTHONPATH", "")])}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _imports_in_source(module: str, banned: tuple[str, ...]) -> list[str]:
+    """``import X`` / ``from X ...`` statements of a banned library anywhere in the module's
+    source (module level or inside a function: a lazy import still runs when called)."""
+    path = _modules()[module]
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                 else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+        found += [f"{module}:{node.lineno} imports {n}" for n in names if n.split(".")[0] in banned]
+    return found
+
+
+def test_geometry_imports_no_torch():
+    assert "autosynth.geometry.rotations" in GEOMETRY and len(GEOMETRY) >= 8  # the list is read, not empty
+    loaded = _first_importer(GEOMETRY, ("torch",))
+    assert not loaded["torch"], f"importing {loaded['torch'][0]} loads torch; geometry/ must not"
+    bad = [s for m in GEOMETRY for s in _imports_in_source(m, ("torch",))]
+    assert not bad, "; ".join(bad)
+
+
+def test_search_core_imports_neither_torch_nor_ray():
+    assert all(m in _modules() for m in SEARCH_CORE)
+    loaded = _first_importer(SEARCH_CORE, ("torch", "ray"))
+    for lib, by in loaded.items():
+        assert not by, f"importing {by[0]} loads {lib}; the search core must not"
+    bad = [s for m in SEARCH_CORE for s in _imports_in_source(m, ("torch", "ray"))]
+    assert not bad, "; ".join(bad)
+
+
+def test_the_layer_check_sees_a_module_that_loads_torch():
+    """The subprocess check itself: a module known to load torch is reported as the culprit."""
+    loaded = _first_importer(["autosynth.errors", "autosynth.nn.chamfer"], ("torch",))
+    assert loaded["torch"] == ["autosynth.nn.chamfer"]
