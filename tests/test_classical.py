@@ -38,8 +38,28 @@ def _pair(mesh, seed, partial=False, angle=None, same_points=False):
     return np.asarray(src), tc, T
 
 
-def test_registered_names():
+def test_each_registered_name_builds_its_own_working_method(duck):
+    """Listing a name is not enough (a lazy name is listed before its module is imported,
+    even when that import fails): each name must build a method that registers a pair,
+    and a different one for each name. ICP times one ``icp`` step, the feature methods
+    ``features`` / ``match`` / ``refine``; FGR and RANSAC are different algorithms, so
+    their coarse poses (no refinement) on a partial view differ."""
+    import time
+
     assert {"icp", "fgr", "ransac"} <= set(available_methods())
+    src, tgt, T = _pair(duck, 3, angle=5.0, same_points=True)
+    steps = {"icp": {"icp"}, "fgr": {"features", "match", "refine"}, "ransac": {"features", "match", "refine"}}
+    for name, want in steps.items():
+        t0 = time.perf_counter()
+        res = get_method(name).register(src, tgt)
+        wall = time.perf_counter() - t0
+        assert set(res.timings) == want, (name, res.timings)
+        assert pose_errors(res.pose, T)[0] < 1.0, name
+        # seconds is the whole call: at least its timed steps, at most the caller's wall time
+        assert sum(res.timings.values()) <= res.seconds <= wall, (name, res.seconds, res.timings, wall)
+    psrc, ptgt, _ = _pair(duck, 9, partial=True)
+    coarse = {m: get_method(m, refine=False).register(psrc, ptgt).pose for m in ("fgr", "ransac")}
+    assert not np.allclose(coarse["fgr"], coarse["ransac"], atol=1e-6)
 
 
 @pytest.mark.parametrize("method", ["fgr", "ransac"])
@@ -51,7 +71,8 @@ def test_global_methods_recover_clean_pairs(duck, method, seed):
     assert isinstance(res, RegistrationResult) and not res.failed
     re_, te_ = pose_errors(res.pose, T)
     assert re_ < 2.0 and te_ < 0.005
-    assert res.seconds > 0 and {"features", "match", "refine"} <= set(res.timings)
+    assert {"features", "match", "refine"} <= set(res.timings)
+    assert sum(res.timings.values()) <= res.seconds  # the whole call, not one of its steps
 
 
 @pytest.mark.parametrize("seed", [0, 1])

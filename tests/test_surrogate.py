@@ -24,12 +24,28 @@ def _model(seed=0, **kw):
     return init_parameters(m, torch.Generator().manual_seed(seed))
 
 
-def test_output_shape_any_input_size():
-    m = _model()
-    for n in (6, 64, 200):
-        x = torch.rand(3, n, 3) * 2 - 1
-        assert m(x).shape == (3, 64, 3)
-        assert m.encode(x).shape == (3, 8)
+def test_code_is_a_set_function_of_each_cloud_alone():
+    """In eval mode (running BatchNorm statistics) the latent code of a cloud depends on
+    that cloud only, and on its points as a set: reordering the points (kNN graph, max and
+    mean pooling are order-free) or the other clouds of the batch changes nothing. Worked
+    out from what the encoder is, not from its output: a pooling that reads a given point
+    or a statistic across the batch breaks it."""
+    m = _model(4).double().eval()
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(3, 64, 3, dtype=torch.float64, generator=g) * 2 - 1
+    perm = torch.randperm(64, generator=g)
+    with torch.no_grad():
+        z = m.encode(x)
+        torch.testing.assert_close(m.encode(x[:, perm]), z, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(m.encode(x[1:2]), z[1:2], rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(m.encode(x.flip(0)), z.flip(0), rtol=1e-10, atol=1e-12)
+        # and the code does depend on the cloud: a different cloud, a different code
+        assert (m.encode(x[:, :, [1, 0, 2]]) - z).abs().max() > 1e-4
+        # the reconstruction is the decoder of that code, one cloud per code
+        torch.testing.assert_close(m(x), m.decode(z))
+        for n in (6, 200):  # any number of points in (at least k), the spec's number out
+            y = x[:, torch.randint(0, 64, (n,), generator=g)]
+            assert m.encode(y).shape == (3, 8) and m(y).shape == (3, 64, 3)
 
 
 @pytest.mark.parametrize("bad", [dict(latent=64 * 3), dict(k=65), dict(widths=[]), dict(points=1), dict(bogus=1)])
