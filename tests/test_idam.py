@@ -80,10 +80,46 @@ def test_eval_keeps_the_most_significant_points_and_returns_rigid_pose():
     torch.testing.assert_close(R1, Rb[1:2], atol=1e-9, rtol=1e-9)
 
 
+def _ellipsoid(n=256, seed=0):
+    p = np.random.default_rng(seed).normal(size=(n, 3))
+    return torch.tensor((p / np.linalg.norm(p, axis=1, keepdims=True) * [1.0, 0.6, 0.3])[None])
+
+
+def test_fpfh_features_are_open3d_fpfh_with_rotation_invariant_normals():
+    """Three properties worked out from the definition, not from the output:
+    - Open3D's FPFH: 3 histograms of 11 bins, each the point's SPFH (normalised to 100)
+      plus the distance-weighted mean of its neighbours' SPFH, so each sums to 200, and
+      the histograms equal Open3D's ``compute_fpfh_feature`` (`models.FPFH_IMPL`) for the
+      same normals;
+    - a function of the cloud as a set: permuting the points permutes the rows;
+    - invariant to a rotation about the origin (normals oriented away from it): on a
+      smooth surface (an ellipsoid) a rotated copy changes each 600-mass descriptor by
+      well under 1% on average (measured 0.19-0.24 in L1; only eigen-solver rounding
+      moves a neighbour across a bin edge), where unoriented normals change it by ~250."""
+    from scipy.spatial.transform import Rotation
+
+    x = _ellipsoid()
+    f = idam.fpfh_features(x, (0.3, 0.6)).double()
+    assert f.shape == (1, 256, 33)
+    torch.testing.assert_close(f[0].reshape(256, 3, 11).sum(-1), torch.full((256, 3), 200.0, dtype=torch.float64),
+                               rtol=0, atol=1e-3)
+    old = models.FPFH_IMPL
+    try:
+        models.FPFH_IMPL = "open3d"
+        ref = idam.fpfh_features(x, (0.3, 0.6)).double()
+    finally:
+        models.FPFH_IMPL = old
+    torch.testing.assert_close(f, ref, rtol=1e-5, atol=1e-3)
+    perm = torch.randperm(256, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(idam.fpfh_features(x[:, perm], (0.3, 0.6)).double(), f[:, perm])
+    for s in range(2):
+        R = torch.tensor(Rotation.random(random_state=s).as_matrix())
+        moved = (idam.fpfh_features(x @ R.T, (0.3, 0.6)).double() - f).abs().sum(-1)
+        assert float(moved.mean()) < 2.0, float(moved.mean())
+
+
 def test_fpfh_features_option():
     src, tgt, R, t = _pair(B=1, N=64, M=64)
-    f = idam.fpfh_features(models.normalise(src, tgt).src, (0.3, 0.6))
-    assert f.shape == (1, 64, 33) and torch.isfinite(f).all() and f.abs().sum() > 0
     net = idam.build(SMALL | {"features": "fpfh", "fpfh_radius": [0.3, 0.6]}).train()
     n = models.normalise(src, tgt)
     loss, _ = idam.loss(net, n.src, n.tgt, R, models.normalise_pose(R, t, n), seeding.torch_generator(1))
