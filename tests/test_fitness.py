@@ -32,10 +32,41 @@ def test_target_shape_normalisation_and_cache(data_dir):
     assert make_target(BUNNY_SMALL, 6, 200, 0) is a  # cached
     b = make_target(BUNNY_SMALL, 6, 200, 1)
     assert not np.array_equal(a, b)
-    # copies differ by a rotation: principal extents (singular values) agree, orientation does not
-    sv = [np.linalg.svd(c - c.mean(0), compute_uv=False) for c in a]
-    assert np.allclose(sv[0], sv[1], rtol=0.15)
-    assert not np.allclose(a[0].mean(0), a[1].mean(0), atol=1e-3)
+    assert not np.allclose(a[0].mean(0), a[1].mean(0), atol=1e-3)  # the copies are not one copy
+
+
+def test_target_copies_are_rotated_surface_samples_of_the_normalised_box(tmp_path):
+    """A box of extents 1 x 2 x 3 centred at (7, -3, 5): normalised (bounding-box centre at
+    the origin, farthest point at 1) its half extents are (1, 2, 3) / sqrt(14), worked out
+    by hand. Each copy is that box under some rotation, sampled on its surface: rotated
+    back onto its principal axes (a box's surface covariance is diagonal in its axes,
+    eigenvalues in the order of the extents) every point lies on a face, i.e. its largest
+    |coordinate| / half extent is 1. Off-centre, mis-scaled, unrotated or volume samples fail."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=(1.0, 2.0, 3.0))
+    box.apply_translation([7.0, -3.0, 5.0])
+    path = tmp_path / "box.ply"
+    box.export(path)
+    t = make_target(path, rotations=4, points=3000, seed=0).astype(np.float64)
+    half = np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0)
+    axes = []
+    for copy in t:
+        np.testing.assert_allclose(np.linalg.norm(copy, axis=1).max(), 1.0, atol=0.02)  # corners sampled near
+        _, v = np.linalg.eigh(copy.T @ copy / len(copy))  # about the origin: the box centre
+        for _ in range(100):  # then align exactly: each point onto its face, orthogonal Procrustes
+            q = copy @ v  # eigenvalues ascending <-> extents ascending
+            face = np.argmax(np.abs(q) / half, axis=1)
+            y = np.clip(q, -half, half)
+            y[np.arange(len(y)), face] = np.sign(q[np.arange(len(y)), face]) * half[face]
+            u, _, wt = np.linalg.svd(copy.T @ y)
+            v = u @ wt
+        q = np.abs(copy @ v) / half
+        np.testing.assert_allclose(q.max(axis=1), 1.0, atol=1e-4)  # on a face
+        assert (q <= 1.0 + 1e-4).all()  # and inside the box
+        axes.append(np.abs(v[:, 2]))
+    # the copies are rotated differently: the long axis points elsewhere in each
+    assert min(np.linalg.norm(axes[i] - axes[j]) for i in range(4) for j in range(i)) > 0.05
 
 
 def test_folder_target_spreads_rotations_over_its_objects(tmp_path, data_dir):
@@ -152,11 +183,40 @@ def test_trial_keys_and_bitwise_determinism(data_dir):
     assert c["fitness"] != a["fitness"]
 
 
-def test_policies_get_different_fitness(data_dir):
+def test_fitness_is_the_trained_surrogates_chamfer_on_d_tgt_of_the_policys_d_syn(data_dir, tmp_path):
+    """The fitness recomputed outside the trial from its checkpoint (the checkpoint format
+    is a contract): D_syn is the policy's own dataset (`generate_points` of that policy
+    with the trial's D_syn seed), and the fitness is the mean Chamfer x 1e3 of the saved
+    weights' reconstructions of D_tgt (`make_target` with the preset's target settings).
+    A trial that trains on another policy's shapes, scores another set, or drops the
+    scale fails here; two policies give two fitness values."""
+    import torch
+
+    from autosynth import seeding
+    from autosynth.fitness import SCALE, evaluate_chamfer
+    from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec
+    from autosynth.policy import Policy
+    from autosynth.synth import generate_points
+
     cfg = _smoke()
-    f0 = run_trial("0,0,0,0,0,0,0,0,0,0,0", None, cfg, seed=0)["fitness"]
-    f8 = run_trial("8,8,8,8,8,8,8,8,8,8,8", None, cfg, seed=0)["fitness"]
-    assert f0 != f8
+    fit, tgt = cfg["fitness"], cfg["target"]
+    spec = SurrogateSpec.from_config(cfg["surrogate"])
+    got = {}
+    for labels in ("0,0,0,0,0,0,0,0,0,0,0", "8,8,8,8,8,8,8,8,8,8,8"):
+        ck = tmp_path / f"{labels[0]}.ckpt"
+        r = run_trial(labels, None, cfg, seed=0, checkpoint=ck)
+        state = torch.load(ck, weights_only=True)
+        want = generate_points(Policy.from_labels(labels), fit["num_shapes"], spec.points,
+                               seeding.derive_int(0, "fitness", "dsyn"), union=str(cfg["synth"]["union"]))
+        np.testing.assert_array_equal(state["d_syn"].numpy(), want)
+        model = SurrogateAE(spec)
+        model.load_state_dict(state["model"])
+        d_tgt = make_target(tgt["path"], tgt["rotations"], tgt["points"], tgt["seed"])
+        again = float((evaluate_chamfer(model, d_tgt, fit["eval_batch"]) * SCALE).mean())
+        assert r["fitness"] == pytest.approx(again, rel=1e-9, abs=0), (labels, r["fitness"], again)
+        assert 0.5 < r["fitness"] < 1e3  # x 1e3 of a squared distance on the unit sphere
+        got[labels] = r["fitness"]
+    assert len(set(got.values())) == 2
 
 
 def test_trial_rejects_bad_input(data_dir, tmp_path):
