@@ -60,9 +60,17 @@ def test_run_folder_logs_and_reload(tmp_path, net):
     m = json.loads((out / "metrics.json").read_text())
     assert m["steps"] == 4 and m["net"] == net and m["untrained"]["step"] == 0
     assert [h["step"] for h in m["history"]] == [0, 2, 4]
-    assert m["iters_per_s"] > 0 and m["peak_rss_mb"] > 0 and "autosynth_version" in m["provenance"]
+    assert m["peak_rss_mb"] > 0 and "autosynth_version" in m["provenance"]
     lines = (out / "log.csv").read_text().splitlines()
     assert lines[0].startswith("step,loss") and len(lines) == 1 + 5  # step 0 + 4 steps (log_every=1)
+    # iters_per_s is this run's steps over the training loop's time: that time lies between
+    # the logged time from the end of step 1 to the end of step 4 and the whole run's seconds
+    import csv
+
+    logged = {int(r["step"]): float(r["seconds"]) for r in csv.DictReader((out / "log.csv").open())}
+    assert m["steps_this_run"] == 4 and sorted(logged) == [0, 1, 2, 3, 4]
+    loop_s = m["steps_this_run"] / m["iters_per_s"]
+    assert logged[4] - logged[1] <= loop_s <= m["seconds"], (logged, loop_s, m["seconds"])
     assert load_preset(str(out / "config.yaml"))["registration"]["train"]["iterations"] == 4
     # the best checkpoint reloads and gives identical outputs, twice
     reg = models.load_model(out, device="cpu")
