@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import json
 
+import numpy as np
 import pytest
 from conftest import run_cli, run_here
 
@@ -12,6 +13,45 @@ from autosynth.policy import Policy
 from autosynth.synth import generate_points, read_dataset
 
 LABELS = "3,3,3,3,3,3,3,3,3,2,4"
+
+
+def gallery_cells(png, n: int, titled: bool = True) -> list:
+    """The RGB pixels of each of the ``n`` cells of a `autosynth.viz.gallery` PNG and of
+    the empty cells after them: the grid is ceil(sqrt(n)) columns wide, below the title
+    (the top 8% of the figure when titled), cells of equal size."""
+    import math
+
+    import matplotlib.image
+
+    img = matplotlib.image.imread(png)[..., :3]
+    assert img.shape[0] > 50 and img.shape[1] > 50, img.shape
+    ncols = max(1, math.ceil(math.sqrt(n)))
+    nrows = math.ceil(n / ncols)
+    h, w = img.shape[:2]
+    top = int(round(0.08 * h)) if titled else 0
+    ch, cw = (h - top) / nrows, w / ncols
+    return [img[top + int(r * ch): top + int((r + 1) * ch), int(c * cw): int((c + 1) * cw)]
+            for r in range(nrows) for c in range(ncols)]
+
+
+def coloured(cell) -> float:
+    """Fraction of a cell's pixels in colour (the viridis points, the blue shaded meshes),
+    not white, grey or black (background, title, captions)."""
+    return float(((cell.max(axis=2) - cell.min(axis=2)) > 0.2).mean())
+
+
+def assert_gallery_shows(png, n: int, titled: bool = True) -> None:
+    """Each of the ``n`` cells draws a shape (some colour), the empty cells of the last row
+    draw nothing, and no two shapes' cells are the same picture (random shapes differ)."""
+    cells = gallery_cells(png, n, titled)
+    fill = [coloured(c) for c in cells]
+    assert all(f > 0.002 for f in fill[:n]), fill
+    assert all(f < 1e-4 for f in fill[n:]), fill
+    for i in range(n):
+        for j in range(i):
+            a, b = cells[i], cells[j]
+            k = (min(len(a), len(b)), min(a.shape[1], b.shape[1]))
+            assert not np.array_equal(a[:k[0], :k[1]], b[:k[0], :k[1]]), f"cells {j} and {i} show the same image"
 
 
 def test_generate_labels_and_show(tmp_path):
@@ -25,11 +65,13 @@ def test_generate_labels_and_show(tmp_path):
     assert ds.attrs["labels"] == LABELS and ds.attrs["seed"] == 5 and ds.attrs["config"]["preset"] == "smoke"
     # the library with the same arguments gives the same bytes
     assert ds.points.tobytes() == generate_points(Policy.from_labels(LABELS), 6, 128, 5).tobytes()
-    assert gal.stat().st_size > 5000 and gal.read_bytes()[:4] == b"\x89PNG"
+    assert gal.read_bytes()[:4] == b"\x89PNG"
+    assert_gallery_shows(gal, 6)  # 6 shapes in a 3 x 2 grid
     png = tmp_path / "s.png"
-    r = run_cli("show", str(out), "--out", str(png), "--meshes", "--num", "4", "--preset", "smoke")
+    r = run_cli("show", str(out), "--out", str(png), "--meshes", "--num", "3", "--preset", "smoke")
     assert r.returncode == 0, r.stderr
     assert png.read_bytes()[:4] == b"\x89PNG"
+    assert_gallery_shows(png, 3)  # 3 meshes in a 2 x 2 grid, the last cell empty
 
 
 def test_generate_policy_file_workers_and_show_policy(tmp_path):
@@ -43,7 +85,7 @@ def test_generate_policy_file_workers_and_show_policy(tmp_path):
     png = tmp_path / "p.png"
     r = run_cli("show", str(pol), "--out", str(png), "--num", "3", "--preset", "smoke")
     assert r.returncode == 0, r.stderr
-    assert png.stat().st_size > 5000
+    assert_gallery_shows(png, 3)
 
 
 def _bad_policy(tmp_path, kind):
@@ -112,7 +154,13 @@ def test_show_real_object(tmp_path, data_dir):
     r = run_cli("show", str(data_dir / "stanford_bunny" / "bun_zipper_res4.ply"), "--out", str(png), "--meshes",
                 "--preset", "smoke")
     assert r.returncode == 0, r.stderr
-    assert png.stat().st_size > 5000
+    assert_gallery_shows(png, 1)
+    # the bunny shaded as a mesh, not its vertices as points: a solid region (most of its
+    # cell's coloured pixels have coloured neighbours on both sides), not scattered dots
+    (cell,) = gallery_cells(png, 1)
+    on = (cell.max(axis=2) - cell.min(axis=2)) > 0.2
+    inner = on[:, 1:-1] & on[:, :-2] & on[:, 2:]
+    assert inner.sum() > 0.8 * on[:, 1:-1].sum()
 
 
 @pytest.mark.parametrize("name,content,match", [
