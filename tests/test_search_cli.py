@@ -147,10 +147,28 @@ def test_search_and_status_end_to_end(tmp_path):
     for name in ("journal.jsonl", "config.yaml", "best_policy.json", "search.png", "gallery.png", "run.json"):
         assert (out / name).exists(), name
     best = json.loads((out / "best_policy.json").read_text())
-    assert set(best["policy"]) >= {"rotation", "truncation"} and isinstance(best["fitness"], float)
     recs = read_journal(out / "journal.jsonl").records
     assert len(recs) == 10 and all({"trial", "parent", "policy", "fitness", "status", "seed", "seconds",
                                     "worker"} <= set(x) for x in recs)
+    # the best policy is the journal's lowest fitness (first such trial), worked out here
+    low = min((r for r in recs if r["status"] == "ok"), key=lambda r: (r["fitness"], r["trial"]))
+    assert (best["policy"], best["fitness"], best["trial"]) == (low["policy"], low["fitness"], low["trial"])
+    # gallery.png draws search.gallery shapes of that policy: its cells are, pixel for pixel,
+    # a gallery of the shape engine's points of the best policy (seed: the search's)
+    from test_cli_generate import gallery_cells
+
+    from autosynth.config import load_preset
+    from autosynth.policy import Policy
+    from autosynth.synth import generate_points
+    from autosynth.viz import gallery
+
+    cfg = load_preset(str(out / "config.yaml"))
+    n = int(cfg["search"]["gallery"])
+    pts = generate_points(Policy.from_dict(best["policy"]), n, int(cfg["synth"]["points"]), seed=11,
+                          union=str(cfg["synth"]["union"]))
+    ref = gallery(pts, tmp_path / "ref.png", title="best policy, the same layout")
+    for a, b in zip(gallery_cells(out / "gallery.png", n), gallery_cells(ref, n)):
+        np.testing.assert_array_equal(a, b)
     st = run_cli("status", str(out))
     assert st.returncode == 0 and "finished" in st.stdout and "10/10" in st.stdout
     assert f"{best['fitness']:.6g}" in st.stdout
