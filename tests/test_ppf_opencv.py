@@ -48,13 +48,31 @@ def test_depth_view_recovers_the_pose():
 
 
 @needs_cv
-def test_trained_model_is_reused_for_the_same_model():
+def test_trained_model_is_reused_for_the_same_model(monkeypatch):
+    """OpenCV's detector is trained (PPF3DDetector built, trainModel run) once per model
+    cloud: again for the same model gives the same pose without training, another model
+    trains its own (counted by wrapping the OpenCV class the method builds)."""
+    import cv2
+
+    built = []
+    real = cv2.ppf_match_3d.PPF3DDetector
+
+    def counting(*args):
+        built.append(args)
+        return real(*args)
+
+    monkeypatch.setattr(cv2.ppf_match_3d, "PPF3DDetector", counting)
     case = make_case(1, "full", source_points=800, target_points=800)
     m = get_method("ppf-opencv", icp=False)
     a = m.register(case.source, case.target)
     b = m.register(case.source, case.target)
-    assert len(m._trained) == 1 and b.timings["model"] < a.timings["model"]
-    assert np.allclose(a.pose, b.pose)
+    assert len(built) == 1, built
+    np.testing.assert_array_equal(a.pose, b.pose)
+    other = make_case(3, "full", source_points=800, target_points=800)
+    c = m.register(other.source, other.target)
+    assert len(built) == 2, built
+    assert pose_errors(c.pose, other.T)[0] < 10.0  # its own model, not the first one's
+    assert len(built) == 2 and m.register(case.source, case.target).pose.tobytes() == a.pose.tobytes()
 
 
 @needs_cv
