@@ -209,7 +209,7 @@ def test_load_training_meshes_from_folder_and_bad_inputs(tmp_path):
     meshes = load_training_meshes(tmp_path / "meshes", 10, 0)
     assert len(meshes) == 3
     for m in meshes:
-        assert np.linalg.norm(m.vertices, axis=1).max() == pytest.approx(1.0)
+        _assert_normalised(m)
     assert len(load_training_meshes(tmp_path / "meshes", 2, 0)) == 2
     with pytest.raises(InputError, match="not found"):
         load_training_meshes(tmp_path / "nope", 10, 0)
@@ -225,11 +225,32 @@ def test_load_training_meshes_from_folder_and_bad_inputs(tmp_path):
         load_training_meshes(broken, 10, 0)
 
 
+def _assert_pair_of(mesh, pair):
+    """The pair is of this mesh: the target on the posed (scaled) surface, the source on
+    the unposed one, on average within 1% and 0.5% of the object's size (voxel centroids
+    sit slightly inside curved surfaces: at most 2% on a real, coarse mesh)."""
+    size = 2 * pair.info["scale"]
+    d_tgt = trimesh.proximity.closest_point(_posed(mesh, pair), pair.target.astype(np.float64))[1]
+    assert d_tgt.mean() < 0.01 * size, (d_tgt.mean(), size)
+    unposed = trimesh.Trimesh(np.asarray(mesh.vertices) * pair.info["scale"], mesh.faces, process=False)
+    d_src = trimesh.proximity.closest_point(unposed, pair.source.astype(np.float64))[1]
+    assert d_src.mean() < 0.005 * size and d_src.max() < 0.02 * size, (d_src.mean(), d_src.max(), size)
+
+
+def _assert_normalised(m):
+    """Centred on its bounding-box centre and scaled so the farthest vertex is at 1
+    (the shape engine's normalisation), worked out from the vertices."""
+    v = np.asarray(m.vertices)
+    np.testing.assert_allclose((v.min(0) + v.max(0)) / 2, 0.0, atol=1e-9)
+    assert np.linalg.norm(v, axis=1).max() == pytest.approx(1.0)
+
+
 def test_real_mesh_folder(data_dir):
     meshes = load_training_meshes(data_dir / "modelnet40_subset", 2, 0)
     assert len(meshes) == 2 and all(len(m.faces) <= 20000 for m in meshes)
-    pair = make_pair(meshes[0], seeding.rng(0), CFG)
-    assert np.isfinite(pair.target).all()
+    for i, m in enumerate(meshes):
+        _assert_normalised(m)
+        _assert_pair_of(m, make_pair(m, seeding.rng(0, i), CFG))
 
 
 def test_config_validation():
@@ -255,8 +276,8 @@ def test_load_training_meshes_from_dataset_and_policy(tmp_path):
     for a, b in zip(from_policy, from_h5):  # the dataset's specs rebuild the same shapes
         np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-9)
         assert np.linalg.norm(a.vertices, axis=1).max() == pytest.approx(1.0)
-    pair = make_pair(from_h5[0], seeding.rng(0), CFG)
-    assert np.isfinite(pair.target).all()
+    _assert_normalised(from_h5[0])
+    _assert_pair_of(from_h5[0], make_pair(from_h5[0], seeding.rng(0), CFG))
     (tmp_path / "bad.json").write_text("{not json")
     with pytest.raises(InputError):
         load_training_meshes(tmp_path / "bad.json", 3, 0)
