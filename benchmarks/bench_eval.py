@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from autosynth import seeding
 from autosynth.bop import BopDataset
 from autosynth.eval import metrics as M
-from autosynth.eval.bop_writer import SceneOptions, write_scenes
+from autosynth.eval.render_bop import SceneOptions, write_scenes
 from autosynth.geometry.raycast import paste, union_box
 from autosynth.geometry.render import render_depth
 from autosynth.io import provenance, relative_paths, write_json

@@ -50,7 +50,7 @@ def _search(arm: str, preset: str, sets: list[str], seed: int, cache: Path) -> d
     """One search (resumed from its journal if it was cut off); its best and its cost."""
     from autosynth.config import load_preset
     from autosynth.io import write_json
-    from autosynth.search.run import run_search
+    from autosynth.search.driver import run_search
 
     out = cache / f"{arm}-seed{seed}"
     done = out / "bench.json"

@@ -39,8 +39,8 @@ os.environ["PYTHONPATH"] = os.pathsep.join([ROOT, *filter(None, [os.environ.get(
 
 from autosynth.config import load_preset  # noqa: E402
 from autosynth.io import provenance, relative_paths, write_json  # noqa: E402
+from autosynth.search.driver import run_search  # noqa: E402
 from autosynth.search.executors import execute_trial  # noqa: E402
-from autosynth.search.run import run_search  # noqa: E402
 
 TOY = "tests.support.toy:fitness"
 RESULTS = Path(__file__).resolve().parent / "results" / "bench_search.json"

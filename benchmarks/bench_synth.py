@@ -29,7 +29,7 @@ import numpy as np
 import trimesh
 
 from autosynth import seeding
-from autosynth.geometry.sampling import normalise_unit_sphere
+from autosynth.geometry.surface_sampling import normalise_unit_sphere
 from autosynth.geometry.transforms import Transform
 from autosynth.io import provenance, relative_paths, write_json
 from autosynth.policy import Policy

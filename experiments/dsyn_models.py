@@ -9,7 +9,7 @@ into BOP scenes exactly as the evaluation scenes are rendered (the ladder's
 
 The shapes are rebuilt from the dataset's specs as `autosynth train` rebuilds them
 (`load_training_meshes`: unit sphere), written as PLY under OUT/meshes, and turned into
-OUT/models by `bop_writer.models_from_meshes` (millimetres, diameters drawn in
+OUT/models by `render_bop.models_from_meshes` (millimetres, diameters drawn in
 ``MESH_DIAMETER_M``, ``models_info.json``).
 """
 
@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from autosynth.eval.bop_writer import models_from_meshes
+from autosynth.eval.render_bop import models_from_meshes
 from autosynth.registration.pairs.meshes import load_training_meshes
 
 

@@ -37,7 +37,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, machine_line, md_table, run_cli, save_json, seeds_bootstrap, write_section  # noqa: E402
 
-from autosynth.eval.run import method_label  # noqa: E402
+from autosynth.eval.estimates import method_label  # noqa: E402
 
 
 def _rows(rep: Path) -> dict[str, dict[tuple, dict]]:

@@ -77,7 +77,7 @@ def surrogate_chamfer(kind: str, source: str, preset: str, seed: int, num_clouds
         return float(run_trial(pol, None, cfg, seed)["fitness"])
 
     from autosynth.fitness import SCALE, evaluate_chamfer, train_surrogate
-    from autosynth.geometry.sampling import sample_triangles
+    from autosynth.geometry.surface_sampling import sample_triangles
     from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec, init_parameters
     from autosynth.paths import resolve_data_path
     from autosynth.registration.pairs.meshes import load_training_meshes

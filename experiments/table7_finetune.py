@@ -109,7 +109,7 @@ def _instance_stats(rep: Path, specs: dict[str, str]) -> dict:
     import numpy as np
 
     from autosynth import seeding
-    from autosynth.eval.run import method_label
+    from autosynth.eval.estimates import method_label
 
     err: dict[str, dict[tuple, float]] = {k: {} for k in specs}
     labels = {method_label(v): k for k, v in specs.items()}

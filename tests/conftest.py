@@ -95,7 +95,7 @@ def run_here(capsys, *args: str) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="session")
 def bop_scenes(tmp_path_factory, data_dir):
     """A BOP root holding ``lmo``: 1 scene x 2 images, 320 x 240, exact depth, one occluder."""
-    from autosynth.eval.bop_writer import SceneOptions, named_camera, write_scenes
+    from autosynth.eval.render_bop import SceneOptions, named_camera, write_scenes
     from autosynth.geometry.sensor import NoiseModel
 
     root = tmp_path_factory.mktemp("bop")

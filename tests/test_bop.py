@@ -170,7 +170,7 @@ def test_symmetric_object_posed_at_its_symmetry(tmp_path):
     symmetry is wrong by 180 deg for the rotation mAP but right for ADD-S, MSSD, MSPD, VSD."""
     import trimesh
 
-    from autosynth.eval.bop_writer import SceneOptions, named_camera, write_scenes
+    from autosynth.eval.render_bop import SceneOptions, named_camera, write_scenes
     from autosynth.geometry.sensor import NoiseModel
 
     src = tmp_path / "src" / "models"

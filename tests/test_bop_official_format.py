@@ -52,9 +52,9 @@ from conftest import run_cli
 
 from autosynth.bop import BopDataset
 from autosynth.errors import InputError
+from autosynth.eval.estimates import method_label
 from autosynth.eval.evaluate import evaluate
 from autosynth.eval.results_csv import Estimate, read_results_csv, results_file_name, write_results_csv
-from autosynth.eval.run import method_label
 from autosynth.eval.score import SUMMARY_KEYS
 
 FX, FY, CX, CY = 572.4114, 573.57043, 325.2611, 242.04899

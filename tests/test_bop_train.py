@@ -12,7 +12,7 @@ from scipy.spatial.distance import pdist
 from autosynth.bop import BopDataset
 from autosynth.config import load_preset
 from autosynth.errors import InputError
-from autosynth.eval.bop_writer import SceneOptions, named_camera, write_scenes
+from autosynth.eval.render_bop import SceneOptions, named_camera, write_scenes
 from autosynth.geometry.sensor import NoiseModel
 from autosynth.io import sha256_file
 from autosynth.registration.learned import models

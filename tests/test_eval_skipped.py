@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from autosynth.bop import BopDataset
+from autosynth.eval.estimates import run_registration
 from autosynth.eval.evaluate import evaluate
-from autosynth.eval.run import run_registration
 
 
 def _instances(root, k=3):

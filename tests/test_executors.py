@@ -9,9 +9,9 @@ import pytest
 
 from autosynth.config import load_preset
 from autosynth.errors import InputError
+from autosynth.search.driver import run_search, trial_seed
 from autosynth.search.executors import LocalExecutor, SerialExecutor, execute_trial, make_executor, resolve_fitness
 from autosynth.search.journal import deterministic_view, read_journal
-from autosynth.search.run import run_search, trial_seed
 from tests.support.toy import DEFAULT_OPTIMUM, _fault_hit, closed_form
 from tests.support.toy import fitness as toy_fitness
 

@@ -93,7 +93,7 @@ def test_the_graph_is_read_correctly():
     assert "autosynth.registration.base" in g["autosynth.registration"]  # from .base import ...
     assert "autosynth.registration.learned.models" in g["autosynth.registration.learned.bpnet"]  # from . import models
     assert "autosynth.errors" in g["autosynth.registration.learned.bpnet"]  # from ...errors import
-    assert "autosynth.registration.base" in g["autosynth.eval.run"]  # a lazy import inside a function
+    assert "autosynth.registration.base" in g["autosynth.eval.estimates"]  # a lazy import inside a function
 
 
 def test_find_cycle_finds_a_planted_cycle():

@@ -11,9 +11,9 @@ from conftest import BUNNY_SMALL
 
 from autosynth.config import load_preset
 from autosynth.errors import InputError
+from autosynth.search.driver import run_search
 from autosynth.search.evolution import Evolution, check_rungs
 from autosynth.search.journal import deterministic_view, read_journal
-from autosynth.search.run import run_search
 from autosynth.search.strategies import check_search_config
 from tests.support.toy import DEFAULT_OPTIMUM, _bias, closed_form
 

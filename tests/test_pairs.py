@@ -13,7 +13,7 @@ from autosynth.registration.pairs.cache import read_pairs, write_pairs
 from autosynth.registration.pairs.datasets import PairDataset
 from autosynth.registration.pairs.make import PairConfig, make_pair
 from autosynth.registration.pairs.meshes import load_training_meshes, normalise_mesh
-from autosynth.registration.sampling import voxel_downsample
+from autosynth.registration.resampling import voxel_downsample
 
 CFG = PairConfig(source_points=128, target_points=96, image_size=128, voxel=0.05, source_dense=1024)
 

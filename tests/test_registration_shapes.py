@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import torch
 
+from autosynth.array_checks import ShapeError
 from autosynth.registration import RegistrationResult, get_method
 from autosynth.registration.baselines import features as F
 from autosynth.registration.baselines import teaser as TE
 from autosynth.registration.learned import bpnet, models
 from autosynth.registration.learned.train import pose_metrics
-from autosynth.registration.sampling import resample_pair, voxel_downsample
+from autosynth.registration.resampling import resample_pair, voxel_downsample
 from autosynth.registration.svd import weighted_procrustes
-from autosynth.shapes import ShapeError
 
 GOOD = np.random.default_rng(0).normal(size=(50, 3))
 FLAT = GOOD[:, :2]

@@ -273,7 +273,7 @@ def test_a_failed_report_write_keeps_the_previous_report(tmp_path, bop_scenes, m
     whole and no staging folder is left."""
     import errno
 
-    from autosynth.eval import write as W
+    from autosynth.eval import report as W
     from autosynth.eval.evaluate import evaluate
 
     rep = tmp_path / "rep"

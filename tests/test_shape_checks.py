@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from autosynth.array_checks import ShapeError
 from autosynth.nn.chamfer import chamfer
 from autosynth.nn.dgcnn import EdgeConv, knn
 from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec
-from autosynth.shapes import ShapeError
 from autosynth.synth import write_dataset
 
 

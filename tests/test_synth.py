@@ -13,7 +13,7 @@ from scipy.stats import chisquare
 
 from autosynth.errors import InputError
 from autosynth.geometry.primitives import get_primitive, point_triangle_distance
-from autosynth.geometry.sampling import normalise_unit_sphere, sample_triangles, sample_triangles_naive, triangle_areas
+from autosynth.geometry.surface_sampling import normalise_unit_sphere, sample_triangles, sample_triangles_naive, triangle_areas
 from autosynth.geometry.transforms import Transform, transform_plane
 from autosynth.policy import Policy, SearchSpace
 from autosynth.seeding import rng

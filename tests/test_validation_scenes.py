@@ -11,7 +11,7 @@ import trimesh
 
 from autosynth.config import load_preset
 from autosynth.errors import InputError
-from autosynth.eval.bop_writer import evaluation_model_folders, models_from_meshes, validation_scene_renderer
+from autosynth.eval.render_bop import evaluation_model_folders, models_from_meshes, validation_scene_renderer
 from autosynth.registration.learned.train import _better, train
 from autosynth.registration.pairs.make import PairConfig, _sensed_view, make_pair
 from autosynth.registration.pairs.meshes import normalise_mesh

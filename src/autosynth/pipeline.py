@@ -37,15 +37,15 @@ from . import seeding
 from .bop import check_bop_root
 from .config import config_hash, diff_configs
 from .errors import InputError
-from .eval.bop_writer import scene_kwargs, validation_scene_renderer, write_scenes
 from .eval.evaluate import evaluate
+from .eval.render_bop import scene_kwargs, validation_scene_renderer, write_scenes
 from .geometry.meshio import load_object
 from .paths import resolve_data_path
 from .pipeline_summary import write_report
 from .policy import Policy, space_from_config
 from .registration.learned.train import train
 from .runfolder import KINDS, MARKER, RunLock, folder_kind, write_marker
-from .search.run import run_search
+from .search.driver import run_search
 from .synth import generate_dataset, write_generated
 from .target import check_target
 from .viz import gallery

@@ -28,7 +28,7 @@ from . import seeding
 from .errors import InputError
 from .geometry.meshio import CLOUD_EXTS, MESH_EXTS, load_object
 from .geometry.rotations import random_rotations
-from .geometry.sampling import sample_triangles
+from .geometry.surface_sampling import sample_triangles
 from .paths import resolve_data_path
 
 #: a cloud whose smallest principal extent is below this fraction of its largest is flat

@@ -76,7 +76,7 @@ def render_bop_cmd(
     (mm, as BOP). A training split feeds `autosynth train NET --data bop:OUT/DATASET/SPLIT`.
     """
     from ..errors import InputError
-    from ..eval.bop_writer import render_from_config
+    from ..eval.render_bop import render_from_config
     from ..runfolder import KINDS, folder_kind
 
     kind = folder_kind(out)

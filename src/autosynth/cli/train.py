@@ -57,7 +57,7 @@ def train_cmd(
         if not data.exists():
             raise InputError("training data not found (expected D.h5, a mesh folder, POLICY.json or "
                              "bop:ROOT/DATASET/SPLIT)", data)
-    from ..eval.bop_writer import validation_scene_renderer
+    from ..eval.render_bop import validation_scene_renderer
     from ..runfolder import owned_folder, write_marker
 
     with owned_folder(out, "train", resume=resume):  # one writer; refused: a search run or a report

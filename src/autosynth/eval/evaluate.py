@@ -6,10 +6,10 @@ or ``file:POSES.csv`` for a BOP'19 results CSV made by any tool) on every target
 instance: source = points sampled on the model (metres, model frame), target = the
 observed cloud (metres, camera frame); the estimate is T_cam_from_model.
 
-Three steps, one module each: running (`autosynth.eval.run`), scoring
+Three steps, one module each: running (`autosynth.eval.estimates`), scoring
 (`autosynth.eval.score`: BOP'19 VSD/MSSD/MSPD recalls matched one-to-one, and the
 paper's rotation/translation mAP and ADD(-S) at 0.1 d per instance) and writing
-(`autosynth.eval.write`, the folder below).
+(`autosynth.eval.report`, the folder below).
 
 Report folder::
 
@@ -36,10 +36,10 @@ from ..errors import InputError
 from ..io import check_writable, provenance
 from ..registration.base import available_methods
 from ..runfolder import owned_folder
+from .estimates import eval_config, method_kwargs, method_label, run_registration
+from .report import write_report
 from .results_csv import Estimate, read_results_csv
-from .run import eval_config, method_kwargs, method_label, run_registration
 from .score import score
-from .write import write_report
 
 
 def evaluate(

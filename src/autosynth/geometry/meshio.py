@@ -19,7 +19,7 @@ import trimesh
 
 from ..errors import InputError
 from ..paths import resolve_data_path
-from .sampling import normalise_unit_sphere as _normalise
+from .surface_sampling import normalise_unit_sphere as _normalise
 
 MESH_EXTS = (".ply", ".obj", ".off", ".stl")
 CLOUD_EXTS = (".ply", ".pcd", ".xyz", ".pts", ".npy")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..shapes import check_shape
+from ..array_checks import check_shape
 
 
 def transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:

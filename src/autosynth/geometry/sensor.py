@@ -14,7 +14,7 @@ Applied to a clean ray-cast z-depth image (metres, 0 = no return), in this order
 
 Quantisation (`quantise`) rounds depth to multiples of ``depth_scale`` mm, as a uint16
 PNG with that unit stores it. Occluders and clutter are scene content, not noise: see
-`autosynth.eval.bop_writer.SceneOptions` and `autosynth.registration.pairs.make`.
+`autosynth.eval.render_bop.SceneOptions` and `autosynth.registration.pairs.make`.
 Calibration against a real capture: docs/sensor.md.
 """
 

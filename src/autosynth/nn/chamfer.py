@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ..shapes import ShapeError, check_shape
+from ..array_checks import ShapeError, check_shape
 
 #: default bound on the elements of one distance block (B * rows * m), 2**24 floats = 64 MB
 CHUNK_ELEMS = 1 << 24

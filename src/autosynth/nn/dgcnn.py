@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..shapes import check_shape
+from ..array_checks import check_shape
 
 #: bound on the elements of one (B, rows, N) distance block in `knn`
 CHUNK_ELEMS = 1 << 24

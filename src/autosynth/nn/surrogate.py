@@ -17,8 +17,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from ..array_checks import ShapeError, check_shape
 from ..errors import InputError
-from ..shapes import ShapeError, check_shape
 from .dgcnn import DGCNN
 
 

@@ -20,8 +20,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from ..array_checks import check_shape
 from ..errors import InputError
-from ..shapes import check_shape
 
 
 @dataclasses.dataclass

@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..shapes import check_shape
+from ..array_checks import check_shape
 from .baselines.features import kabsch
 
 CHUNK = 512  # hypotheses scored together; fixed, so the early stop falls at the same place everywhere

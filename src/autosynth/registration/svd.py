@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..shapes import check_shape
+from ..array_checks import check_shape
 
 
 class DegenerateAlignmentWarning(UserWarning):

@@ -1,7 +1,7 @@
 """Algorithm 1 of the paper (evolutionary policy search), pure and in ask/tell form.
 
 No I/O, no torch, no Ray: the object only decides *what to evaluate next* and learns
-from the results it is told. A runner (`autosynth.search.run`) owns the journal and
+from the results it is told. A runner (`autosynth.search.driver`) owns the journal and
 the executor.
 
 Algorithm (paper, Sec. "Evolutionary Algorithm", Algorithm 1)

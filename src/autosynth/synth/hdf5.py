@@ -13,10 +13,10 @@ import numpy as np
 import trimesh
 
 from .. import __version__
+from ..array_checks import ShapeError, check_shape
 from ..errors import InputError
 from ..io import atomic_path, dumps_json, provenance
 from ..policy import Policy, SearchSpace
-from ..shapes import ShapeError, check_shape
 from .mesh import build_mesh
 
 if TYPE_CHECKING:

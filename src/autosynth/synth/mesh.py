@@ -19,7 +19,7 @@ from ..errors import InputError
 from ..geometry.compose import UNIONS, truncate_mesh
 from ..geometry.compose import union as union_meshes
 from ..geometry.primitives import get_primitive
-from ..geometry.sampling import normalise_unit_sphere
+from ..geometry.surface_sampling import normalise_unit_sphere
 from ..geometry.transforms import Transform
 from .spec import as_spec
 

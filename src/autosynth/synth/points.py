@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.compose import UNIONS
 from ..geometry.primitives import get_primitive
-from ..geometry.sampling import normalise_unit_sphere
+from ..geometry.surface_sampling import normalise_unit_sphere
 from ..geometry.transforms import Transform, transform_plane
 from .mesh import sample_points_mesh
 from .spec import as_spec

@@ -8,8 +8,8 @@ import dataclasses
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ...array_checks import check_shape
 from ...errors import InputError
-from ...shapes import check_shape
 
 
 @dataclasses.dataclass

@@ -6,7 +6,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ...shapes import check_shape
+from ...array_checks import check_shape
 from .clouds import to_pcd
 
 

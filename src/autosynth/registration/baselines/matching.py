@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ...shapes import check_shape
+from ...array_checks import check_shape
 
 
 def mutual_nearest(feat_a: np.ndarray, feat_b: np.ndarray) -> np.ndarray:

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
+from ...array_checks import check_shape
 from ...geometry.rigid import transform
-from ...shapes import check_shape
 
 
 def diameter(points: np.ndarray) -> float:

@@ -43,8 +43,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ...array_checks import check_shape
 from ...seeding import rng as make_rng
-from ...shapes import check_shape
 from ..base import RegistrationResult, Timer, params_factory, register_method
 from .clouds import prepare, target_orientation
 from .parts import Composed, as_float, check_choice, check_count, checked_pair, most_explained

@@ -38,8 +38,8 @@ import hashlib
 
 import numpy as np
 
+from ...array_checks import check_shape
 from ...errors import InputError
-from ...shapes import check_shape
 from ..base import RegistrationResult, Timer, params_factory, register_method
 from .clouds import prepare
 from .parts import as_float, check_count, most_explained

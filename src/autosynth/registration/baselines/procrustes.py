@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...shapes import check_shape
+from ...array_checks import check_shape
 
 
 def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:

@@ -43,9 +43,9 @@ import dataclasses
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ...array_checks import check_shape
 from ...errors import InputError
 from ...seeding import rng as make_rng
-from ...shapes import check_shape
 from ..base import RegistrationResult, Timer, params_factory, register_method
 from .clouds import prepare
 from .measure import diameter, median_spacing

@@ -50,9 +50,9 @@ import dataclasses
 
 import numpy as np
 
+from ...array_checks import check_shape
 from ...errors import InputError
 from ...seeding import rng as make_rng
-from ...shapes import check_shape
 from ..base import RegistrationResult, Timer, params_factory, register_method
 from .clouds import prepare
 from .matching import mutual_nearest, source_nearest

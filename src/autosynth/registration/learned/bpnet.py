@@ -53,8 +53,8 @@ import torch
 from torch import nn
 
 from ... import seeding
+from ...array_checks import check_shape
 from ...errors import InputError
-from ...shapes import check_shape
 from .. import ransac
 from ..base import register_method
 from ..svd import weighted_procrustes

@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from ...array_checks import check_shape
 from ...geometry.fpfh import fpfh
-from ...shapes import check_shape
-from ..sampling import voxel_downsample
+from ..resampling import voxel_downsample
 
 #: how `_oriented_fpfh` computes the histograms: ``"numba"`` (`autosynth.geometry.fpfh.fpfh`,
 #: the default) or ``"open3d"`` (``compute_fpfh_feature``, its reference: the same numbers

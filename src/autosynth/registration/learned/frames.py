@@ -13,7 +13,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ...shapes import check_shape
+from ...array_checks import check_shape
 from .registry import NetSpec
 
 

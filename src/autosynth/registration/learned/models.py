@@ -26,7 +26,7 @@ from ...device import pick_device
 from ...errors import InputError
 from ..base import RegistrationResult, Timer, check_cloud
 from ..baselines.features import icp
-from ..sampling import resample_pair, voxel_downsample
+from ..resampling import resample_pair, voxel_downsample
 from .checkpoints import (
     BEST,
     CHECKPOINT_FORMAT,

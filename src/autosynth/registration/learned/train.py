@@ -43,11 +43,11 @@ from typing import Any
 import numpy as np
 
 from ... import seeding
+from ...array_checks import check_shape
 from ...device import available_cores, peak_rss_mb, pick_device, set_threads
 from ...errors import InputError
 from ...geometry.rotations import rotation_error_deg  # one definition, shared with the evaluation
 from ...io import check_writable, dumps_json, provenance, sha256_file, write_json, write_text
-from ...shapes import check_shape
 from ...viz import learning_curve
 from ..pairs.bop_items import load_bop_items, parse_bop_split
 from ..pairs.cache import read_pairs, write_pairs

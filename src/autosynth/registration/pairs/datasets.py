@@ -11,7 +11,7 @@ import numpy as np
 
 from ... import seeding
 from ...errors import InputError
-from ..sampling import resample_pair
+from ..resampling import resample_pair
 from .bop_items import BopItem
 from .make import Pair, PairConfig, make_pair
 

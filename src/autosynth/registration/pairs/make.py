@@ -50,7 +50,7 @@ from ...geometry.render import Camera, backproject, render_depth
 from ...geometry.rotations import random_rotation
 from ...geometry.sensor import NoiseModel, quantise
 from ..base import dataclass_from_kwargs
-from ..sampling import subsample, voxel_downsample
+from ..resampling import subsample, voxel_downsample
 
 
 @dataclasses.dataclass(frozen=True)

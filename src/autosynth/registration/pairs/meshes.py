@@ -24,7 +24,7 @@ def normalise_mesh(mesh, what: str = "mesh"):
         raise InputError(f"{what}: mesh has {len(v)} vertices and {len(f)} faces, need a surface")
     if not np.all(np.isfinite(v)):
         raise InputError(f"{what}: mesh has non-finite vertex coordinates")
-    from ...geometry.sampling import normalise_unit_sphere
+    from ...geometry.surface_sampling import normalise_unit_sphere
 
     try:
         centre, r = normalise_unit_sphere(v)  # the same normalisation as synthetic shapes

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import seeding
-from ..shapes import check_shape
+from ..array_checks import check_shape
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:

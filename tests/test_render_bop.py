@@ -9,7 +9,7 @@ from PIL import Image
 from autosynth import seeding
 from autosynth.bop import BopDataset, load_ply_mesh
 from autosynth.errors import InputError
-from autosynth.eval.bop_writer import SceneOptions, dataset_name_for, named_camera, write_scenes
+from autosynth.eval.render_bop import SceneOptions, dataset_name_for, named_camera, write_scenes
 from autosynth.geometry.raycast import ModelRenderer
 from autosynth.geometry.render import Camera
 from autosynth.geometry.sensor import NoiseModel
@@ -110,7 +110,7 @@ def test_bad_inputs(tmp_path, data_dir):
 
 def test_scene_kwargs_from_presets():
     from autosynth.config import load_preset
-    from autosynth.eval.bop_writer import scene_kwargs
+    from autosynth.eval.render_bop import scene_kwargs
 
     kw = scene_kwargs(load_preset("smoke"), "tudl")
     assert (kw["camera"].width, kw["camera"].height) == (320, 240)
@@ -125,7 +125,7 @@ def test_visible_mask_stays_inside_the_full_mask_on_the_demo_scenes(tmp_path, da
     scene z-buffer once marked an edge pixel visible that the object's own render left out,
     giving visib_fract 1.0001, which the reader rightly refuses. BOP: mask_visib within mask."""
     from autosynth.config import load_preset
-    from autosynth.eval.bop_writer import scene_kwargs
+    from autosynth.eval.render_bop import scene_kwargs
 
     cfg = load_preset("quick")
     r = cfg["eval"]["render"]

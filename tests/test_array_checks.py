@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
+from autosynth.array_checks import ShapeError, check_shape
 from autosynth.errors import InputError
-from autosynth.shapes import ShapeError, check_shape
 
 
 def test_named_dims_bind_and_are_returned():
