@@ -18,7 +18,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from . import __version__
 from .errors import InputError
+from .paths import REPO_ROOT
 
 
 def check_writable(path: str | os.PathLike) -> Path:
@@ -145,8 +147,6 @@ def relative_paths(obj: Any, root: str | os.PathLike | None = None) -> Any:
     repository root by default (`autosynth.paths.REPO_ROOT`).
     """
     if root is None:
-        from .paths import REPO_ROOT
-
         root = REPO_ROOT
     base = os.path.abspath(root)
 
@@ -222,8 +222,6 @@ def provenance(**extra: Any) -> dict[str, Any]:
     """Metadata every artefact carries: package version, time, host, plus ``extra``."""
     import datetime
     import platform
-
-    from . import __version__
 
     info = {
         "autosynth_version": __version__,

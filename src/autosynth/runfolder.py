@@ -38,7 +38,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from .errors import InputError
-from .io import _fsync_dir  # the one directory fsync of the atomic writers
+from .io import (
+    _fsync_dir,  # the one directory fsync of the atomic writers
+    provenance,
+    write_json,
+)
 
 MARKER = ".autosynth-run.json"
 LOCK_SUFFIX = ".lock"
@@ -268,7 +272,6 @@ def check_owner(folder: str | os.PathLike, command: str, option: str = "--out") 
 
 def write_marker(folder: str | os.PathLike, command: str) -> Path:
     """Write (atomically) the ownership marker of ``folder`` if it has none."""
-    from .io import provenance, write_json
 
     f = Path(folder)
     m = f / MARKER

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .io import atomic_path
+
 
 def _mpl():
     import matplotlib
@@ -54,7 +56,7 @@ def render_mesh(mesh, size: int = 220, extent: float = 1.1) -> np.ndarray:
     [0, 1], white background; faces are lit two-sided (interior surfaces of a fast union
     are visible only through cuts).
     """
-    from ._o3d import o3d
+    from ._o3d import o3d  # lazy: loads open3d
 
     R = _view_frame()
     scene = o3d.t.geometry.RaycastingScene()
@@ -92,7 +94,6 @@ def gallery(points_or_meshes: Sequence, out_png: str | os.PathLike, title: str |
         ncols: columns (default: about square).
         labels: one caption per shape.
     """
-    from .io import atomic_path
 
     items = list(points_or_meshes)
     if not items:

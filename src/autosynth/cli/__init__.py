@@ -18,6 +18,7 @@ import threading
 
 import typer
 
+from .. import __version__
 from ..errors import InputError
 
 app = typer.Typer(
@@ -30,8 +31,6 @@ app = typer.Typer(
 
 def _version(value: bool) -> None:
     if value:
-        from .. import __version__
-
         typer.echo(f"autosynth {__version__}")
         raise typer.Exit()
 

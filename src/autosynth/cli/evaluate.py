@@ -6,6 +6,10 @@ from pathlib import Path
 
 import typer
 
+from ..errors import InputError
+from ..eval.evaluate import evaluate
+from ..eval.render_bop import render_from_config
+from ..runfolder import KINDS, folder_kind
 from . import app
 from .common import PresetOpt, SetOpt, load_config
 
@@ -35,7 +39,6 @@ def evaluate_cmd(
     renders them from the ground-truth poses and the models instead (BOP's z-buffer test,
     15 mm). results/METHOD_DATASET-SPLIT.csv is the file the BOP server accepts.
     """
-    from ..eval.evaluate import evaluate
 
     cfg = load_config(preset, sets)
     n = cfg.get("eval", {}).get("max_instances", 0) if max_instances is None else max_instances
@@ -75,9 +78,6 @@ def render_bop_cmd(
     test_targets_bop19.json (test split only) and the models, under OUT/DATASET/SPLIT
     (mm, as BOP). A training split feeds `autosynth train NET --data bop:OUT/DATASET/SPLIT`.
     """
-    from ..errors import InputError
-    from ..eval.render_bop import render_from_config
-    from ..runfolder import KINDS, folder_kind
 
     kind = folder_kind(out)
     if kind is not None:  # a BOP root is no command's run folder: never write scenes into one

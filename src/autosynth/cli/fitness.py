@@ -6,6 +6,9 @@ from pathlib import Path
 
 import typer
 
+from ..errors import InputError
+from ..io import check_new_output, write_json
+from ..paths import require_data_path
 from . import app
 from .common import PresetOpt, SetOpt, load_config
 
@@ -31,11 +34,9 @@ def fitness_cmd(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    from ..errors import InputError
-    from ..fitness import run_trial
-    from ..io import check_new_output, write_json
-    from ..policy import Policy
-    from ..target import make_target
+    from ..fitness import run_trial  # lazy: loads torch, trimesh
+    from ..policy import Policy  # lazy: loads trimesh
+    from ..target import make_target  # lazy: loads trimesh
 
     if (policy is None) == (labels is None):
         raise InputError("give exactly one of --policy POLICY.json or --labels L1,...,L11")
@@ -48,8 +49,6 @@ def fitness_cmd(
         raise InputError(f"--seed must be >= 0, got {seed_v}")
     check_new_output(out, force)
     if target is None:
-        from ..paths import require_data_path
-
         tgt = str(require_data_path(cfg["target"]["path"], "target object", "--target MESH"))
     else:
         tgt = target

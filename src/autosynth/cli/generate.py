@@ -7,13 +7,16 @@ from pathlib import Path
 import typer
 
 from ..errors import InputError
+from ..io import check_new_output
+from ..paths import resolve_data_path
+from ..viz import gallery as draw
 from . import app
 from .common import PresetOpt, SetOpt, load_config
 
 
 def resolve_policy(policy: Path | None, labels: str | None):
     """The policy from ``--policy FILE`` or ``--labels L1,...,L11`` (exactly one)."""
-    from ..policy import Policy
+    from ..policy import Policy  # lazy: loads trimesh
 
     if (policy is None) == (labels is None):
         raise InputError("give exactly one of --policy POLICY.json or --labels L1,...,L11")
@@ -21,8 +24,7 @@ def resolve_policy(policy: Path | None, labels: str | None):
 
 
 def resolve_space(space: str | None):
-    from ..paths import resolve_data_path
-    from ..policy import SearchSpace
+    from ..policy import SearchSpace  # lazy: loads trimesh
 
     return SearchSpace.from_yaml(resolve_data_path(space)) if space else SearchSpace.default()
 
@@ -49,7 +51,6 @@ def generate(
     sets: list[str] | None = SetOpt,
 ) -> None:
     """Generate D_syn(P): N shapes from a policy, P area-uniform points each, normalised to the unit sphere."""
-    from ..io import check_new_output
 
     cfg = load_config(preset, sets)
     sc = cfg["synth"]
@@ -67,7 +68,7 @@ def generate(
     if n < 1 or p < 1 or w < 1 or s < 0:
         raise InputError(f"need --num-shapes >= 1, --points >= 1, --workers >= 1 and --seed >= 0; "
                          f"got {n}, {p}, {w}, {s}")
-    from ..geometry.compose import UNIONS
+    from ..geometry.compose import UNIONS  # lazy: loads trimesh
 
     if un not in UNIONS:
         raise InputError(f"unknown union {un!r}; valid: {', '.join(UNIONS)}")
@@ -76,8 +77,6 @@ def generate(
     data = generate_dataset(pol, n, p, s, workers=w, space=sp, normals=nrm, union=un, progress=True)
     write_generated(out, data, pol, s, config=cfg, space=sp, union=un)
     if gallery is not None:
-        from ..viz import gallery as draw
-
         k = min(n, int(sc.get("gallery_shapes", 16)))
         draw(data.points[:k], gallery, title=f"D_syn({pol})  seed {s}")
     typer.echo(f"wrote {out}: {n} shapes x {p} points, policy {pol}, seed {s}")

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from ..errors import InputError
+from ..paths import require_data_path
 from . import app
 from .common import PresetOpt, SetOpt, load_config
 
@@ -38,9 +40,7 @@ def pipeline_cmd(
     force: bool = typer.Option(False, "--force", help="Clear --out if it holds another run's results."),
 ) -> None:
     """Search the best policy on TARGET, train BPNet and IDAM on its data, evaluate on BOP scenes, write RUN/report.md."""
-    from ..errors import InputError
-    from ..paths import require_data_path
-    from ..pipeline import PipelineOptions, run_pipeline
+    from ..pipeline import PipelineOptions, run_pipeline  # lazy: loads numba, torch, trimesh
 
     cfg = load_config(preset, sets)
     if seed is not None:

@@ -7,6 +7,9 @@ from pathlib import Path
 import numpy as np
 import typer
 
+from ..errors import InputError
+from ..io import check_writable, write_json
+from ..registration.base import get_method
 from . import app
 
 #: fewest points a cloud given to `register` may have, whatever the method: the networks
@@ -23,9 +26,8 @@ def read_cloud(path: Path, what: str) -> np.ndarray:
     `MIN_POINTS` points, or a degenerate cloud (all points equal, collinear or coplanar:
     `autosynth.target.check_not_degenerate`), is an `InputError` naming the file.
     """
-    from ..errors import InputError
-    from ..geometry.meshio import load_object
-    from ..target import check_not_degenerate
+    from ..geometry.meshio import load_object  # lazy: loads trimesh
+    from ..target import check_not_degenerate  # lazy: loads trimesh
 
     obj = load_object(path, normalise=False)
     pts = np.asarray(obj.points, dtype=np.float64)
@@ -49,20 +51,15 @@ def register_cmd(
     device: str = typer.Option("auto", "--device", help="auto, cpu, cuda or cuda:N (learned models)."),
 ) -> None:
     """Register --source onto --target; prints the 4x4 pose T_target_from_source."""
-    from ..errors import InputError
-    from ..io import write_json
-    from ..registration.base import get_method
 
     if (model is None) == (method is None):
         raise InputError("give exactly one of --model CKPT and --method NAME")
     src = read_cloud(source, "source")
     tgt = read_cloud(target, "target")
     if json_out is not None:
-        from ..io import check_writable
-
         check_writable(json_out)
     if model is not None:
-        from ..registration.learned.models import load_model
+        from ..registration.learned.models import load_model  # lazy: loads numba, torch
 
         reg = load_model(model, device=device, refine=refine or None)
     else:

@@ -47,7 +47,7 @@ def search_cmd(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from ..search.driver import run_search
+    from ..search.driver import run_search  # lazy: loads trimesh
 
     cfg = load_config(preset, sets)
     console = Console(stderr=True)

@@ -7,8 +7,11 @@ from pathlib import Path
 import typer
 
 from ..errors import InputError
+from ..io import check_writable
+from ..viz import gallery
 from . import app
 from .common import PresetOpt, SetOpt, load_config
+from .generate import resolve_space
 
 
 @app.command("show")
@@ -29,9 +32,6 @@ def show(
     """
     import h5py
 
-    from ..io import check_writable
-    from ..viz import gallery
-
     cfg = load_config(preset, sets)
     sc = cfg["synth"]
     k = int(num if num is not None else sc.get("gallery_shapes", 16))
@@ -41,9 +41,8 @@ def show(
         raise InputError("file not found", source)
     check_writable(out)
     if source.suffix.lower() == ".json":
-        from ..policy import Policy
-        from ..synth import generate_meshes, generate_points
-        from .generate import resolve_space
+        from ..policy import Policy  # lazy: loads trimesh
+        from ..synth import generate_meshes, generate_points  # lazy: loads trimesh
 
         pol = Policy.load(source)
         sp = resolve_space(sc.get("space"))
@@ -54,14 +53,14 @@ def show(
             items = generate_points(pol, k, int(sc["points"]), s, space=sp, union=sc.get("union", "fast"))
         title = f"policy {pol}  seed {s}"
     elif h5py.is_hdf5(source) or source.suffix.lower() in (".h5", ".hdf5"):
-        from ..synth import read_dataset
+        from ..synth import read_dataset  # lazy: loads trimesh
 
         ds = read_dataset(source)
         k = min(k, len(ds))
         items = [ds.mesh(i, union=ds.attrs.get("union", "fast")) for i in range(k)] if meshes else ds.points[:k]
         title = f"{source.name}" + (f"  policy {ds.attrs.get('labels')}" if "labels" in ds.attrs else "")
     else:
-        from ..geometry.meshio import CLOUD_EXTS, MESH_EXTS, load_object
+        from ..geometry.meshio import CLOUD_EXTS, MESH_EXTS, load_object  # lazy: loads trimesh
 
         if source.suffix.lower() not in MESH_EXTS + CLOUD_EXTS:
             raise InputError("expected a dataset (.h5), a policy (.json) or a mesh / point cloud file", source)

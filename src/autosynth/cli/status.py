@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from ..search.evolution import DEFAULT_OPS
+from ..search.status import summarize
 from . import app
 
 
@@ -26,9 +28,6 @@ def status_cmd(
     """Show a search run's progress, best policies and ETA (while running or after)."""
     from rich.console import Console
     from rich.table import Table
-
-    from ..search.evolution import DEFAULT_OPS
-    from ..search.status import summarize
 
     s = summarize(run, top=top)
     console = Console()

@@ -6,6 +6,11 @@ from pathlib import Path
 
 import typer
 
+from ..errors import InputError
+from ..eval.render_bop import validation_scene_renderer
+from ..paths import require_data_path, resolve_data_path
+from ..registration.pairs.bop_items import BOP_PREFIX
+from ..runfolder import owned_folder, write_marker
 from . import app
 from .common import PresetOpt, SetOpt, load_config
 
@@ -38,14 +43,11 @@ def train_cmd(
     registration.train.iterations. Prints the run folder and the best validation rotation
     metrics (R@10deg = fraction of held-out pairs under 10 degrees).
     """
-    from ..errors import InputError
-    from ..registration.learned.models import get_net
-    from ..registration.learned.train import train
+    from ..registration.learned.models import get_net  # lazy: loads numba, torch
+    from ..registration.learned.train import train  # lazy: loads numba, torch, trimesh
 
     if net not in ("bpnet", "idam"):
         get_net(net)  # raises InputError listing the valid names for unknown ones
-    from ..paths import require_data_path, resolve_data_path
-    from ..registration.pairs.bop_items import BOP_PREFIX
 
     cfg = load_config(preset, sets)
     if device is not None:
@@ -57,8 +59,6 @@ def train_cmd(
         if not data.exists():
             raise InputError("training data not found (expected D.h5, a mesh folder, POLICY.json or "
                              "bop:ROOT/DATASET/SPLIT)", data)
-    from ..eval.render_bop import validation_scene_renderer
-    from ..runfolder import owned_folder, write_marker
 
     with owned_folder(out, "train", resume=resume):  # one writer; refused: a search run or a report
         run_seed = int(cfg.get("seed", 0) if seed is None else seed)
@@ -83,8 +83,6 @@ def train_cmd(
 def _data_key(data) -> str:
     """``--data`` as compared on ``--resume``: an absolute path (``bop:`` kept as a prefix)."""
     import os
-
-    from ..registration.pairs.bop_items import BOP_PREFIX
 
     text = os.fspath(data)
     if text.startswith(BOP_PREFIX):
@@ -121,7 +119,6 @@ def check_resume_data(out: Path, data, seed: int) -> None:
     """``--resume`` continues weights trained on the run's data with the run's seed (the pair
     stream is a function of it): refuse another ``--data`` or ``--seed`` (``metrics.json`` and
     ``config.yaml`` would name data or a seed the weights were not trained with)."""
-    from ..errors import InputError
 
     prov = saved_provenance(out)
     old = prov.get("data")

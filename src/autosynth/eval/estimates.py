@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 from ..bop import Instance
 from ..errors import InputError
+from ..registration.base import get_method
 from .results_csv import Estimate
 
 
@@ -98,7 +99,6 @@ def run_registration(spec: str, instances: Sequence[Instance], kwargs: dict | No
     (it raises `InputError`, e.g. a degenerate cloud), gets no estimate: it is listed in
     ``skipped`` with the reason, and a warning names the skipped instances.
     """
-    from ..registration.base import get_method
 
     method = get_method(spec, **(kwargs or {}))
     out: list[Estimate] = []

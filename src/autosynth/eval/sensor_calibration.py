@@ -51,6 +51,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..errors import InputError
+from ..geometry.render import Camera, render_depth
 from ..geometry.sensor import NoiseModel
 
 #: 1.4826 * MAD estimates the standard deviation of a Gaussian
@@ -231,8 +232,6 @@ def render_model_depth(points: np.ndarray, pose: np.ndarray, K: np.ndarray, shap
     import trimesh
     from scipy.spatial import ConvexHull
 
-    from ..geometry.render import Camera, render_depth
-
     pts = np.asarray(points, dtype=np.float64)
     pose = np.asarray(pose, dtype=np.float64)
     if hull_fit(pts) >= hull_min_fit:
@@ -257,7 +256,7 @@ def refine_pose(measured: np.ndarray, model: np.ndarray, mask: np.ndarray, K: np
     measured points of ``mask``: point-to-plane ICP (Open3D, Tukey loss ``robust_m``,
     correspondences within ``max_distance_m``), identity start. The refined pose is
     ``inv(correction) @ pose``. Deterministic (no random draws)."""
-    from .._o3d import o3d
+    from .._o3d import o3d  # lazy: loads open3d
 
     reg = o3d.pipelines.registration
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
@@ -890,8 +889,6 @@ def synthetic_frame(noise: NoiseModel, seed: int, depth_scale_mm: float = 1.0, w
     ``depth_scale_mm``.
     """
     import trimesh
-
-    from ..geometry.render import Camera, render_depth
 
     cam = Camera.from_fov(width, height, 60.0)
     plane = trimesh.creation.box(extents=(1.2, 1.2, 0.002))

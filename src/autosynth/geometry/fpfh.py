@@ -198,7 +198,7 @@ def spfh_direct(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: 
 def fpfh_open3d(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: int = 100) -> np.ndarray:
     """(N, 33) float64 ``o3d.pipelines.registration.compute_fpfh_feature`` of the same
     cloud: the reference of `fpfh` (tests, benchmarks)."""
-    from .._o3d import o3d
+    from .._o3d import o3d  # lazy: loads open3d
 
     p, n = _check(points, normals)
     r, max_nn = _check_search(radius, max_nn)

@@ -39,7 +39,7 @@ class ModelRenderer:
     """Renders one mesh (vertices (V, 3) metres in the model frame, faces (F, 3))."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
-        from .._o3d import o3d
+        from .._o3d import o3d  # lazy: loads open3d
 
         self._o3d = o3d
         v = np.ascontiguousarray(vertices, dtype=np.float32)

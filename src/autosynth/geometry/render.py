@@ -71,7 +71,7 @@ def render_depth(
         depth: (H, W) float32, z in the camera frame, 0 where nothing is hit.
         ids: (H, W) int32, index into ``meshes`` of the visible surface, -1 where none.
     """
-    from .._o3d import o3d
+    from .._o3d import o3d  # lazy: loads open3d
 
     if len(meshes) != len(poses):
         raise InputError(f"{len(meshes)} meshes but {len(poses)} poses")

@@ -294,7 +294,7 @@ class _NeighborMaxSumCPU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, p, idx):
-        from . import _kernels
+        from . import _kernels  # lazy: loads numba
 
         b, n, f = p.shape
         k = idx.shape[2]
@@ -309,7 +309,7 @@ class _NeighborMaxSumCPU(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_max, g_sum):
-        from . import _kernels
+        from . import _kernels  # lazy: loads numba
 
         b, n, f = ctx.shape
         ref = g_max if g_max is not None else g_sum

@@ -139,7 +139,7 @@ def init_parameters(model: nn.Module, generator: torch.Generator) -> nn.Module:
     of these rules covers is a `TypeError` (a new layer type needs a rule here), unless its
     module names it in ``constant_init`` (parameters the module sets to fixed values itself).
     """
-    from .dgcnn import EdgeConv, PointLinear
+    from .dgcnn import EdgeConv, PointLinear  # lazy: loads torch
 
     done: set[int] = set()
 

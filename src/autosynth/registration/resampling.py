@@ -17,7 +17,7 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     ``points`` (N, 3); ``voxel`` in the points' units (0 = keep all). Returns (M, 3) float64.
     """
     check_shape(points, "N 3", "points")
-    from .._o3d import o3d
+    from .._o3d import o3d  # lazy: loads open3d
 
     pts = np.asarray(points, dtype=np.float64)
     if voxel <= 0 or len(pts) == 0:

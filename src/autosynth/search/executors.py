@@ -32,6 +32,7 @@ from collections.abc import Callable, Hashable
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
+from ..device import available_cores
 from ..errors import InputError
 from ..io import dumps_json
 
@@ -204,7 +205,6 @@ class LocalExecutor(Executor):
         if int(workers) < 1:
             raise InputError(f"--workers must be at least 1, got {workers}")
         self.capacity = int(workers)
-        from ..device import available_cores
 
         self.threads = max(1, available_cores() // self.capacity)
         self._pool: cf.ProcessPoolExecutor | None = None

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from ..io import atomic_path
+from ..paths import resolve_data_path
 
 
 def best_so_far(records: Sequence[dict[str, Any]]) -> tuple[list[int], list[float]]:
@@ -69,9 +70,8 @@ def plot_gallery(policy: dict[str, int], out_png: str | Path, config: dict[str, 
                  seed: int, title: str | None = None) -> Path:
     """Gallery of ``num`` shapes of ``policy`` drawn by the shape engine (`autosynth.synth`)
     with the config's ``synth`` settings (points per shape, union, search space)."""
-    from .. import synth, viz
-    from ..paths import resolve_data_path
-    from ..policy import Policy, SearchSpace
+    from .. import synth, viz  # lazy: loads trimesh
+    from ..policy import Policy, SearchSpace  # lazy: loads trimesh
 
     sc = config.get("synth") or {}
     space = SearchSpace.from_yaml(resolve_data_path(sc["space"])) if sc.get("space") else None

@@ -11,6 +11,7 @@ import yaml
 
 from ..errors import InputError
 from ..io import read_json
+from ..runfolder import KINDS, folder_kind
 from .journal import JOURNAL_NAME, read_journal
 
 
@@ -43,7 +44,6 @@ def summarize(run: str | os.PathLike, top: int = 5) -> dict[str, Any]:
     folder = Path(run)
     if not folder.is_dir():
         raise InputError("run folder not found", folder)
-    from ..runfolder import KINDS, folder_kind
 
     kind = folder_kind(folder)
     if kind not in (None, "search"):  # a training run also has a config.yaml

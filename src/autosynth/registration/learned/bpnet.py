@@ -55,9 +55,10 @@ from torch import nn
 from ... import seeding
 from ...array_checks import check_shape
 from ...errors import InputError
+from ...nn import _kernels
 from .. import ransac
 from ..base import register_method
-from ..svd import weighted_procrustes
+from ..svd import DegenerateAlignmentWarning, weighted_procrustes
 from . import models
 
 DEFAULTS: dict[str, Any] = {
@@ -94,7 +95,7 @@ def knn_indices(x, k: int):
     ``k`` is capped at N.
     """
     check_shape(x, "B N 3", "x")
-    from ...nn.dgcnn import knn
+    from ...nn.dgcnn import knn  # lazy: loads torch
 
     return knn(x, min(int(k), x.shape[1]))
 
@@ -394,8 +395,6 @@ class _EdgeMomentsCPU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, z, with_max: bool):
-        from ...nn import _kernels
-
         zn = z.detach().contiguous().numpy()
         B, L, C = zn.shape
         s1 = np.zeros((B, C))
@@ -454,8 +453,6 @@ class _AffineReluMaxCPU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, z, a, d):
-        from ...nn import _kernels
-
         zn = z.detach().contiguous().numpy()
         an, dn = a.detach().contiguous().numpy(), d.detach().contiguous().numpy()
         B, L, k, C = zn.shape
@@ -470,8 +467,6 @@ class _AffineReluMaxCPU(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_y, g_p):
-        from ...nn import _kernels
-
         (y,) = ctx.saved_tensors
         zn, an = ctx.zn, ctx.an
         dummy = np.zeros((1,) * 4, dtype=zn.dtype)
@@ -790,8 +785,6 @@ def pose_from_assignment(log_p, src, tgt, min_confidence: float, min_matches: in
     """
     _check_assignment(log_p, src, tgt)
     import warnings
-
-    from ..svd import DegenerateAlignmentWarning
 
     B, N1, M1 = log_p.shape
     N, M = N1 - 1, M1 - 1

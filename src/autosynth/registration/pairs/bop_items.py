@@ -23,7 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ...bop import BopDataset, check_bop_root
 from ...errors import InputError
+from ...paths import resolve_data_path
 from .make import PairConfig
 
 BOP_PREFIX = "bop:"
@@ -65,7 +67,6 @@ def parse_bop_split(data: str | os.PathLike) -> BopSplit | None:
     taken as a BOP split when it unambiguously is one (`is_bop_split`: a split folder
     holds no mesh files, only depth and masks).
     """
-    from ...paths import resolve_data_path
 
     s = str(data)
     if not s.startswith(BOP_PREFIX):
@@ -91,7 +92,6 @@ def parse_bop_split(data: str | os.PathLike) -> BopSplit | None:
         for name in ("scene_gt.json", "scene_camera.json"):
             if not (sc / name).is_file():
                 raise InputError(f"{what}; scene folder lacks {name}", sc)
-    from ...bop import check_bop_root
 
     check_bop_root(p.parent.parent, p.parent.name, p.name)
     return BopSplit(p.parent.parent, p.parent.name, p.name)
@@ -118,7 +118,6 @@ def load_bop_items(split: BopSplit, cfg: PairConfig, seed: int, progress: bool =
     remain after `BopDataset.instance`'s depth-outlier cut; at most ``source_dense``
     observed points are kept (seeded subset).
     """
-    from ...bop import BopDataset
 
     ds = BopDataset(split.root, split.dataset, split.split, model_points=cfg.source_dense,
                     max_observed=cfg.source_dense, seed=seed, targets="all")

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from ...errors import InputError
+from ...io import atomic_path, dumps_json, provenance
 from .make import Pair
 
 
@@ -17,8 +18,6 @@ def write_pairs(path: str | os.PathLike, pairs: Iterable[Pair], attrs: dict[str,
     """Cache pairs to HDF5 (datasets ``source`` (P,N,3), ``target`` (P,M,3), ``pose`` (P,4,4),
     ``scale`` (P,)) atomically, with ``attrs`` (JSON text) as provenance."""
     import h5py
-
-    from ...io import atomic_path, dumps_json, provenance
 
     pairs = list(pairs)
     if not pairs:

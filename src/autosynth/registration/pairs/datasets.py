@@ -101,7 +101,7 @@ class BopPairDataset(_PairStream):
                                          seed=seeding.derive_int(self.seed, self.split, int(i)))
         feats = None
         if self.features is not None:
-            from ..learned.models import dense_fpfh, dense_fpfh_table, read_fpfh
+            from ..learned.models import dense_fpfh, dense_fpfh_table, read_fpfh  # lazy: loads numba, torch
 
             # the model, hence its radius and dense FPFH, is the same for every pair of an object
             if it.obj_id not in self._model_fpfh:

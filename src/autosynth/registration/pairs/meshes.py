@@ -10,6 +10,7 @@ import numpy as np
 
 from ...errors import InputError
 from ...geometry.meshio import MESH_EXTS, load_object
+from ...geometry.surface_sampling import normalise_unit_sphere
 
 
 def normalise_mesh(mesh, what: str = "mesh"):
@@ -24,7 +25,6 @@ def normalise_mesh(mesh, what: str = "mesh"):
         raise InputError(f"{what}: mesh has {len(v)} vertices and {len(f)} faces, need a surface")
     if not np.all(np.isfinite(v)):
         raise InputError(f"{what}: mesh has non-finite vertex coordinates")
-    from ...geometry.surface_sampling import normalise_unit_sphere
 
     try:
         centre, r = normalise_unit_sphere(v)  # the same normalisation as synthetic shapes
@@ -44,7 +44,7 @@ def simplify_mesh(mesh, max_faces: int):
     """
     import trimesh
 
-    from ..._o3d import o3d
+    from ..._o3d import o3d  # lazy: loads open3d
 
     if max_faces <= 0 or len(mesh.faces) <= max_faces:
         return mesh
@@ -113,7 +113,7 @@ def load_training_meshes(data: str | os.PathLike, num_shapes: int, seed: int) ->
         return meshes
     suffix = p.suffix.lower()
     if suffix in (".h5", ".hdf5"):
-        from ...synth import build_mesh, read_dataset
+        from ...synth import build_mesh, read_dataset  # lazy: loads trimesh
 
         ds = read_dataset(p)
         specs = getattr(ds, "specs", None)
@@ -124,8 +124,8 @@ def load_training_meshes(data: str | os.PathLike, num_shapes: int, seed: int) ->
         return [normalise_mesh(build_mesh(s, union=union), what=f"{p} shape {i}")
                 for i, s in enumerate(list(specs)[: int(num_shapes)])]
     if suffix == ".json":
-        from ...policy import Policy
-        from ...synth import generate_meshes
+        from ...policy import Policy  # lazy: loads trimesh
+        from ...synth import generate_meshes  # lazy: loads trimesh
 
         policy = Policy.load(p)
         return [normalise_mesh(m, what=f"{p} shape {i}") for i, m in enumerate(generate_meshes(policy, int(num_shapes), int(seed)))]
