@@ -291,6 +291,7 @@ def main(argv=None) -> int:
 
     threads = set_threads(args.threads)
     cfg = load_preset(args.preset)
+    cfg["registration"]["bpnet"]["learned"] = "dgcnn"  # the DGCNN step is what this benchmark times (`cpu`/`quick` train `learned: fpfh_metric`)
     if args.batch:
         cfg["registration"]["train"]["batch_size"] = int(args.batch)
     res: dict = {"preset": args.preset, "threads": threads, "steps": args.steps}

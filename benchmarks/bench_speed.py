@@ -93,7 +93,8 @@ def _serve(cmd: dict, state: dict) -> dict:
 
         cfg = load_preset(cmd["preset"])
         spec = models.get_net("bpnet")
-        ncfg = models.net_config("bpnet", cfg["registration"]["bpnet"])
+        ncfg = models.net_config("bpnet", {**cfg["registration"]["bpnet"], "learned": "dgcnn"})
+        # the DGCNN step is what this benchmark times (`cpu`/`quick` train `learned: fpfh_metric`)
         model = models.init_weights(spec.build(ncfg), 0)
         state.update(spec=spec, model=model, batches=torch.load(cmd["batches"]), i=0,
                      opt=torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=1e-4, foreach=True))

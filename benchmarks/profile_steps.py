@@ -90,7 +90,7 @@ def profile_bpnet(preset: str, steps: int, top: int, lim: dict, threads: int) ->
     pcfg = PairConfig.from_config(reg["pairs"])
     tcfg = train_config(reg.get("train"))
     spec = models.get_net("bpnet")
-    ncfg = models.net_config("bpnet", reg["bpnet"])
+    ncfg = models.net_config("bpnet", {**reg["bpnet"], "learned": "dgcnn"})  # the DGCNN step is what this benchmark times (`cpu`/`quick` train `learned: fpfh_metric`)
     B = int(tcfg["batch_size"])
     model = models.init_weights(spec.build(ncfg), 0)
     _label(model, "bpnet.forward")

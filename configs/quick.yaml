@@ -111,7 +111,7 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     ransac_distance: 0.1  # pose: ransac: inlier distance, normalised frame
     ransac_iterations: 20000  # pose: ransac: most hypotheses
     context: true         # cross-attention between the clouds (BPNet's); false = embeddings from kNN patches only
-    learned: dgcnn        # dgcnn (DGCNN [+ attention] residual on the FPFH) | fpfh_metric (a per-point metric on the dense FPFH only)
+    learned: fpfh_metric  # fpfh_metric (a per-point learned metric on the dense FPFH: what transfers from D_syn, docs/results.md learned_metric) | dgcnn (DGCNN [+ attention] residual on the FPFH, BPNet's)
     metric_hidden: 64     # hidden width of the fpfh_metric residual MLP
   idam:
     features: fpfh        # gnn | fpfh

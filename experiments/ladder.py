@@ -65,6 +65,8 @@ def main(argv=None) -> None:
     ap.add_argument("--max-instances", type=int, default=0)
     ap.add_argument("--key", default="ladder", help="docs/results.md section and results JSON name")
     ap.add_argument("--command", default=None, help="the command line to quote in the docs (default: this one)")
+    ap.add_argument("--title", default="Where the value is lost: trained networks against their untrained prior",
+                    help="the section's heading")
     args = ap.parse_args(argv)
 
     runs: dict[str, list[Path]] = {}
@@ -83,7 +85,7 @@ def main(argv=None) -> None:
     for name, ps in runs.items():
         res["training"][name] = [{k: json.loads((p / "metrics.json").read_text()).get(k)
                                   for k in ("data", "steps", "seconds", "best")} for p in ps]
-    lines = ["## Where the value is lost: trained networks against their untrained prior", "",
+    lines = [f"## {args.title}", "",
              f"Measured on {machine_line(m)}. Command:", "", "```",
              args.command or "python experiments/ladder.py " + " ".join(argv if argv is not None else sys.argv[1:]),
              "```", ""]
