@@ -33,6 +33,7 @@ from autosynth.config import load_preset  # noqa: E402
 from autosynth.eval.estimates import eval_config, method_kwargs  # noqa: E402
 from autosynth.geometry.rotations import rotation_error_deg  # noqa: E402
 from autosynth.registration.base import get_method  # noqa: E402
+from autosynth.registration.learned.models import load_model  # noqa: E402
 
 
 def start_pose(pose_gt: np.ndarray, centroid: np.ndarray, angle_deg: float, rng: np.random.Generator) -> np.ndarray:
@@ -70,9 +71,7 @@ def main(argv=None) -> None:
     methods = {"icp": get_method("icp", **method_kwargs("icp", ecfg))}
     for item in args.run:
         name, _, path = item.partition("=")
-        net = Path(path).name
-        spec = f"{'idam' if 'idam' in net else 'bpnet'}:{path}"
-        methods[name] = get_method(spec, **method_kwargs(spec.partition(':')[0], ecfg))
+        methods[name] = load_model(path)  # the checkpoint says which network it holds
     t0 = time.perf_counter()
     res: dict = {"machine": machine(), "dataset": args.dataset, "instances": len(instances), "angles": args.angles,
                  "runs": {k: Path(v).name for k, v in (i.partition("=")[::2] for i in args.run)}, "R@10deg": {}, "rot_median_deg": {}}

@@ -155,12 +155,11 @@ def test_search_and_status_end_to_end(tmp_path):
     assert (best["policy"], best["fitness"], best["trial"]) == (low["policy"], low["fitness"], low["trial"])
     # gallery.png draws search.gallery shapes of that policy: its cells are, pixel for pixel,
     # a gallery of the shape engine's points of the best policy (seed: the search's)
-    from test_cli_generate import gallery_cells
-
     from autosynth.config import load_preset
     from autosynth.policy import Policy
     from autosynth.synth import generate_points
     from autosynth.viz import gallery
+    from tests.support.gallery import gallery_cells
 
     cfg = load_preset(str(out / "config.yaml"))
     n = int(cfg["search"]["gallery"])

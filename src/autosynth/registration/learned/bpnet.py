@@ -726,10 +726,8 @@ class BPNet(nn.Module):
         dense = self.cfg["features"] == "fpfh_dense"
         sink = sinkhorn_log if self.naive else sinkhorn_scaled
         if self.metric is not None:
-            a = nn.functional.normalize(self.metric(features[0].to(src.dtype)), dim=-1)
-            b = nn.functional.normalize(self.metric(features[1].to(src.dtype)), dim=-1)
-            cos = a @ b.transpose(1, 2)
-            scores = self.log_beta.exp() * (cos - cos.mean(dim=(1, 2), keepdim=True))
+            fa, fb = (self.metric(f.to(src.dtype)) for f in features)
+            scores = self.log_beta.exp() * centred_cosine(fa, fb)
             return sink(scores / float(self.cfg["lam"]), self.dustbin, int(self.cfg["sinkhorn_iters"]))
         fs, ft = self.emb(src, tgt, features if dense else None)
         if self.pointer is not None:
@@ -739,11 +737,18 @@ class BPNet(nn.Module):
             ft = torch.relu(ft + ft_p)
         scores = fs @ ft.transpose(1, 2) / math.sqrt(fs.shape[-1])
         if dense:
-            a = nn.functional.normalize(features[0].to(scores.dtype), dim=-1)
-            b = nn.functional.normalize(features[1].to(scores.dtype), dim=-1)
-            cos = a @ b.transpose(1, 2)
-            scores = self.gain * scores + self.log_beta.exp() * (cos - cos.mean(dim=(1, 2), keepdim=True))
+            cos = centred_cosine(features[0].to(scores.dtype), features[1].to(scores.dtype))
+            scores = self.gain * scores + self.log_beta.exp() * cos
         return sink(scores / float(self.cfg["lam"]), self.dustbin, int(self.cfg["sinkhorn_iters"]))
+
+
+def centred_cosine(fa, fb):
+    """(B, N, M) cosine similarity of per-point features fa (B, N, F) and fb (B, M, F), minus
+    its mean over each pair of clouds: the FPFH score of both learned paths."""
+    a = nn.functional.normalize(fa, dim=-1)
+    b = nn.functional.normalize(fb, dim=-1)
+    cos = a @ b.transpose(1, 2)
+    return cos - cos.mean(dim=(1, 2), keepdim=True)
 
 
 def build(cfg: dict):
