@@ -41,6 +41,9 @@ fitness:              # one trial
   ema: 0.0            # > 0: score an exponential moving average of the weights with this decay (0 = last weights)
   tail: 1             # the fitness is the mean of this many D_tgt scores: the last iteration's and every tail_every before it
   tail_every: 100     # iterations between the scores averaged by tail
+  lr_schedule: constant  # constant | cosine (decay to lr * lr_final at fitness.iterations; not with search.rungs)
+  lr_final: 0.0       # cosine only: the last step's rate as a fraction of lr
+  repeats: 1          # independent trainings (own D_syn, weights, batches) per trial; the fitness is their mean
 
 search:               # Algorithm 1
   strategy: evolution # evolution | random | full-range

@@ -519,3 +519,93 @@ def test_tail_fitness_is_the_mean_of_the_last_scores_and_resumes(data_dir, tmp_p
     four = run_trial(POLICY, None, _smoke("fitness.iterations=4", *sets), seed=1)
     two = run_trial(POLICY, None, _smoke("fitness.iterations=4"), seed=1, score_at=[2])["fitness_at"]
     assert four["fitness"] == (two["4"] + two["2"]) / 2
+
+
+# ----------------------------------------------------------------------------- learning-rate schedule
+def test_cosine_rate_is_the_worked_formula_and_constant_leaves_the_optimiser_alone():
+    from autosynth.fitness import lr_rate
+
+    assert lr_rate("constant", 1e-3, 0.0, 100) is None
+    rate = lr_rate("cosine", 2e-3, 0.1, 4)
+    # step t uses lr * (f + (1 - f) * (1 + cos(pi (t - 1) / T)) / 2), worked by hand for T = 4, f = 0.1
+    want = [2e-3, 2e-3 * (0.1 + 0.9 * (1 + 0.5 ** 0.5) / 2), 2e-3 * (0.1 + 0.9 * 0.5),
+            2e-3 * (0.1 + 0.9 * (1 - 0.5 ** 0.5) / 2)]
+    assert [rate(t) for t in (1, 2, 3, 4)] == pytest.approx(want, rel=1e-12)
+    for bad, match in [(("linear", 0.0), "lr_schedule"), (("cosine", 1.5), "lr_final"), (("cosine", -0.1), "lr_final")]:
+        with pytest.raises(InputError, match=match):
+            lr_rate(bad[0], 1e-3, bad[1], 10)
+
+
+def test_cosine_trial_steps_at_the_scheduled_rates_and_is_not_continued_to_another_budget(data_dir, tmp_path,
+                                                                                         monkeypatch):
+    import torch
+
+    seen: list[float] = []
+    step = torch.optim.Adam.step
+
+    def spy(self, *a, **k):  # records the rate each step used, then steps as usual
+        seen.append(self.param_groups[0]["lr"])
+        return step(self, *a, **k)
+
+    sets = ("fitness.iterations=6", "fitness.lr_schedule=cosine", "fitness.lr_final=0.2", "fitness.lr=0.004")
+    with monkeypatch.context() as m:
+        m.setattr(torch.optim.Adam, "step", spy)
+        cos = run_trial(POLICY, None, _smoke(*sets), seed=4)
+    from autosynth.fitness import lr_rate
+
+    assert seen == pytest.approx([lr_rate("cosine", 0.004, 0.2, 6)(t) for t in range(1, 7)], rel=1e-12)
+    assert seen[0] == 0.004 and seen[-1] < 0.004 * 0.3
+    const = run_trial(POLICY, None, _smoke(*sets[:1], "fitness.lr=0.004"), seed=4)
+    assert cos["fitness"] != const["fitness"]
+    assert run_trial(POLICY, None, _smoke(*sets), seed=4)["fitness"] == cos["fitness"]  # deterministic
+    # a 3-iteration cosine trial is not the first half of a 6-iteration one (its rates differ):
+    # continuing its checkpoint to 6 iterations is refused
+    ck = tmp_path / "cos.ckpt"
+    run_trial(POLICY, None, _smoke("fitness.iterations=3", *sets[1:]), seed=4, checkpoint=ck)
+    assert ck.is_file()
+    with pytest.raises(InputError, match="another"):
+        run_trial(POLICY, None, _smoke(*sets), seed=4, resume=ck)
+
+
+def test_search_rungs_refuse_a_decaying_schedule():
+    from autosynth.search.driver import prepare_config
+
+    cfg = load_preset("smoke", ["search.rungs=[2, 4]", "search.eta=2", "fitness.lr_schedule=cosine"])
+    with pytest.raises(InputError, match="lr_schedule"):
+        prepare_config(cfg, target=str(BUNNY_SMALL))
+    prepare_config(load_preset("smoke", ["search.rungs=[2, 4]", "search.eta=2"]), target=str(BUNNY_SMALL))
+
+
+# ----------------------------------------------------------------------------- repeated trainings
+def test_repeated_trial_is_the_mean_of_independent_one_repeat_trials(data_dir, tmp_path):
+    from autosynth import seeding
+    from autosynth.fitness import repeat_seeds
+
+    sets = ("fitness.iterations=6", "fitness.tail=2", "fitness.tail_every=2")
+    one = run_trial(POLICY, None, _smoke(*sets), seed=3, score_at=[4])
+    other = run_trial(POLICY, None, _smoke(*sets), seed=seeding.derive_int(3, "repeat", 1), score_at=[4])
+    two = run_trial(POLICY, None, _smoke(*sets, "fitness.repeats=2"), seed=3, score_at=[4])
+    assert repeat_seeds(_smoke(), 3, 2) == [(3, 0), (seeding.derive_int(3, "repeat", 1), 0)]
+    assert two["fitness"] == (one["fitness"] + other["fitness"]) / 2 and one["fitness"] != other["fitness"]
+    assert two["fitness_at"] == {t: (one["fitness_at"][t] + other["fitness_at"][t]) / 2 for t in ("4", "6")}
+    assert [r["fitness"] for r in two["repeats"]] == [one["fitness"], other["fitness"]]
+    assert two["seed"] == 3 and two["curve"] == one["curve"] and two["config"]["fitness"]["repeats"] == 2
+    assert two["seconds"] >= sum(r["seconds"] for r in two["repeats"])
+    assert run_trial(POLICY, None, _smoke(*sets, "fitness.repeats=2"), seed=3, score_at=[4])["fitness"] == two["fitness"]
+    # one repeat is the plain trial, bitwise
+    assert run_trial(POLICY, None, _smoke(*sets, "fitness.repeats=1"), seed=3)["fitness"] == one["fitness"]
+    # under common random numbers the repeats draw from derived search seeds, so they differ too
+    crn = run_trial(POLICY, None, _smoke(*sets, "fitness.crn=true", "fitness.repeats=2"), seed=3)
+    assert crn["repeats"][0]["fitness"] != crn["repeats"][1]["fitness"]
+    with pytest.raises(InputError, match="repeats"):
+        run_trial(POLICY, None, _smoke(*sets, "fitness.repeats=2"), seed=3, checkpoint=tmp_path / "c.ckpt")
+    with pytest.raises(InputError, match="repeats"):
+        run_trial(POLICY, None, _smoke(*sets, "fitness.repeats=0"), seed=3)
+
+
+def test_search_rungs_refuse_repeated_trainings():
+    from autosynth.search.driver import prepare_config
+
+    cfg = load_preset("smoke", ["search.rungs=[2, 4]", "search.eta=2", "fitness.repeats=2"])
+    with pytest.raises(InputError, match="repeats"):
+        prepare_config(cfg, target=str(BUNNY_SMALL))

@@ -144,6 +144,22 @@ class _Average:
                 a.copy_(b)
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def lr_rate(schedule: str, lr: float, final: float, iterations: int) -> Callable[[int], float] | None:
+    """The learning rate of step t (1-based) under ``schedule`` (see `train_surrogate`);
+    None for "constant" (the optimiser's own rate is left alone)."""
+    if schedule not in LR_SCHEDULES:
+        raise InputError(f"fitness.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {schedule!r}")
+    if not 0.0 <= final <= 1.0:
+        raise InputError(f"fitness.lr_final must be in [0, 1] (a fraction of fitness.lr), got {final}")
+    if schedule == "constant":
+        return None
+    horizon = max(int(iterations), 1)
+    return lambda t: lr * (final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * (t - 1) / horizon)))
+
+
 def _training_data(data: np.ndarray) -> np.ndarray:
     """``data`` as an array, checked: (N, P, 3) with N > 0, finite."""
     data = np.asarray(data)
@@ -158,7 +174,8 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
                     device: str = "cpu", log_every: int = 25, progress: Progress | None = None,
                     score_at: Sequence[int] = (), on_score: Callable[[int, Any], None] | None = None,
                     start_iteration: int = 0, optimizer_state: Mapping[str, Any] | None = None,
-                    keep_optimizer: bool = False, averaged=None, ema: float = 0.0) -> dict[str, Any]:
+                    keep_optimizer: bool = False, averaged=None, ema: float = 0.0,
+                    lr_schedule: str = "constant", lr_final: float = 0.0) -> dict[str, Any]:
     """Train ``model`` in place on ``data`` (N, P, 3) float32 with Adam and Chamfer loss.
 
     Batches are drawn epoch by epoch from a permutation stream ``seeding.rng(seed,
@@ -166,9 +183,12 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
     ``{"iteration", "train_chamfer"}``, the mean batch loss x1e3 over each window of
     ``log_every`` iterations), ``seconds``, ``iters_per_s`` and ``final_loss`` (x1e3).
 
-    The learning rate is constant and the batch of iteration t depends only on ``seed``
-    and t, so iteration t of a long run is the same computation as the last iteration of
-    a t-iteration run. ``on_score(t, model)`` is called after iteration t for every t in
+    The batch of iteration t depends only on ``seed`` and t. With ``lr_schedule``
+    "constant" the learning rate is ``lr`` throughout, so iteration t of a long run is the
+    same computation as the last iteration of a t-iteration run. With "cosine" step t
+    (1-based) uses ``lr * (f + (1 - f) * (1 + cos(pi * (t - 1) / iterations)) / 2)``,
+    f = ``lr_final``: a function of t and ``iterations``, so a run can still be continued
+    (``start_iteration``), but only towards the same ``iterations``. ``on_score(t, model)`` is called after iteration t for every t in
     ``score_at`` (the model is put back into training mode afterwards; scoring in eval
     mode under ``no_grad`` changes neither the weights nor the BatchNorm statistics).
 
@@ -200,6 +220,7 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
         opt.load_state_dict(optimizer_state)
     batches = _Batches(len(data), int(batch_size), seed)
     batches.skip(start)
+    rate = lr_rate(lr_schedule, float(lr), float(lr_final), int(iterations))
     decay = float(ema)
     if averaged is not None and not 0.0 < decay < 1.0:
         raise InputError(f"fitness.ema must be in (0, 1) when averaging weights, got {ema}")
@@ -208,7 +229,7 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
     t0 = time.perf_counter()
     curve = _train_steps(model, opt, x_all, batches, range(start + 1, int(iterations) + 1), iterations,
                          device=device, average=average, log_every=log_every, progress=progress,
-                         scores={int(t) for t in score_at}, on_score=on_score)
+                         scores={int(t) for t in score_at}, on_score=on_score, rate=rate)
     seconds = time.perf_counter() - t0
     done = int(iterations) - start
     out = {
@@ -224,13 +245,17 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
 
 def _train_steps(model, opt, x_all, batches: _Batches, steps: range, iterations: int, *, device: str,
                  average: _Average | None, log_every: int, progress: Progress | None, scores: set[int],
-                 on_score: Callable[[int, Any], None] | None) -> list[dict[str, float]]:
+                 on_score: Callable[[int, Any], None] | None,
+                 rate: Callable[[int], float] | None = None) -> list[dict[str, float]]:
     """The iterations ``steps`` of `train_surrogate`; returns the loss curve (x1e3 per window)."""
     import torch
 
     curve: list[dict[str, float]] = []
     window: list[float] = []
     for it in steps:
+        if rate is not None:
+            for group in opt.param_groups:
+                group["lr"] = rate(it)
         batch = x_all[torch.from_numpy(batches.take()).to(device)]
         loss = chamfer(model(batch), batch).mean()
         opt.zero_grad(set_to_none=True)
@@ -275,10 +300,14 @@ def fit_tail(config: Mapping[str, Any]) -> int:
 
 
 def _checkpoint_key(pol: Policy, seed: int, config: Mapping[str, Any]) -> str:
-    """What a checkpoint must match to be continued: everything but fitness.iterations."""
-    # crn / ema at their defaults (off) are left out: checkpoints of earlier versions still match
-    fit = {k: v for k, v in dict(config.get("fitness") or {}).items()
-           if k != "iterations" and not (k in ("crn", "ema") and not v)
+    """What a checkpoint must match to be continued: everything but fitness.iterations
+    (with a decaying ``lr_schedule`` the iterations too: the rate of every step depends on them)."""
+    # crn / ema / a constant schedule at their defaults are left out: checkpoints of earlier versions still match
+    raw = dict(config.get("fitness") or {})
+    decaying = (raw.get("lr_schedule") or "constant") != "constant"
+    fit = {k: v for k, v in raw.items()
+           if (k != "iterations" or decaying) and not (k in ("crn", "ema") and not v)
+           and not (k == "lr_schedule" and not decaying) and not (k == "lr_final" and not decaying)
            and not (k == "tail" and v == 1) and not (k == "tail_every" and fit_tail(config) == 1)}
     sections = {k: config.get(k) for k in ("synth", "target", "surrogate", "device")}
     if fit.get("crn"):  # the search's seed drives the trial's streams
@@ -366,6 +395,8 @@ class TrialConfig:
     ema: float
     tail: int
     tail_every: int
+    lr_schedule: str
+    lr_final: float
     stream: int  # the seed D_syn, initialisation and batches are drawn from
     lr: float
     target_path: Any
@@ -397,6 +428,17 @@ def _fitness_options(fit: Mapping[str, Any]) -> tuple[bool, float, int, int]:
     return crn, ema, tail, tail_every
 
 
+def _schedule_options(fit: Mapping[str, Any]) -> tuple[str, float]:
+    """(lr_schedule, lr_final) of a fitness section, checked (defaults: constant, 0)."""
+    schedule = fit.get("lr_schedule", "constant") or "constant"
+    try:
+        final = float(fit.get("lr_final", 0.0) or 0.0)
+    except (TypeError, ValueError):
+        raise InputError(f"fitness.lr_final must be a number in [0, 1], got {fit.get('lr_final')!r}") from None
+    lr_rate(str(schedule), 1.0, final, 1)  # checks both
+    return str(schedule), final
+
+
 def _stream_seed(config: Mapping[str, Any], seed: int, crn: bool) -> int:
     """The seed of a trial's random streams: common random numbers (``fitness.crn``) draw
     D_syn's shapes, the initial weights and the batch order of every trial of a search
@@ -426,6 +468,7 @@ def trial_config(config: Mapping[str, Any], seed: int, target=None) -> TrialConf
     eval_batch = _pos_int(fit, "eval_batch", "fitness") if "eval_batch" in fit else 25
     train_eval = _pos_int(fit, "train_eval_shapes", "fitness", 0) if "train_eval_shapes" in fit else 0
     crn, ema, tail, tail_every = _fitness_options(fit)
+    lr_schedule, lr_final = _schedule_options(fit)
     stream = _stream_seed(config, seed, crn)
     try:
         lr = float(fit["lr"])
@@ -441,7 +484,7 @@ def trial_config(config: Mapping[str, Any], seed: int, target=None) -> TrialConf
     tseed = int(tgt.get("seed", 0) or 0)
     space = SearchSpace.from_yaml(resolve_data_path(syn["space"])) if syn.get("space") else None
     return TrialConfig(syn, tgt, fit, spec, num_shapes, iterations, batch_size, log_every, eval_batch, train_eval,
-                       crn, ema, tail, tail_every, stream, lr, target_path, rotations, tpoints, tseed, space)
+                       crn, ema, tail, tail_every, lr_schedule, lr_final, stream, lr, target_path, rotations, tpoints, tseed, space)
 
 
 @contextlib.contextmanager
@@ -611,7 +654,8 @@ def _train_and_score(pol: Policy, tc: TrialConfig, config: Mapping[str, Any], se
                          log_every=tc.log_every, progress=progress,
                          score_at=[p for p in needed if start < p < tc.iterations], on_score=scorer,
                          start_iteration=start, optimizer_state=ck["optimizer"] if ck else None,
-                         keep_optimizer=checkpoint is not None, averaged=averaged, ema=tc.ema)
+                         keep_optimizer=checkpoint is not None, averaged=averaged, ema=tc.ema,
+                         lr_schedule=tc.lr_schedule, lr_final=tc.lr_final)
     t0 = time.perf_counter()
     per_rot, train_fit = _final_scores(model, averaged, d_syn, tc, scorer, device, checkpoint, key,
                                        tr.get("optimizer_state"))
@@ -674,12 +718,70 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
     seed = int(seed)
     if seed < 0:
         raise InputError(f"trial seed must be >= 0, got {seed}")
+    repeats = fit_repeats(config)
+    if repeats > 1:
+        if checkpoint is not None or resume is not None:
+            raise InputError("fitness.repeats > 1 averages independent trainings, which cannot be checkpointed or "
+                             "resumed (search.rungs needs fitness.repeats: 1)")
+        return _repeated_trial(pol, target, config, seed, repeats, progress, score_at, t_start)
     tc = trial_config(config, seed, target)
     device = pick_device(config.get("device", "auto"))
     threads = trial_threads(config)
     with _torch_settings(device, threads):
         run = _train_and_score(pol, tc, config, seed, device, t_start, progress, score_at, checkpoint, resume)
     return _trial_record(pol, tc, config, seed, device, threads, t_start, run)
+
+
+def fit_repeats(config: Mapping[str, Any]) -> int:
+    """``fitness.repeats`` of a config, checked (1 when absent)."""
+    fit = dict(config.get("fitness") or {})
+    return _pos_int(fit, "repeats", "fitness") if "repeats" in fit else 1
+
+
+def repeat_seeds(config: Mapping[str, Any], seed: int, repeats: int) -> list[tuple[int, int]]:
+    """(trial seed, search seed) of each of ``repeats`` trainings of a repeated trial: the
+    first is the trial itself; repeat r > 0 draws its streams from
+    ``seeding.derive_int(seed, "repeat", r)``, or under ``fitness.crn`` from the search
+    seed derived the same way (so that crn repeats differ too)."""
+    base = int(config.get("seed", 0) or 0)
+    out = [(seed, base)]
+    for r in range(1, repeats):
+        out.append((seed, seeding.derive_int(base, "repeat", r)) if (config.get("fitness") or {}).get("crn")
+                   else (seeding.derive_int(seed, "repeat", r), base))
+    return out
+
+
+def _repeated_trial(pol: Policy, target, config: Mapping[str, Any], seed: int, repeats: int,
+                    progress: Progress | None, score_at: Sequence[int], t_start: float) -> dict[str, Any]:
+    """`run_trial` with ``fitness.repeats`` = n > 1: n independent trainings (own D_syn,
+    initial weights and batches; `repeat_seeds`), each scored as a one-repeat trial; the
+    fitness and every ``fitness_at`` / ``fitness_last_at`` value is their mean, the first
+    training's record carries the rest (curve, train_fitness, ...), ``repeats`` lists each
+    training's seed, fitness and seconds, and ``seconds`` / ``seconds_at`` add up."""
+    recs = []
+    for trial_seed, search_seed in repeat_seeds(config, seed, repeats):
+        cfg = copy.deepcopy(dict(config))
+        cfg["fitness"] = {**dict(cfg.get("fitness") or {}), "repeats": 1}
+        cfg["seed"] = search_seed
+        recs.append(run_trial(pol, target, cfg, trial_seed, progress, score_at=score_at))
+    out = dict(recs[0])
+
+    def mean(key: str) -> dict[str, float]:
+        return {t: float(np.mean([r[key][t] for r in recs])) for t in recs[0][key]}
+
+    out.update(fitness=float(np.mean([r["fitness"] for r in recs])), fitness_at=mean("fitness_at"),
+               fitness_last_at=mean("fitness_last_at"),
+               seconds_at={t: float(sum(r["seconds_at"][t] for r in recs)) for t in recs[0]["seconds_at"]},
+               train_fitness=float(np.mean([r["train_fitness"] for r in recs])) if recs[0].get("train_fitness")
+               is not None else None,
+               seed=seed, seconds=time.perf_counter() - t_start,
+               repeats=[{"seed": r["seed"], "stream_seed": r["stream_seed"], "fitness": r["fitness"],
+                         "seconds": r["seconds"]} for r in recs])
+    out["config"] = {**out["config"], "fitness": dict(config.get("fitness") or {})}
+    out["provenance"] = provenance(kind="fitness_trial", policy=pol.to_dict(), seed=seed,
+                                   config_hash=config_hash(dict(config)), repeats=repeats,
+                                   torch=recs[0]["provenance"].get("torch"))
+    return out
 
 
 def _trial_record(pol: Policy, tc: TrialConfig, config: Mapping[str, Any], seed: int, device: str, threads: int,

@@ -143,6 +143,14 @@ def prepare_config(config: dict[str, Any], target: str | os.PathLike | None = No
     if s.get("rungs") and not _accepts_options(fn):
         raise InputError(f"search.rungs needs a fitness function that accepts checkpoint= and resume= "
                          f"keyword arguments; {s['fitness']} does not")
+    fit = cfg.get("fitness") or {}
+    schedule = fit.get("lr_schedule") or "constant"
+    if s.get("rungs") and schedule != "constant":
+        raise InputError(f"search.rungs continues a trial to a longer budget, which fitness.lr_schedule={schedule} "
+                         "does not allow (its rates depend on fitness.iterations); use lr_schedule=constant")
+    if s.get("rungs") and int(fit.get("repeats", 1) or 1) > 1:
+        raise InputError("search.rungs continues a trial from its checkpoint, which fitness.repeats > 1 (several "
+                         "independent trainings per trial) does not allow; use fitness.repeats=1")
     return cfg
 
 
