@@ -28,6 +28,16 @@ Intervals: F-distribution intervals for the ICCs (Shrout & Fleiss 1979, McGraw &
     python benchmarks/bench_reliability.py                 # 6 policies x 3 seeds, resumable (runs/bench_reliability/)
     python benchmarks/bench_reliability.py --report        # statistics from the cache only
     python benchmarks/bench_reliability.py --fidelity      # the same statistics of bench_fidelity.json
+    python benchmarks/bench_reliability.py --agreement 4000 --policy-seed S   # quick vs a 4x budget
+
+``--agreement LONG``: for each policy and seed one trial at the preset's budget T and one at
+LONG iterations (both with the preset's fitness, ``--set`` applied; LONG's tail points are
+the preset's ``tail`` / ``tail_every`` ending at LONG, which is what ``--set
+fitness.iterations=LONG`` gives a user), then Spearman and Kendall tau-b between the
+policies' quick and long fitness (seed means, and per seed), with bootstrap intervals over
+policies. With a constant learning rate the quick trial is the first T iterations of the
+long one (bitwise, tests/test_fitness.py), so one long trial scored at both tails gives both;
+with a decaying schedule the quick trial is its own run on the same D_syn and initial weights.
 
 Writes benchmarks/results/bench_reliability.json (``--fidelity``:
 bench_reliability_fidelity.json) and a plot next to it.
@@ -109,6 +119,7 @@ def run_one(labels: str, seed: int, args) -> dict:
     sets = ["threads=1", "device=cpu", f"fitness.ema={args.ema}", "fitness.tail=1", "fitness.crn=false"]
     if args.iterations:
         sets.append(f"fitness.iterations={args.iterations}")
+    sets += list(args.set)
     cfg = load_preset(args.preset, sets)
     t0 = time.perf_counter()
     r = run_trial(labels, None, cfg, seed, score_at=args.score_at)
@@ -131,6 +142,106 @@ def estimators(rec: dict, tail: int) -> dict[str, float]:
         if i + 1 >= tail:
             out[f"tail@{t}"] = float(np.mean([last[u] for u in pts[i + 1 - tail:i + 1]]))
     return out
+
+
+def cache_file(cache: Path, args, labels: str, seed: int) -> Path:
+    """Where the record of one trial (policy ``labels``, ``seed``, the settings in ``args``) is cached."""
+    tag = f"{args.preset}-it{args.iterations}-ema{args.ema}-sa{'_'.join(map(str, args.score_at))}"
+    if args.set:
+        tag += "-" + "-".join(v.replace("fitness.", "").replace("=", "") for v in args.set)
+    return cache / f"{tag}-{labels.replace(',', '')}-s{seed}.json"
+
+
+def agreement(args, argv) -> int:
+    """quick (the preset's budget) against ``args.agreement`` iterations: see module doc."""
+    from scipy.stats import kendalltau
+
+    from autosynth import reliability as rel
+    from autosynth.config import load_preset
+
+    sets = ["threads=1", "device=cpu", *args.set]
+    cfg = load_preset(args.preset, sets)
+    fit = cfg["fitness"]
+    quick_it, long_it = int(fit["iterations"]), int(args.agreement)
+    tail, every = int(fit.get("tail", 1)), int(fit.get("tail_every", 100))
+    pts = {b: [b - j * every for j in range(1, tail) if 2 * (b - j * every) >= b] for b in (quick_it, long_it)}
+    pols = ordinary_policies(args.policies, args.policy_seed)
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    shard, shards = (int(v) for v in args.shard.split("/"))
+    # constant rate: the quick trial is the first quick_it iterations of the long one (tested bitwise), so
+    # one long trial scored at both tails gives both; otherwise a separate quick trial
+    prefix = (fit.get("lr_schedule") or "constant") == "constant"
+    budgets = (long_it,) if prefix else (long_it, quick_it)
+    score = {long_it: sorted({*pts[long_it], *pts[quick_it], quick_it}) if prefix else sorted(pts[long_it]),
+             quick_it: sorted(pts[quick_it])}
+    # long trials first, spread over the shards
+    jobs = [(s, b, n, lab) for b in budgets for s in range(args.seeds) for n, lab in pols.items()]
+    recs: dict[tuple[int, int, str], dict] = {}
+    for k, (s, b, name, labels) in enumerate(jobs):
+        sub = argparse.Namespace(**{**vars(args), "iterations": b, "score_at": score[b] or [b // 2], "ema": 0.0})
+        f = cache_file(cache, sub, labels, s)
+        if f.is_file():
+            recs[(s, b, name)] = json.loads(f.read_text())
+            continue
+        if args.report or k % shards != shard:
+            continue
+        rec = run_one(labels, s, sub)
+        tmp = f.with_suffix(".tmp")
+        tmp.write_text(json.dumps(rec, indent=1))
+        os.replace(tmp, f)
+        recs[(s, b, name)] = rec
+        print(f"{name} {labels} seed {s} at {b}: {rec['seconds']:.0f} s, load {rec['load_average'][0]:.1f}", flush=True)
+    if prefix:
+        for (s, _, n), rec in list(recs.items()):
+            recs[(s, quick_it, n)] = rec
+    seeds = [s for s in range(args.seeds) if all((s, b, n) in recs for n in pols for b in (quick_it, long_it))]
+    if not seeds:
+        print(f"not complete yet ({len(recs)} of {len(jobs)} trials)")
+        return 1
+
+    def value(rec: dict, b: int) -> float:  # the preset's fitness of a b-iteration trial, from its raw scores
+        last = {int(t): v for t, v in rec["fitness_last_at"].items()}
+        return float(np.mean([last[t] for t in [b, *pts[b]]]))
+
+    names = list(pols)
+    q = np.array([[value(recs[(s, quick_it, n)], quick_it) for s in seeds] for n in names])
+    lo = np.array([[value(recs[(s, long_it, n)], long_it) for s in seeds] for n in names])
+    both = np.concatenate([q, lo], axis=1)
+    k = len(seeds)
+
+    def rho(m: np.ndarray) -> float:
+        return rel.spearman(m[:, :k].mean(axis=1), m[:, k:].mean(axis=1))
+
+    ci = rel.bootstrap_ci(both, rho, boot=args.boot, seed=0)
+    out = {
+        "what": f"quick ({quick_it} iterations) vs {long_it} iterations, the same fitness definition "
+                f"(tail {tail} every {every}), {len(names)} ordinary policies x seeds {seeds}",
+        "preset": args.preset, "sets": args.set, "policy_seed": args.policy_seed, "policies": pols, "seeds": seeds,
+        "quick_iterations": quick_it, "long_iterations": long_it,
+        "quick": {n: q[i].tolist() for i, n in enumerate(names)}, "long": {n: lo[i].tolist() for i, n in enumerate(names)},
+        "spearman_seed_mean": rho(both), "spearman_seed_mean_ci95": list(ci),
+        "kendall_seed_mean": float(kendalltau(q.mean(axis=1), lo.mean(axis=1)).statistic),
+        "spearman_per_seed": [rel.spearman(q[:, i], lo[:, i]) for i in range(k)],
+        "quick_is_prefix_of_long": prefix,
+        "seconds_quick": None if prefix else [recs[(s, quick_it, n)]["seconds"] for n in names for s in seeds],
+        "seconds_long": [recs[(s, long_it, n)]["seconds"] for n in names for s in seeds],
+        "load_average_per_trial": [recs[(s, b, n)]["load_average"] for n in names for s in seeds for b in budgets],
+        "machine": machine(), "machine_limit": _limit(),
+        "command": "python benchmarks/bench_reliability.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+    }
+    print(f"Spearman quick vs {long_it} (seed means, {len(names)} policies): {out['spearman_seed_mean']:.3f} "
+          f"[{ci[0]:.2f}, {ci[1]:.2f}]; per seed {[round(v, 3) for v in out['spearman_per_seed']]}")
+    Path(args.out).write_text(json.dumps(out, indent=1))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _limit() -> dict:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from machine_limit import matmul_reference  # the machine's own matmul rate, this run
+
+    return matmul_reference()
 
 
 def summarise(matrix: dict[str, np.ndarray], names: list[str], boot: int, seed: int) -> dict:
@@ -221,48 +332,68 @@ def main(argv=None) -> int:
     ap.add_argument("--report", action="store_true", help="statistics from the cache only")
     ap.add_argument("--fidelity", action="store_true", help="statistics of bench_fidelity.json only")
     ap.add_argument("--out", default=str(RESULTS / "bench_reliability.json"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a config override for every trial (e.g. fitness.lr_schedule=cosine); part of the cache key")
+    ap.add_argument("--agreement", type=int, default=0, metavar="LONG",
+                    help="quick vs LONG iterations on --policies fresh policies (see module doc)")
+    ap.add_argument("--shard", default="0/1", metavar="I/N",
+                    help="run only the trials k with k %% N == I (N processes side by side share one cache)")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if args.fidelity:
         fidelity_report(args)
         return 0
+    if args.agreement:
+        return agreement(args, argv)
+    from autosynth import reliability as rel
+
     pols = ordinary_policies(args.policies, args.policy_seed)
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
-    tag = f"{args.preset}-it{args.iterations}-ema{args.ema}-sa{'_'.join(map(str, args.score_at))}"
+    shard, shards = (int(v) for v in args.shard.split("/"))
     t0 = time.perf_counter()
     recs: dict[tuple[str, int], dict] = {}
-    for s in range(args.seeds):
-        for name, labels in pols.items():
-            f = cache / f"{tag}-{labels.replace(',', '')}-s{s}.json"
-            if f.is_file():
-                recs[(name, s)] = json.loads(f.read_text())
-                continue
-            if args.report or (args.budget_s and time.perf_counter() - t0 > args.budget_s):
-                continue
-            rec = run_one(labels, s, args)
-            tmp = f.with_suffix(".tmp")
-            tmp.write_text(json.dumps(rec, indent=1))
-            os.replace(tmp, f)
-            recs[(name, s)] = rec
-            print(f"{name} {labels} seed {s}: last {rec['fitness_last_at'][max(rec['fitness_last_at'], key=int)]:.3f} "
-                  f"ema {rec['fitness']:.3f}, {rec['seconds']:.0f} s, load {rec['load_average'][0]:.1f}", flush=True)
+    jobs = [(s, name, labels) for s in range(args.seeds) for name, labels in pols.items()]
+    for k, (s, name, labels) in enumerate(jobs):
+        f = cache_file(cache, args, labels, s)
+        if f.is_file():
+            recs[(name, s)] = json.loads(f.read_text())
+            continue
+        if args.report or k % shards != shard or (args.budget_s and time.perf_counter() - t0 > args.budget_s):
+            continue
+        rec = run_one(labels, s, args)
+        tmp = f.with_suffix(".tmp")
+        tmp.write_text(json.dumps(rec, indent=1))
+        os.replace(tmp, f)
+        recs[(name, s)] = rec
+        print(f"{name} {labels} seed {s}: last {rec['fitness_last_at'][max(rec['fitness_last_at'], key=int)]:.3f} "
+              f"ema {rec['fitness']:.3f}, {rec['seconds']:.0f} s, load {rec['load_average'][0]:.1f}", flush=True)
     # policies with every seed (a stopped run: the complete ones only)
     seeds = [s for s in range(args.seeds) if all((n, s) in recs for n in pols)]
     names = [n for n in pols if all((n, s) in recs for s in seeds)]
     if len(seeds) < 2 or len(names) < 3:
         print(f"not enough complete trials yet ({len(recs)}): need >= 3 policies x >= 2 seeds")
         return 1
-    est = {k: estimators(recs[(names[0], seeds[0])], args.tail) for k in [0]}[0].keys()
+    est = [e for e in estimators(recs[(names[0], seeds[0])], args.tail)
+           if args.ema or not e.startswith("ema@")]  # without averaging, ema@T is last@T
     matrix = {e: np.array([[estimators(recs[(n, s)], args.tail)[e] for s in seeds] for n in names]) for e in est}
     order = sorted(matrix, key=lambda e: (e.split("@")[0] != "last", e.split("@")[0], int(e.split("@")[1])))
     summary = summarise({e: matrix[e] for e in order}, names, args.boot, 0)
+    # fitness.repeats = 2: the mean of two trials of independent seeds; seeds paired (0, 1), (2, 3), ...
+    top = max(int(e.split("@")[1]) for e in order)
+    if len(seeds) >= 4:
+        for e in (f"last@{top}", f"tail@{top}"):
+            pairs = matrix[e][:, : 2 * (len(seeds) // 2)].reshape(len(names), -1, 2).mean(axis=2)
+            summary[f"repeats2 {e}"] = rel.report(pairs, boot=args.boot, seed=0)
+            matrix[f"repeats2 {e}"] = pairs
+            order.append(f"repeats2 {e}")
     secs = {str(t): float(np.mean([recs[(n, s)]["seconds_at"][str(t)] for n in names for s in seeds]))
             for t in [*args.score_at, max(int(k) for k in recs[(names[0], seeds[0])]["seconds_at"])]}
     print(table(summary))
     print("seconds to reach T (mean over trials, scoring on the way excluded):", {k: round(v, 1) for k, v in secs.items()})
     out = {
         "preset": args.preset, "iterations": args.iterations or None, "ema": args.ema, "score_at": args.score_at,
+        "sets": args.set,
         "tail": args.tail, "policy_seed": args.policy_seed, "policies": {n: pols[n] for n in names},
         "seeds": seeds, "trials": len(names) * len(seeds), "summary": summary,
         "fitness": {e: {n: matrix[e][i].tolist() for i, n in enumerate(names)} for e in order},
@@ -276,7 +407,7 @@ def main(argv=None) -> int:
         "scoring_seconds_per_point": float(np.mean([
             (recs[(n, s)]["seconds"] - recs[(n, s)]["seconds_at"][max(recs[(n, s)]["seconds_at"], key=int)])
             / len(args.score_at) for n in names for s in seeds])),
-        "machine": machine(), "bootstrap": args.boot,
+        "machine": machine(), "machine_limit": _limit(), "bootstrap": args.boot,
         "command": "python benchmarks/bench_reliability.py " + " ".join(argv if argv is not None else sys.argv[1:]),
     }
     Path(args.out).write_text(json.dumps(out, indent=1))

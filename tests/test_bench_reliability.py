@@ -29,3 +29,42 @@ def test_estimators_of_one_trial_record():
     assert e["last@1000"] == 1.0 and e["ema@600"] == 30.0
     assert e["tail@1000"] == pytest.approx(2.0) and e["tail@700"] == pytest.approx(3.0)
     assert "tail@600" not in e  # fewer than 3 score points end there
+
+
+def test_agreement_reads_the_preset_fitness_of_each_budget_from_cached_trials(tmp_path):
+    """--agreement --report on a cache written by hand: the quick fitness is the mean of the
+    raw scores at 600..1000 (quick's tail 5 every 100), the long one at 3600..4000, both read
+    from the one long trial (constant rate); Spearman of the seed means and per seed, worked by hand."""
+    import argparse
+    import json
+
+    pols = br.ordinary_policies(4, 5)
+    # policy i, seed s: raw score at every tail point = base + offset; the tail mean is then base + mean(offset)
+    quick = {0: [1.0, 1.2], 1: [2.0, 2.2], 2: [3.0, 2.9], 3: [4.0, 4.1]}
+    long = {0: [2.0, 2.0], 1: [1.0, 1.1], 2: [3.0, 3.1], 3: [4.0, 3.9]}  # policies 0 and 1 swap
+    offsets = [0.0, 0.1, 0.2, 0.3, 0.4]  # at t, t-100, ...: mean 0.2 (and 0.8 apart over 400 at 4000)
+    # constant rate (the quick preset): one 4000-iteration trial per policy and seed, scored at both tails
+    for i, labels in enumerate(pols.values()):
+        for s in (0, 1):
+            scores = {}
+            for b, table in ((1000, quick), (4000, long)):
+                scores.update({str(b - j * 100): table[i][s] + offsets[j] for j in range(5)})
+            sub = argparse.Namespace(preset="quick", iterations=4000, ema=0.0,
+                                     score_at=sorted(int(t) for t in scores if t != "4000"), set=[])
+            rec = {"fitness_last_at": scores, "seconds": 40.0, "load_average": [1.0, 1.0, 1.0]}
+            br.cache_file(tmp_path, sub, labels, s).write_text(json.dumps(rec))
+    out = tmp_path / "agree.json"
+    assert br.main(["--agreement", "4000", "--policies", "4", "--policy-seed", "5", "--seeds", "2", "--report",
+                    "--cache", str(tmp_path), "--out", str(out), "--boot", "200"]) == 0
+    d = json.loads(out.read_text())
+    assert d["quick"][list(pols)[2]] == pytest.approx([3.2, 3.1])
+    assert d["long"][list(pols)[1]] == pytest.approx([1.2, 1.3])
+    # seed means: quick 1.3, 2.3, 3.15, 4.25 (ranks 1-4); long 2.2, 1.25, 3.25, 4.15 (ranks 2, 1, 3, 4)
+    # Spearman = 1 - 6 * (1 + 1) / (4 * 15) = 0.8; per seed the same swap: 0.8 and 0.8
+    assert d["spearman_seed_mean"] == pytest.approx(0.8)
+    assert d["spearman_per_seed"] == pytest.approx([0.8, 0.8])
+    assert d["kendall_seed_mean"] == pytest.approx(4 / 6)
+    lo, hi = d["spearman_seed_mean_ci95"]
+    assert lo <= 0.8 <= hi
+    assert d["quick_iterations"] == 1000 and d["long_iterations"] == 4000 and "machine_limit" in d
+    assert d["quick_is_prefix_of_long"] is True
