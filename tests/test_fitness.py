@@ -609,3 +609,22 @@ def test_search_rungs_refuse_repeated_trainings():
     cfg = load_preset("smoke", ["search.rungs=[2, 4]", "search.eta=2", "fitness.repeats=2"])
     with pytest.raises(InputError, match="repeats"):
         prepare_config(cfg, target=str(BUNNY_SMALL))
+
+
+def test_new_fitness_options_at_their_defaults_keep_the_checkpoint_key_of_earlier_versions():
+    import copy
+
+    from autosynth.fitness import _checkpoint_key
+    from autosynth.policy import Policy
+
+    pol = Policy.from_labels(POLICY)
+    cfg = load_preset("smoke")
+    old = copy.deepcopy(cfg)
+    for k in ("lr_schedule", "lr_final", "repeats"):
+        del old["fitness"][k]
+    assert _checkpoint_key(pol, 1, cfg) == _checkpoint_key(pol, 1, old)
+    longer = load_preset("smoke", ["fitness.iterations=99"])
+    assert _checkpoint_key(pol, 1, longer) == _checkpoint_key(pol, 1, cfg)  # a constant-rate trial continues
+    cos = load_preset("smoke", ["fitness.lr_schedule=cosine"])
+    cos99 = load_preset("smoke", ["fitness.lr_schedule=cosine", "fitness.iterations=99"])
+    assert len({_checkpoint_key(pol, 1, c) for c in (cfg, cos, cos99)}) == 3

@@ -308,6 +308,7 @@ def _checkpoint_key(pol: Policy, seed: int, config: Mapping[str, Any]) -> str:
     fit = {k: v for k, v in raw.items()
            if (k != "iterations" or decaying) and not (k in ("crn", "ema") and not v)
            and not (k == "lr_schedule" and not decaying) and not (k == "lr_final" and not decaying)
+           and not (k == "repeats" and v == 1)
            and not (k == "tail" and v == 1) and not (k == "tail_every" and fit_tail(config) == 1)}
     sections = {k: config.get(k) for k in ("synth", "target", "surrogate", "device")}
     if fit.get("crn"):  # the search's seed drives the trial's streams
