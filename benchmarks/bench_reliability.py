@@ -28,7 +28,8 @@ Intervals: F-distribution intervals for the ICCs (Shrout & Fleiss 1979, McGraw &
     python benchmarks/bench_reliability.py                 # 6 policies x 3 seeds, resumable (runs/bench_reliability/)
     python benchmarks/bench_reliability.py --report        # statistics from the cache only
     python benchmarks/bench_reliability.py --fidelity      # the same statistics of bench_fidelity.json
-    python benchmarks/bench_reliability.py --agreement 4000 --policy-seed S   # quick vs a 4x budget
+    python benchmarks/bench_reliability.py --agreement 4000 --policy-seed S   # quick vs a 4x budget (+ .png)
+    python benchmarks/bench_reliability.py --plot-agreement benchmarks/results/bench_reliability_agreement.json
 
 ``--agreement LONG``: for each policy and seed one trial at the preset's budget T and one at
 LONG iterations (both with the preset's fitness, ``--set`` applied; LONG's tail points are
@@ -233,8 +234,39 @@ def agreement(args, argv) -> int:
     print(f"Spearman quick vs {long_it} (seed means, {len(names)} policies): {out['spearman_seed_mean']:.3f} "
           f"[{ci[0]:.2f}, {ci[1]:.2f}]; per seed {[round(v, 3) for v in out['spearman_per_seed']]}")
     Path(args.out).write_text(json.dumps(out, indent=1))
-    print(f"wrote {args.out}")
+    plot_agreement(Path(args.out), Path(args.out).with_suffix(".png"))
+    print(f"wrote {args.out} (+ .png)")
     return 0
+
+
+def plot_agreement(path: Path, out: Path) -> None:
+    """One panel per recipe of a gathered agreement JSON (``{"recipes": {name: agreement
+    result}}``, or one agreement result): quick against long fitness, seed means, each policy
+    labelled, Spearman in the title."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = json.loads(Path(path).read_text())
+    recipes = d.get("recipes") or {"": d}
+    cols = min(3, len(recipes))
+    rows = -(-len(recipes) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.4 * rows), squeeze=False)
+    for ax in axes.flat[len(recipes):]:
+        ax.set_visible(False)
+    for ax, (name, r) in zip(axes.flat, recipes.items()):
+        q = np.array([np.mean(v) for v in r["quick"].values()])
+        lo = np.array([np.mean(v) for v in r["long"].values()])
+        ax.scatter(q, lo, color="tab:blue")
+        for x, y, lab in zip(q, lo, r["quick"]):
+            ax.annotate(lab.split("-")[-1], (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.set_xlabel(f"quick fitness ({r['quick_iterations']} it)")
+        ax.set_ylabel(f"fitness at {r['long_iterations']} it")
+        ax.set_title(f"{r.get('recipe', name)}\nSpearman {r['spearman_seed_mean']:.2f}", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
 
 
 def _limit() -> dict:
@@ -336,12 +368,16 @@ def main(argv=None) -> int:
                     help="a config override for every trial (e.g. fitness.lr_schedule=cosine); part of the cache key")
     ap.add_argument("--agreement", type=int, default=0, metavar="LONG",
                     help="quick vs LONG iterations on --policies fresh policies (see module doc)")
+    ap.add_argument("--plot-agreement", metavar="JSON", help="draw the panels of an agreement JSON next to it, then stop")
     ap.add_argument("--shard", default="0/1", metavar="I/N",
                     help="run only the trials k with k %% N == I (N processes side by side share one cache)")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if args.fidelity:
         fidelity_report(args)
+        return 0
+    if args.plot_agreement:
+        plot_agreement(Path(args.plot_agreement), Path(args.plot_agreement).with_suffix(".png"))
         return 0
     if args.agreement:
         return agreement(args, argv)

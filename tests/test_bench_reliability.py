@@ -68,3 +68,4 @@ def test_agreement_reads_the_preset_fitness_of_each_budget_from_cached_trials(tm
     assert lo <= 0.8 <= hi
     assert d["quick_iterations"] == 1000 and d["long_iterations"] == 4000 and "machine_limit" in d
     assert d["quick_is_prefix_of_long"] is True
+    assert out.with_suffix(".png").stat().st_size > 0  # the scatter of quick against long
