@@ -188,8 +188,8 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
     same computation as the last iteration of a t-iteration run. With "cosine" step t
     (1-based) uses ``lr * (f + (1 - f) * (1 + cos(pi * (t - 1) / iterations)) / 2)``,
     f = ``lr_final``: a function of t and ``iterations``, so a run can still be continued
-    (``start_iteration``), but only towards the same ``iterations``. ``on_score(t, model)`` is called after iteration t for every t in
-    ``score_at`` (the model is put back into training mode afterwards; scoring in eval
+    (``start_iteration``), but only towards the same ``iterations``.
+    ``on_score(t, model)`` is called after iteration t for every t in ``score_at`` (the model is put back into training mode afterwards; scoring in eval
     mode under ``no_grad`` changes neither the weights nor the BatchNorm statistics).
 
     Continuation: ``start_iteration`` > 0 with the ``optimizer_state`` saved after that
@@ -688,7 +688,8 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
             way; ``fitness_at`` maps each of them and the last iteration to its fitness.
             The fitness at t read from a longer run equals a t-iteration trial's fitness
             to the last bit (constant learning rate, batch of iteration t fixed by the
-            seed): one long run gives the whole learning curve of the fitness.
+            seed): one long run gives the whole learning curve of the fitness. Not so
+            with ``fitness.lr_schedule: cosine``, whose rates depend on the budget.
         checkpoint: optional path; the training state after the last iteration (weights,
             Adam state, D_syn) is written there.
         resume: optional path of a checkpoint of the same (policy, seed, config) at fewer
@@ -713,6 +714,8 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
     ``fitness.tail_every`` iterations before it, none in the first half of the trial
     (fewer in a short trial); the scoring adds up to n - 1 evaluations of D_tgt, and
     ``fitness_at[t]`` is that mean ending at t, a t-iteration trial's fitness.
+    ``fitness.repeats`` = n > 1 trains n times independently and returns the mean (see
+    `_repeated_trial`; ``repeats`` in the result; not with ``checkpoint`` / ``resume``).
     """
     t_start = time.perf_counter()
     pol = as_policy(policy)  # the one parse: a search passes {op: label}, the CLI a Policy

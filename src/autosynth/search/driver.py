@@ -148,7 +148,7 @@ def prepare_config(config: dict[str, Any], target: str | os.PathLike | None = No
     if s.get("rungs") and schedule != "constant":
         raise InputError(f"search.rungs continues a trial to a longer budget, which fitness.lr_schedule={schedule} "
                          "does not allow (its rates depend on fitness.iterations); use lr_schedule=constant")
-    if s.get("rungs") and int(fit.get("repeats", 1) or 1) > 1:
+    if s.get("rungs") and fit.get("repeats", 1) not in (1, None):
         raise InputError("search.rungs continues a trial from its checkpoint, which fitness.repeats > 1 (several "
                          "independent trainings per trial) does not allow; use fitness.repeats=1")
     return cfg
