@@ -159,13 +159,14 @@ def agreement(args, argv) -> int:
 
     from autosynth import reliability as rel
     from autosynth.config import load_preset
+    from autosynth.fitness import tail_points
 
     sets = ["threads=1", "device=cpu", *args.set]
     cfg = load_preset(args.preset, sets)
     fit = cfg["fitness"]
     quick_it, long_it = int(fit["iterations"]), int(args.agreement)
     tail, every = int(fit.get("tail", 1)), int(fit.get("tail_every", 100))
-    pts = {b: [b - j * every for j in range(1, tail) if 2 * (b - j * every) >= b] for b in (quick_it, long_it)}
+    pts = {b: tail_points(b, tail, every)[1:] for b in (quick_it, long_it)}  # besides b itself
     pols = ordinary_policies(args.policies, args.policy_seed)
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)

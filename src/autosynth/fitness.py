@@ -410,7 +410,13 @@ class TrialConfig:
         """The iterations whose scores a t-iteration trial's fitness averages: t and up to
         tail - 1 more every tail_every before it, none in the first half of the trial (a
         short trial, e.g. a multi-fidelity rung, averages fewer)."""
-        return [t - j * self.tail_every for j in range(self.tail) if 2 * (t - j * self.tail_every) >= t]
+        return tail_points(t, self.tail, self.tail_every)
+
+
+def tail_points(t: int, tail: int, every: int) -> list[int]:
+    """t and up to ``tail`` - 1 iterations every ``every`` before it, none in the first half
+    of a t-iteration trial: the score points a ``fitness.tail`` mean ending at t averages."""
+    return [t - j * every for j in range(tail) if 2 * (t - j * every) >= t]
 
 
 def _fitness_options(fit: Mapping[str, Any]) -> tuple[bool, float, int, int]:
