@@ -144,6 +144,7 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     checkpoint_every: 50
     log_every: 10
     workers: 1            # DataLoader processes making pairs
+    ema: 0.0              # > 0: validate and save the moving average of the weights with this decay (0 = the trained weights)
 
 eval:                 # BOP evaluation; lengths relative to the object diameter d
   max_instances: 40      # target instances scored by `evaluate` (0 = all)

@@ -106,6 +106,46 @@ def test_resume_continues_exactly(tmp_path):
         train("bpnet", "shapes", _cfg(4), tmp_path / "other", seed=3, resume=True, progress=False, meshes=_meshes())
 
 
+def test_weight_average_is_the_moving_average_of_the_trained_weights_and_resumes(tmp_path):
+    """registration.train.ema: the trained weights are those of a run without it (bitwise);
+    every checkpoint's "model" is their moving average with decay min(ema, 1 - 1/t), worked by
+    hand from the weights of 1-, 2- and 3-step runs; --resume continues both exactly."""
+    w = [torch.load(train("bpnet", "shapes", _cfg(n), tmp_path / f"plain{n}", seed=5, progress=False,
+                          meshes=_meshes()) / "last.pt", weights_only=True)["model"] for n in (1, 2, 3)]
+    ema = train("bpnet", "shapes", _cfg(3, **{"registration.train.ema": 0.6}), tmp_path / "ema", seed=5,
+                progress=False, meshes=_meshes())
+    ck = torch.load(ema / "last.pt", weights_only=True)
+    for k, v in w[2].items():
+        assert torch.equal(ck["train_model"][k], v), k  # averaging does not change training
+    for k in w[0]:
+        if not w[0][k].is_floating_point():  # BatchNorm's batch count is copied
+            assert torch.equal(ck["model"][k], w[2][k]), k
+            continue
+        a = w[0][k].double()  # t = 1: decay min(0.6, 0) = 0, the weights themselves
+        for t, wt in ((2, w[1][k]), (3, w[2][k])):
+            d = min(0.6, 1 - 1 / t)
+            a = d * a + (1 - d) * wt.double()
+        torch.testing.assert_close(ck["model"][k].double(), a, rtol=1e-5, atol=1e-7, msg=k)
+    assert not torch.equal(ck["model"]["emb.out.lin.weight"], w[2]["emb.out.lin.weight"])
+    # the evaluated network (run folder -> best.pt) holds an average, not a trained weight set
+    best = torch.load(ema / "best.pt", weights_only=True)
+    assert "train_model" not in best and best["step"] in (2, 3)
+    # resume: 2 steps, then on to 3, equals the uninterrupted run bitwise
+    part = train("bpnet", "shapes", _cfg(2, **{"registration.train.ema": 0.6}), tmp_path / "part", seed=5,
+                 progress=False, meshes=_meshes())
+    with pytest.raises(InputError, match="ema"):
+        train("bpnet", "shapes", _cfg(3), part, seed=5, resume=True, progress=False, meshes=_meshes())
+    train("bpnet", "shapes", _cfg(3, **{"registration.train.ema": 0.6}), part, seed=5, resume=True, progress=False,
+          meshes=_meshes())
+    cp = torch.load(part / "last.pt", weights_only=True)
+    for key in ("model", "train_model"):
+        for k in ck[key]:
+            assert torch.equal(cp[key][k], ck[key][k]), (key, k)
+    with pytest.raises(InputError, match="ema must be in"):
+        train("bpnet", "shapes", _cfg(2, **{"registration.train.ema": 1.0}), tmp_path / "bad", seed=5,
+              progress=False, meshes=_meshes())
+
+
 def test_bad_training_config(tmp_path):
     with pytest.raises(InputError, match="unknown key"):
         train("bpnet", "x", load_preset("smoke") | {"registration": {"train": {"iterationz": 3}}}, tmp_path / "r",

@@ -34,6 +34,7 @@ from .config import config_hash
 from .device import available_cores, peak_rss_mb, pick_device, set_threads  # peak_rss_mb: also this module's API
 from .errors import InputError
 from .io import provenance
+from .nn.averaging import WeightAverage
 from .nn.chamfer import chamfer
 from .nn.surrogate import SurrogateAE, SurrogateSpec, count_parameters, init_parameters
 from .paths import resolve_data_path
@@ -121,29 +122,6 @@ class _Batches:
         return take
 
 
-class _Average:
-    """The weight average of `train_surrogate`: ``update(t)`` moves ``averaged``'s weights and
-    floating-point buffers towards ``model``'s with decay ``min(decay, 1 - 1/t)`` and copies
-    the integer buffers (BatchNorm's batch counts)."""
-
-    def __init__(self, model, averaged, decay: float):
-        self.live = list(model.parameters()) + [b for b in model.buffers() if b.is_floating_point()]
-        self.avg = list(averaged.parameters()) + [b for b in averaged.buffers() if b.is_floating_point()]
-        self.live_int = [b for b in model.buffers() if not b.is_floating_point()]
-        self.avg_int = [b for b in averaged.buffers() if not b.is_floating_point()]
-        if len(self.live) != len(self.avg) or any(a.shape != b.shape for a, b in zip(self.live, self.avg)):
-            raise InputError("the averaged model does not match the trained one")
-        self.decay = decay
-
-    def update(self, it: int) -> None:
-        import torch
-
-        with torch.no_grad():
-            torch._foreach_lerp_(self.avg, [x.detach() for x in self.live], 1.0 - min(self.decay, 1.0 - 1.0 / it))
-            for a, b in zip(self.avg_int, self.live_int):
-                a.copy_(b)
-
-
 LR_SCHEDULES = ("constant", "cosine")
 
 
@@ -224,7 +202,7 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
     decay = float(ema)
     if averaged is not None and not 0.0 < decay < 1.0:
         raise InputError(f"fitness.ema must be in (0, 1) when averaging weights, got {ema}")
-    average = _Average(model, averaged, decay) if averaged is not None else None
+    average = WeightAverage(model, averaged, decay) if averaged is not None else None
     model.train()
     t0 = time.perf_counter()
     curve = _train_steps(model, opt, x_all, batches, range(start + 1, int(iterations) + 1), iterations,
@@ -244,7 +222,7 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
 
 
 def _train_steps(model, opt, x_all, batches: _Batches, steps: range, iterations: int, *, device: str,
-                 average: _Average | None, log_every: int, progress: Progress | None, scores: set[int],
+                 average: WeightAverage | None, log_every: int, progress: Progress | None, scores: set[int],
                  on_score: Callable[[int, Any], None] | None,
                  rate: Callable[[int], float] | None = None) -> list[dict[str, float]]:
     """The iterations ``steps`` of `train_surrogate`; returns the loss curve (x1e3 per window)."""

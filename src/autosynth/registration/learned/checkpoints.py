@@ -4,7 +4,9 @@ Checkpoints are plain ``torch.save`` dicts of tensors, numbers and strings (writ
 atomically by `autosynth.checkpoint_io.write_checkpoint`, the fitness trials' writer
 too), read back with ``weights_only=True``: ``format``, ``version``, ``net``,
 ``net_config``, ``pair_config``, ``model`` (state dict), ``optimizer``, ``step``,
-``best``, ``extra``, ``provenance`` (JSON text).
+``best``, ``extra``, ``provenance`` (JSON text); with a weight average
+(``registration.train.ema``) ``model`` is the average and ``last.pt`` also holds
+``train_model``, the weights being trained.
 """
 
 from __future__ import annotations
@@ -26,8 +28,11 @@ BEST, LAST = "best.pt", "last.pt"
 
 
 def save_checkpoint(path: str | os.PathLike, *, net: str, net_cfg: dict, pair_cfg: dict, model, optimizer=None,
-                    step: int = 0, best: dict | None = None, extra: dict | None = None) -> Path:
-    """Atomically write a checkpoint (see module docstring; through `autosynth.checkpoint_io`)."""
+                    step: int = 0, best: dict | None = None, extra: dict | None = None, train_model=None) -> Path:
+    """Atomically write a checkpoint (see module docstring; through `autosynth.checkpoint_io`).
+
+    ``train_model``: the weights being trained when ``model`` is their moving average
+    (``registration.train.ema``), stored as ``train_model`` so that ``--resume`` continues them."""
     ckpt = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
@@ -41,6 +46,8 @@ def save_checkpoint(path: str | os.PathLike, *, net: str, net_cfg: dict, pair_cf
         "extra": json.loads(dumps_json(extra or {})),
         "provenance": dumps_json(provenance(kind="registration_checkpoint", net=net)),
     }
+    if train_model is not None:
+        ckpt["train_model"] = {k: v.detach().cpu() for k, v in train_model.state_dict().items()}
     return write_checkpoint(path, ckpt)
 
 

@@ -30,6 +30,7 @@ run sees exactly the batches an uninterrupted one would.
 
 from __future__ import annotations
 
+import copy
 import csv
 import io
 import json
@@ -48,6 +49,7 @@ from ...device import available_cores, peak_rss_mb, pick_device, set_threads
 from ...errors import InputError
 from ...geometry.rotations import rotation_error_deg  # one definition, shared with the evaluation
 from ...io import check_writable, dumps_json, provenance, sha256_file, write_json, write_text
+from ...nn.averaging import WeightAverage
 from ...viz import learning_curve
 from ..pairs.bop_items import load_bop_items, parse_bop_split
 from ..pairs.cache import read_pairs, write_pairs
@@ -72,6 +74,7 @@ TRAIN_DEFAULTS: dict[str, Any] = {
     "val_instances": 64,
     "val_scenes": 3,
     "val_images": 4,
+    "ema": 0.0,
 }
 CSV_FIELDS = ["step", "loss", "seconds", "R@5deg", "R@10deg", "R@20deg", "rot_median_deg", "trans_median_rel",
               "scenes_R@10deg", "scenes_rot_median_deg"]
@@ -89,6 +92,8 @@ def train_config(section: dict | None) -> dict:
             raise InputError(f"registration.train.{k} must be positive, got {cfg[k]}")
     if int(cfg["workers"]) < 0 or not (0 <= float(cfg["val_fraction"]) < 1):
         raise InputError("registration.train: need workers >= 0 and 0 <= val_fraction < 1")
+    if not 0.0 <= float(cfg["ema"]) < 1.0:
+        raise InputError(f"registration.train.ema must be in [0, 1) (0 = no weight average), got {cfg['ema']}")
     return cfg
 
 
@@ -423,6 +428,11 @@ class _Run:
         self.out, self.seed, self.data, self.device, self.init_info = out, seed, data, device, init_info
         self.opt = torch.optim.Adam(model.parameters(), lr=float(tcfg["lr"]), weight_decay=float(tcfg["weight_decay"]),
                                     foreach=True)  # the multi-tensor update: one kernel per op for all parameters
+        # registration.train.ema > 0: validation and every checkpoint's "model" are the moving
+        # average of the weights; last.pt keeps the trained weights as "train_model" for --resume
+        ema = float(tcfg.get("ema", 0.0))
+        self.averaged = copy.deepcopy(model) if ema > 0 else None
+        self.average = WeightAverage(model, self.averaged, ema) if ema > 0 else None
         self.step, self.best, self.history = 0, None, []
         self.rows: list[dict] = []
         self.val_pairs: list[Pair] = []
@@ -431,6 +441,11 @@ class _Run:
         self.skipped = 0
         self.steps_run = 0
         self.t_start = self.loop_s = 0.0
+
+    @property
+    def scored(self):
+        """The network that is validated and saved as "model": the weight average, else the trained one."""
+        return self.averaged if self.averaged is not None else self.model
 
     @property
     def last_path(self) -> Path:
@@ -443,7 +458,14 @@ class _Run:
             raise InputError(f"--resume: run folder holds a {ck['net']!r} run, not {self.net!r}", self.out)
         if ck["net_config"] != self.ncfg:
             raise InputError(f"--resume: network config differs from the run's ({ck['net_config']} vs {self.ncfg})", self.out)
-        self.model.load_state_dict(ck["model"])
+        if (self.averaged is not None) != ("train_model" in ck):
+            raise InputError("--resume: registration.train.ema differs from the run's (a weight average is "
+                             f"{'expected' if self.averaged is not None else 'not expected'} in last.pt)", self.out)
+        if self.averaged is not None:
+            self.model.load_state_dict(ck["train_model"])
+            self.averaged.load_state_dict(ck["model"])
+        else:
+            self.model.load_state_dict(ck["model"])
         self.opt.load_state_dict(ck["optimizer"])
         self.step = int(ck["step"])
         self.best = ck["best"].get("val") or None
@@ -455,7 +477,8 @@ class _Run:
         pcfg = self.pcfg
         models.save_checkpoint(path, net=self.net, net_cfg=self.ncfg,
                                pair_cfg=vars(pcfg) | {"object_size": list(pcfg.object_size), "image_fill": list(pcfg.image_fill)},
-                               model=self.model, optimizer=self.opt if with_opt else None, step=self.step,
+                               model=self.scored, optimizer=self.opt if with_opt else None, step=self.step,
+                               train_model=self.model if with_opt and self.averaged is not None else None,
                                best={"val": self.best} if self.best else {},
                                extra={"history": self.history, "seed": int(self.seed), "data": str(self.data)}
                                | ({"init": self.init_info} if self.init_info else {}))
@@ -463,9 +486,9 @@ class _Run:
     def validate(self) -> dict:
         """Validation metrics at the current step (appended to the history); a better
         result than the best so far (after step 0) is saved as ``best.pt``."""
-        m, _ = evaluate_pairs(self.spec, self.model, self.val_pairs, self.device)
+        m, _ = evaluate_pairs(self.spec, self.scored, self.val_pairs, self.device)
         if self.scene_pairs:
-            m |= {BOP_VAL + k: v for k, v in evaluate_pairs(self.spec, self.model, self.scene_pairs, self.device)[0].items()}
+            m |= {BOP_VAL + k: v for k, v in evaluate_pairs(self.spec, self.scored, self.scene_pairs, self.device)[0].items()}
         m["step"] = self.step
         self.history.append(m)
         if self.step > 0 and _better(self.best, m, BOP_VAL if self.scene_pairs else ""):
@@ -526,6 +549,8 @@ class _Run:
         else:
             self.skipped += 1
         self.step += 1
+        if self.average is not None:
+            self.average.update(self.step)
         self.steps_run += 1
 
     def _after_step(self, iterations: int) -> None:
