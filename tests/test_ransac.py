@@ -37,6 +37,27 @@ def test_vectorised_search_equals_the_loop_reference(n, outliers, iterations, su
     np.testing.assert_allclose(fast.pose, slow.pose, atol=1e-12)
 
 
+@pytest.mark.parametrize("h,p,q", [(1, 1, 1), (3, 7, 5), (40, 192, 192), (9, 256, 31)])
+def test_overlap_kernel_equals_the_exhaustive_numpy_search(h, p, q):
+    """The compiled nearest squared distance of every transformed point is the minimum of
+    the explicitly summed squared differences (bitwise), and the overlap counts and sums
+    those below d2."""
+    from autosynth.nn._kernels import nearest_sq_dist
+
+    rng = np.random.default_rng(h * 1000 + p + q)
+    X, T = rng.normal(size=(h, p, 3)), rng.normal(size=(q, 3))
+    X[0, 0] = T[-1]  # an exact hit: distance 0
+    ref = ((X[:, :, None, :] - T[None, None]) ** 2).sum(-1).min(-1)
+    out = np.empty((h, p))
+    nearest_sq_dist(X, T, out)
+    np.testing.assert_array_equal(out, ref)
+    assert out[0, 0] == 0.0
+    d2 = float(np.median(ref))
+    cnt, sse = ransac._overlap(X, T, d2)
+    np.testing.assert_array_equal(cnt, (ref < d2).sum(1))
+    np.testing.assert_allclose(sse, np.where(ref < d2, ref, 0).sum(1), rtol=1e-12)
+
+
 def test_recovers_the_pose_through_half_outliers_and_stops_early():
     src, tgt, R, t = _case(300, 0.5, seed=4)
     res = ransac.ransac_rigid(src, tgt, 0.02, 20000, np.random.default_rng(0))

@@ -15,6 +15,8 @@ Two loops that PyTorch only offers as several full passes over a (rows, k, F) te
   neighbours (kNN graph) of small 3-D clouds by exhaustive search in float64, the same
   squared distances as the kd-tree's; below a few hundred points per cloud this is faster
   than building kd-trees (``BRUTE_PAIRS`` in `autosynth.nn.chamfer` / `autosynth.nn.dgcnn`).
+  `nearest_sq_dist`: the same search for many transformed copies of one cloud (the
+  overlap of RANSAC's hypotheses; reference: the kd-tree of `ransac_rigid_naive`).
 
 * `affine_relu_max_forward` / `affine_relu_max_backward`: BPNet's edge-layer output
   ``ReLU(a z + d)`` (Match Normalization and BatchNorm folded into a per-item, per-channel
@@ -155,6 +157,25 @@ def _distance_row(a: np.ndarray, i: int, b: np.ndarray, out: np.ndarray) -> None
                 t = a[i, c] - b[j, c]
                 s += t * t
             out[j] = s
+
+
+@njit(cache=True, nogil=True)
+def nearest_sq_dist(x: np.ndarray, y: np.ndarray, out: np.ndarray) -> None:
+    """out[h, p] <- squared distance from x[h, p] to its nearest point of y, x (H, P, 3),
+    y (Q, 3) float64, by exhaustive search, summed in coordinate order as the kd-tree and
+    `nearest_brute` do (RANSAC's overlap of every hypothesis, `autosynth.registration.ransac`)."""
+    n_h, n_p, _ = x.shape
+    m = y.shape[0]
+    d = np.empty(m, dtype=np.float64)
+    for h in range(n_h):
+        xh = x[h]
+        for i in range(n_p):
+            _distance_row(xh, i, y, d)
+            best = d[0]
+            for j in range(1, m):
+                if d[j] < best:
+                    best = d[j]
+            out[h, i] = best
 
 
 @njit(cache=True, nogil=True)

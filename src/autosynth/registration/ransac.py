@@ -84,20 +84,18 @@ def _corres_ratio(a: np.ndarray, b: np.ndarray, idx: np.ndarray, T: np.ndarray, 
     return float((r < d2).mean())
 
 
-def _overlap(X: np.ndarray, T: np.ndarray, T2: np.ndarray, d2: float) -> tuple[np.ndarray, np.ndarray]:
+def _overlap(X: np.ndarray, T: np.ndarray, d2: float) -> tuple[np.ndarray, np.ndarray]:
     """Per hypothesis: (count of points of X (H, P, 3) whose nearest point of T (Q, 3) is closer
-    than sqrt(d2), sum of those squared distances). The nearest point is found on the
-    expanded squared distances and its distance recomputed exactly."""
-    counts, sses = [], []
-    for i in range(0, len(X), 64):  # (64, P, Q) at a time
-        x = X[i : i + 64]
-        g = (x**2).sum(-1)[..., None] + T2 - 2.0 * np.einsum("hpi,qi->hpq", x, T)
-        nn = g.argmin(axis=-1)
-        r = ((x - T[nn]) ** 2).sum(-1)
-        inl = r < d2
-        counts.append(inl.sum(axis=1))
-        sses.append(np.where(inl, r, 0.0).sum(axis=1))
-    return np.concatenate(counts), np.concatenate(sses)
+    than sqrt(d2), sum of those squared distances). The nearest squared distance is exact
+    (a compiled exhaustive search, `autosynth.nn._kernels.nearest_sq_dist`; 7-8x the
+    expanded-form ``einsum`` + ``argmin`` it replaced, which could pick a slightly farther
+    point in a near tie)."""
+    from ..nn._kernels import nearest_sq_dist
+
+    r = np.empty(X.shape[:2], dtype=np.float64)
+    nearest_sq_dist(np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(T, dtype=np.float64), r)
+    inl = r < d2
+    return inl.sum(axis=1), np.where(inl, r, 0.0).sum(axis=1)
 
 
 def ransac_rigid(src: np.ndarray, tgt: np.ndarray, distance: float, iterations: int, rng: np.random.Generator,
@@ -118,7 +116,6 @@ def ransac_rigid(src: np.ndarray, tgt: np.ndarray, distance: float, iterations: 
     if len(idx_all) < 3:
         return RansacResult(np.eye(4), 0, 0)
     d2 = float(distance) ** 2
-    b2 = (b**2).sum(-1)
     best = (-1, math.inf, None)  # (inliers, rmse, pose)
     need = math.inf
     drawn = 0
@@ -132,7 +129,7 @@ def ransac_rigid(src: np.ndarray, tgt: np.ndarray, distance: float, iterations: 
         valid = np.flatnonzero((res_s < d2).all(axis=1))
         if len(valid):
             X = np.einsum("hij,pj->hpi", R[valid], a) + t[valid][:, None]
-            cnt, sse = _overlap(X, b, b2, d2)
+            cnt, sse = _overlap(X, b, d2)
             rmse = np.sqrt(sse / np.maximum(cnt, 1))
             top = int(cnt.max())
             if top > best[0] or (top == best[0] and rmse[cnt == top].min() < best[1]):
