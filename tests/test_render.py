@@ -56,3 +56,31 @@ def test_bad_camera_and_shapes():
         render_depth([trimesh.creation.box()], [], Camera.from_fov(8, 8))
     with pytest.raises(InputError):
         backproject(np.zeros((3, 3)), Camera.from_fov(8, 8))
+
+
+def test_windowed_cast_gives_the_bytes_of_the_full_image():
+    """Casting only the rays inside the projected geometry's box is exact: random scenes of
+    several meshes (in view, partly outside the image, entirely outside, behind the camera,
+    straddling the camera plane) give the depth and ids of the full-image reference."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(7)
+    cam = Camera.from_fov(160, 120, 55.0)
+    shapes = [trimesh.creation.icosphere(2, 0.05), trimesh.creation.box((0.08, 0.03, 0.05)),
+              trimesh.creation.cylinder(0.02, 0.1, sections=12), trimesh.creation.box((2.0, 2.0, 0.01))]
+    hits = 0
+    for case in range(40):
+        meshes, poses = [], []
+        for _ in range(int(rng.integers(1, 4))):
+            T = np.eye(4)
+            T[:3, :3] = Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix()
+            T[:3, 3] = [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(-0.05, 0.8)]
+            meshes.append(shapes[int(rng.integers(len(shapes) - (case % 2 == 0)))])  # a large plane in odd cases
+            poses.append(T)
+        d, i = render_depth(meshes, poses, cam)
+        d_ref, i_ref = render_depth(meshes, poses, cam, full_image=True)
+        assert d.tobytes() == d_ref.tobytes() and i.tobytes() == i_ref.tobytes(), case
+        hits += int((i_ref >= 0).any())
+    assert hits >= 20  # the cases do show geometry
+    empty = render_depth([], [], cam)
+    assert not empty[0].any() and (empty[1] == -1).all()

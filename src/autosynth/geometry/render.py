@@ -10,6 +10,7 @@ in the camera frame, in the units of the meshes (metres inside the library), and
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -58,14 +59,20 @@ def _transform(vertices: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 
 def render_depth(
-    meshes: Sequence, poses: Sequence[np.ndarray], camera: Camera
+    meshes: Sequence, poses: Sequence[np.ndarray], camera: Camera, full_image: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """Ray-cast a scene of meshes placed at ``poses`` (``T_cam_from_obj``) into ``camera``.
+
+    Only the rays of the pixels inside the bounding box of the projected geometry are cast
+    (`_hit_window`: no ray outside it can hit; a training view's object covers 10-40% of
+    the image); ``full_image=True`` casts every pixel's ray, the reference form (the tests
+    check that both give the same bytes).
 
     Args:
         meshes: trimesh.Trimesh objects (or anything with ``vertices`` and ``faces``).
         poses: one 4x4 ``T_cam_from_obj`` per mesh (same units as the mesh vertices).
         camera: intrinsics and image size.
+        full_image: cast every pixel's ray.
 
     Returns:
         depth: (H, W) float32, z in the camera frame, 0 where nothing is hit.
@@ -77,6 +84,7 @@ def render_depth(
         raise InputError(f"{len(meshes)} meshes but {len(poses)} poses")
     scene = o3d.t.geometry.RaycastingScene()
     geom_to_index: dict[int, int] = {}
+    placed = []
     for i, (mesh, T) in enumerate(zip(meshes, poses)):
         v = _transform(np.asarray(mesh.vertices, dtype=np.float64), T).astype(np.float32)
         f = np.asarray(mesh.faces, dtype=np.uint32)
@@ -84,20 +92,67 @@ def render_depth(
             continue
         gid = scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
         geom_to_index[int(gid)] = i
-    dirs = camera.ray_directions()
-    h, w = dirs.shape[:2]
-    rays = np.concatenate([np.zeros_like(dirs), dirs], axis=-1).reshape(-1, 6)
+        placed.append(v)
+    h, w = camera.height, camera.width
+    depth = np.zeros((h, w), dtype=np.float32)
+    ids = np.full((h, w), -1, dtype=np.int32)
+    win = (0, h, 0, w) if full_image else _hit_window(placed, camera)
+    if win is None:  # nothing in front of the camera projects into the image
+        return depth, ids
+    v0, v1, u0, u1 = win
+    rays = np.ascontiguousarray(_rays(camera)[v0:v1, u0:u1]).reshape(-1, 6)
     ans = scene.cast_rays(o3d.core.Tensor(rays))
-    t = ans["t_hit"].numpy().reshape(h, w)
-    gids = ans["geometry_ids"].numpy().reshape(h, w).astype(np.int64)
+    t = ans["t_hit"].numpy().reshape(v1 - v0, u1 - u0)
+    gids = ans["geometry_ids"].numpy().reshape(v1 - v0, u1 - u0).astype(np.int64)
     hit = np.isfinite(t)
-    depth = np.where(hit, t, 0.0).astype(np.float32)  # direction z == 1, so t is depth
+    depth[v0:v1, u0:u1] = np.where(hit, t, 0.0)  # direction z == 1, so t is depth
     invalid = o3d.t.geometry.RaycastingScene.INVALID_ID
     lut = np.full(max(geom_to_index, default=0) + 2, -1, dtype=np.int32)
     for g, i in geom_to_index.items():
         lut[g] = i
-    ids = np.where(hit & (gids != invalid), lut[np.clip(gids, 0, len(lut) - 1)], -1).astype(np.int32)
+    ids[v0:v1, u0:u1] = np.where(hit & (gids != invalid), lut[np.clip(gids, 0, len(lut) - 1)], -1)
     return depth, ids
+
+
+@functools.lru_cache(maxsize=8)
+def _rays_cached(k: bytes, width: int, height: int) -> np.ndarray:
+    cam = Camera(np.frombuffer(k, dtype=np.float64).reshape(3, 3), width, height)
+    dirs = cam.ray_directions()
+    rays = np.concatenate([np.zeros_like(dirs), dirs], axis=-1)
+    rays.setflags(write=False)
+    return rays
+
+
+def _rays(camera: Camera) -> np.ndarray:
+    """(H, W, 6) float32 rays (origin 0, `Camera.ray_directions`) of ``camera``, cached: every
+    training view of a run uses the same camera."""
+    return _rays_cached(camera.K.tobytes(), camera.width, camera.height)
+
+
+def _hit_window(vertices: Sequence[np.ndarray], camera: Camera) -> tuple[int, int, int, int] | None:
+    """Pixel rows [v0, v1) and columns [u0, u1) outside which no ray can hit the placed
+    ``vertices`` (camera frame): a ray through a pixel centre hits a triangle only if the
+    centre lies inside the triangle's projection, hence inside the bounding box of the
+    projected vertices (one pixel of margin for the float32 geometry). The whole image when
+    a vertex lies at or behind the camera plane (no bounded projection, e.g. a table plane);
+    None when the box misses the image."""
+    h, w = camera.height, camera.width
+    if not vertices:
+        return None
+    V = np.concatenate([np.asarray(v, dtype=np.float64) for v in vertices])
+    if len(V) == 0:
+        return None
+    z = V[:, 2]
+    if not np.all(z > 1e-9):
+        return 0, h, 0, w
+    fx, fy, cx, cy = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2]
+    u = fx * V[:, 0] / z + cx
+    v = fy * V[:, 1] / z + cy
+    u0, u1 = max(0, int(np.floor(u.min())) - 1), min(w, int(np.ceil(u.max())) + 2)
+    v0, v1 = max(0, int(np.floor(v.min())) - 1), min(h, int(np.ceil(v.max())) + 2)
+    if u0 >= u1 or v0 >= v1:
+        return None
+    return v0, v1, u0, u1
 
 
 def backproject(depth: np.ndarray, camera: Camera, mask: np.ndarray | None = None) -> np.ndarray:
