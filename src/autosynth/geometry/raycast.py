@@ -16,7 +16,7 @@ import dataclasses
 
 import numpy as np
 
-from .render import Camera
+from .render import Camera, projected_box
 
 
 @dataclasses.dataclass
@@ -51,16 +51,7 @@ class ModelRenderer:
 
     def roi(self, T: np.ndarray, camera: Camera) -> tuple[int, int, int, int]:
         """Pixel box (u0, v0, u1, v1), exclusive end, covering the model's projection."""
-        c = self.corners @ T[:3, :3].T + T[:3, 3]
-        if np.any(c[:, 2] <= 1e-6):
-            return 0, 0, camera.width, camera.height
-        uv = c @ camera.K.T
-        uv = uv[:, :2] / uv[:, 2:3]
-        u0 = int(np.clip(np.floor(uv[:, 0].min()) - 1, 0, camera.width))
-        v0 = int(np.clip(np.floor(uv[:, 1].min()) - 1, 0, camera.height))
-        u1 = int(np.clip(np.ceil(uv[:, 0].max()) + 2, 0, camera.width))
-        v1 = int(np.clip(np.ceil(uv[:, 1].max()) + 2, 0, camera.height))
-        return u0, v0, max(u0, u1), max(v0, v1)
+        return projected_box(self.corners @ T[:3, :3].T + T[:3, 3], camera)
 
     def render(self, poses: np.ndarray, camera: Camera) -> list[DepthCrop]:
         """Depth crops of the model at each pose (P, 4, 4) ``T_cam_from_model``, one cast."""

@@ -64,7 +64,7 @@ def render_depth(
     """Ray-cast a scene of meshes placed at ``poses`` (``T_cam_from_obj``) into ``camera``.
 
     Only the rays of the pixels inside the bounding box of the projected geometry are cast
-    (`_hit_window`: no ray outside it can hit; a training view's object covers 10-40% of
+    (`projected_box`: no ray outside it can hit; a training view's object covers 10-40% of
     the image); ``full_image=True`` casts every pixel's ray, the reference form (the tests
     check that both give the same bytes).
 
@@ -96,10 +96,10 @@ def render_depth(
     h, w = camera.height, camera.width
     depth = np.zeros((h, w), dtype=np.float32)
     ids = np.full((h, w), -1, dtype=np.int32)
-    win = (0, h, 0, w) if full_image else _hit_window(placed, camera)
-    if win is None:  # nothing in front of the camera projects into the image
+    u0, v0, u1, v1 = (0, 0, w, h) if full_image else projected_box(
+        np.concatenate(placed) if placed else np.zeros((0, 3)), camera)
+    if u1 <= u0 or v1 <= v0:  # nothing projects into the image
         return depth, ids
-    v0, v1, u0, u1 = win
     rays = np.ascontiguousarray(_rays(camera)[v0:v1, u0:u1]).reshape(-1, 6)
     ans = scene.cast_rays(o3d.core.Tensor(rays))
     t = ans["t_hit"].numpy().reshape(v1 - v0, u1 - u0)
@@ -129,30 +129,24 @@ def _rays(camera: Camera) -> np.ndarray:
     return _rays_cached(camera.K.tobytes(), camera.width, camera.height)
 
 
-def _hit_window(vertices: Sequence[np.ndarray], camera: Camera) -> tuple[int, int, int, int] | None:
-    """Pixel rows [v0, v1) and columns [u0, u1) outside which no ray can hit the placed
-    ``vertices`` (camera frame): a ray through a pixel centre hits a triangle only if the
-    centre lies inside the triangle's projection, hence inside the bounding box of the
-    projected vertices (one pixel of margin for the float32 geometry). The whole image when
-    a vertex lies at or behind the camera plane (no bounded projection, e.g. a table plane);
-    None when the box misses the image."""
-    h, w = camera.height, camera.width
-    if not vertices:
-        return None
-    V = np.concatenate([np.asarray(v, dtype=np.float64) for v in vertices])
-    if len(V) == 0:
-        return None
-    z = V[:, 2]
-    if not np.all(z > 1e-9):
-        return 0, h, 0, w
-    fx, fy, cx, cy = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2]
-    u = fx * V[:, 0] / z + cx
-    v = fy * V[:, 1] / z + cy
-    u0, u1 = max(0, int(np.floor(u.min())) - 1), min(w, int(np.ceil(u.max())) + 2)
-    v0, v1 = max(0, int(np.floor(v.min())) - 1), min(h, int(np.ceil(v.max())) + 2)
-    if u0 >= u1 or v0 >= v1:
-        return None
-    return v0, v1, u0, u1
+def projected_box(points: np.ndarray, camera: Camera) -> tuple[int, int, int, int]:
+    """Pixel box ``(u0, v0, u1, v1)`` (exclusive ends, clipped to the image, possibly empty)
+    holding the projections of camera-frame ``points`` (N, 3) with a pixel of margin: no ray
+    through a pixel centre outside it can hit a triangle with these vertices (its projection
+    lies inside the vertices' bounding box). The whole image when a point lies at or behind
+    the camera plane (z <= 1e-6: no bounded projection, e.g. a table plane)."""
+    c = np.asarray(points, dtype=np.float64)
+    if len(c) == 0:
+        return 0, 0, 0, 0
+    if np.any(c[:, 2] <= 1e-6):
+        return 0, 0, camera.width, camera.height
+    uv = c @ camera.K.T
+    uv = uv[:, :2] / uv[:, 2:3]
+    u0 = int(np.clip(np.floor(uv[:, 0].min()) - 1, 0, camera.width))
+    v0 = int(np.clip(np.floor(uv[:, 1].min()) - 1, 0, camera.height))
+    u1 = int(np.clip(np.ceil(uv[:, 0].max()) + 2, 0, camera.width))
+    v1 = int(np.clip(np.ceil(uv[:, 1].max()) + 2, 0, camera.height))
+    return u0, v0, max(u0, u1), max(v0, v1)
 
 
 def backproject(depth: np.ndarray, camera: Camera, mask: np.ndarray | None = None) -> np.ndarray:
