@@ -96,8 +96,7 @@ def render_depth(
     h, w = camera.height, camera.width
     depth = np.zeros((h, w), dtype=np.float32)
     ids = np.full((h, w), -1, dtype=np.int32)
-    u0, v0, u1, v1 = (0, 0, w, h) if full_image else projected_box(
-        np.concatenate(placed) if placed else np.zeros((0, 3)), camera)
+    u0, v0, u1, v1 = (0, 0, w, h) if full_image else projected_box(np.concatenate([np.zeros((0, 3)), *placed]), camera)
     if u1 <= u0 or v1 <= v0:  # nothing projects into the image
         return depth, ids
     rays = np.ascontiguousarray(_rays(camera)[v0:v1, u0:u1]).reshape(-1, 6)

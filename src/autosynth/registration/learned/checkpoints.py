@@ -27,6 +27,11 @@ CHECKPOINT_VERSION = 1
 BEST, LAST = "best.pt", "last.pt"
 
 
+def _cpu_state(module) -> dict:
+    """A module's state dict as detached CPU tensors (what a checkpoint stores)."""
+    return {k: v.detach().cpu() for k, v in module.state_dict().items()}
+
+
 def save_checkpoint(path: str | os.PathLike, *, net: str, net_cfg: dict, pair_cfg: dict, model, optimizer=None,
                     step: int = 0, best: dict | None = None, extra: dict | None = None, train_model=None) -> Path:
     """Atomically write a checkpoint (see module docstring; through `autosynth.checkpoint_io`).
@@ -39,7 +44,7 @@ def save_checkpoint(path: str | os.PathLike, *, net: str, net_cfg: dict, pair_cf
         "net": net,
         "net_config": json.loads(dumps_json(net_cfg)),
         "pair_config": json.loads(dumps_json(pair_cfg)),
-        "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "model": _cpu_state(model),
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "step": int(step),
         "best": json.loads(dumps_json(best or {})),
@@ -47,7 +52,7 @@ def save_checkpoint(path: str | os.PathLike, *, net: str, net_cfg: dict, pair_cf
         "provenance": dumps_json(provenance(kind="registration_checkpoint", net=net)),
     }
     if train_model is not None:
-        ckpt["train_model"] = {k: v.detach().cpu() for k, v in train_model.state_dict().items()}
+        ckpt["train_model"] = _cpu_state(train_model)
     return write_checkpoint(path, ckpt)
 
 
