@@ -1,4 +1,5 @@
-"""The learned pose heads' correspondence RANSAC: the compiled overlap against the einsum form.
+"""The learned pose heads' correspondence RANSAC: the compiled overlap and the edge-length
+prefilter against the einsum form they replaced.
 
     PYTHONPATH=src python benchmarks/bench_ransac.py [--cases 12] [--points 192] [--repeats 3]
 
@@ -7,11 +8,13 @@ the whole transformed source with the target (nearest target point within the in
 distance). Until 2026-12-23 the nearest point came from the expanded squared distances
 (``einsum`` over the 3 coordinates, then ``argmin``, then the exact distance of that point);
 now a compiled exhaustive search (`autosynth.nn._kernels.nearest_sq_dist`) gives the exact
-nearest squared distance. This runs both on the same cases of the size BPNet's head sees at
+nearest squared distance; and since 2026-12-24 samples whose edge lengths rule out any fit
+are dropped before Kabsch (`ransac._rigid_possible`). This runs the three forms (einsum, no
+filter; compiled, no filter; compiled + filter, as shipped) on the same cases of the size BPNet's head sees at
 the `cpu` preset (``--points`` correspondences in the normalised frame, 85-97% of them
 wrong, inlier distance 0.1, at most 20000 hypotheses, the confidence stop), interleaved
 case by case (order alternating), one thread, and reports seconds per call (median over
-``--repeats``), the ratio, and whether the two give the same pose, inlier count and
+``--repeats``), the ratios, and whether all three give the same pose, inlier count and
 hypothesis count. The machine's dense matmul rate at the start and the end (`machine_limit`).
 
 Writes ``benchmarks/results/ransac.json``.
@@ -75,8 +78,13 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     limit_start = matmul_reference()
     print(describe(limit_start))
-    compiled = ransac._overlap
-    forms = {"einsum": overlap_einsum, "compiled": compiled}
+    compiled, prefilter = ransac._overlap, ransac._rigid_possible
+
+    def everything(a, b, idx, distance):
+        return np.ones(len(idx), dtype=bool)
+
+    forms = {"einsum": (overlap_einsum, everything), "compiled": (compiled, everything),
+             "compiled+filter": (compiled, prefilter)}
     rng = np.random.default_rng(0)
     cases = [_case(rng, args.points) for _ in range(args.cases)]
     ransac.ransac_rigid(*cases[0], 0.1, 600, np.random.default_rng(0))  # compile the kernel
@@ -87,31 +95,40 @@ def main(argv=None) -> int:
         for i, (src, tgt) in enumerate(cases):
             res = {}
             for name in (list(forms) if i % 2 == 0 else list(reversed(forms))):
-                ransac._overlap = forms[name]
+                ransac._overlap, ransac._rigid_possible = forms[name]
                 ts = []
                 for _ in range(args.repeats):
                     t0 = time.perf_counter()
                     res[name] = ransac.ransac_rigid(src, tgt, 0.1, 20000, np.random.default_rng(i))
                     ts.append(time.perf_counter() - t0)
                 times[name].append(float(np.median(ts)))
-            a, b = res["einsum"], res["compiled"]
-            same &= bool(np.array_equal(a.pose, b.pose) and a.inliers == b.inliers and a.hypotheses == b.hypotheses)
-            hyps.append(int(b.hypotheses))
+            a = res["einsum"]
+            same &= all(np.array_equal(a.pose, b.pose) and a.inliers == b.inliers and a.hypotheses == b.hypotheses
+                        for b in res.values())
+            hyps.append(int(a.hypotheses))
     finally:
-        ransac._overlap = compiled
+        ransac._overlap, ransac._rigid_possible = compiled, prefilter
     limit_end = matmul_reference()
     print(describe(limit_end))
     med = {k: float(np.median(v)) for k, v in times.items()}
-    ratio = [e / c for e, c in zip(times["einsum"], times["compiled"])]
+
+    def ratio(x, y):
+        return [p / q for p, q in zip(times[x], times[y])]
+
+    ratios = {"einsum/compiled": ratio("einsum", "compiled"), "compiled/compiled+filter": ratio("compiled", "compiled+filter"),
+              "einsum/compiled+filter": ratio("einsum", "compiled+filter")}
     print(f"\n{args.cases} cases, {args.points} correspondences, {min(hyps)}-{max(hyps)} hypotheses drawn\n")
     print("| form | seconds per call (median) |\n|---|---|")
     for k, v in med.items():
         print(f"| {k} | {v:.4f} |")
-    print(f"\nratio einsum / compiled: {np.median(ratio):.2f}x (per case {min(ratio):.2f}-{max(ratio):.2f}); "
-          f"identical pose, inliers and hypotheses in every case: {same}")
+    print()
+    for k, r in ratios.items():
+        print(f"ratio {k}: {np.median(r):.2f}x (per case {min(r):.2f}-{max(r):.2f})")
+    print(f"identical pose, inliers and hypotheses in every case: {same}")
     out = {"cases": args.cases, "points": args.points, "repeats": args.repeats, "hypotheses": hyps,
-           "seconds_per_call": times, "median_seconds": med, "ratio_median": float(np.median(ratio)),
-           "ratio_range": [float(min(ratio)), float(max(ratio))], "identical": same,
+           "seconds_per_call": times, "median_seconds": med,
+           "ratio_median": {k: float(np.median(r)) for k, r in ratios.items()},
+           "ratio_range": {k: [float(min(r)), float(max(r))] for k, r in ratios.items()}, "identical": same,
            "machine_limit": {"start": limit_start, "end": limit_end}}
     Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {args.out}")

@@ -37,6 +37,65 @@ def test_vectorised_search_equals_the_loop_reference(n, outliers, iterations, su
     np.testing.assert_allclose(fast.pose, slow.pose, atol=1e-12)
 
 
+def test_edge_length_prefilter_keeps_every_sample_the_fit_accepts():
+    """`_rigid_possible` may drop only samples that fail the check after the Kabsch fit: over
+    20000 samples of a case with 80% wrong correspondences (and samples placed right at the
+    bound), every sample the fit accepts is kept, and most rejected ones are dropped."""
+    from autosynth.registration.baselines.features import kabsch
+
+    src, tgt, _, _ = _case(300, 0.8, seed=5, noise=0.02)
+    idx = ransac.draw_triples(np.random.default_rng(0), len(src), 20000)
+    d = 0.05
+    T = kabsch(src[idx], tgt[idx])
+    res = ((np.einsum("hij,hkj->hki", T[:, :3, :3], src[idx]) + T[:, None, :3, 3] - tgt[idx]) ** 2).sum(-1)
+    accepted = (res < d * d).all(axis=1)
+    kept = ransac._rigid_possible(src, tgt, idx, d)
+    assert accepted.sum() > 50
+    assert not (accepted & ~kept).any()
+    assert (~kept).sum() > 0.8 * (~accepted).sum()
+    # three points whose partners sit just inside the distance: the fit passes and the filter keeps them
+    a = np.array([[0.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0]])
+    b = a + np.array([[-1, 0, 0], [1, 0, 0], [0, 0, 0]]) * (d * (1 - 1e-12))
+    assert ransac._rigid_possible(a, b, np.array([[0, 1, 2]]), d).all()
+
+
+def test_search_with_the_prefilter_equals_the_full_search_bitwise():
+    """Dropping samples no fit could accept leaves the pose, inlier and hypothesis counts of
+    the search that fits every sample (the function as it was before the filter), bitwise."""
+    from autosynth.registration.baselines.features import kabsch
+
+    def full(src, tgt, distance, iterations, rng):
+        a, b = np.asarray(src, float), np.asarray(tgt, float)
+        d2, best, need, drawn = distance**2, (-1, np.inf, None), np.inf, 0
+        while drawn < iterations:
+            n = min(ransac.CHUNK, iterations - drawn)
+            idx = ransac.draw_triples(rng, len(a), n)
+            drawn += n
+            T = kabsch(a[idx], b[idx])
+            R, t = T[:, :3, :3], T[:, :3, 3]
+            res = ((np.einsum("hij,hkj->hki", R, a[idx]) + t[:, None] - b[idx]) ** 2).sum(-1)
+            valid = np.flatnonzero((res < d2).all(axis=1))
+            if len(valid):
+                cnt, sse = ransac._overlap(np.einsum("hij,pj->hpi", R[valid], a) + t[valid][:, None], b, d2)
+                rmse = np.sqrt(sse / np.maximum(cnt, 1))
+                top = int(cnt.max())
+                if top > best[0] or (top == best[0] and rmse[cnt == top].min() < best[1]):
+                    cand = np.flatnonzero(cnt == top)
+                    h = cand[np.argmin(rmse[cand])]
+                    best = (top, float(rmse[h]), T[valid[h]])
+                    need = ransac._needed(ransac._corres_ratio(a, b, np.arange(len(a)), best[2], d2), 0.999)
+            if drawn >= need:
+                break
+        return best[2], best[0], drawn
+
+    for seed, outliers in ((1, 0.5), (2, 0.9), (3, 0.97)):
+        src, tgt, _, _ = _case(192, outliers, seed=seed, noise=0.01)
+        pose, inliers, drawn = full(src, tgt, 0.05, 20000, np.random.default_rng(seed))
+        res = ransac.ransac_rigid(src, tgt, 0.05, 20000, np.random.default_rng(seed))
+        assert res.inliers == inliers and res.hypotheses == drawn
+        np.testing.assert_array_equal(res.pose, pose)
+
+
 @pytest.mark.parametrize("h,p,q", [(1, 1, 1), (3, 7, 5), (40, 192, 192), (9, 256, 31)])
 def test_overlap_kernel_equals_the_exhaustive_numpy_search(h, p, q):
     """The compiled nearest squared distance of every transformed point is the minimum of
