@@ -9,12 +9,14 @@ distance). Until 2026-12-23 the nearest point came from the expanded squared dis
 (``einsum`` over the 3 coordinates, then ``argmin``, then the exact distance of that point);
 now a compiled exhaustive search (`autosynth.nn._kernels.nearest_sq_dist`) gives the exact
 nearest squared distance; and since 2026-12-24 samples whose edge lengths rule out any fit
-are dropped before Kabsch (`ransac._rigid_possible`). This runs the three forms (einsum, no
-filter; compiled, no filter; compiled + filter, as shipped) on the same cases of the size BPNet's head sees at
+are dropped before Kabsch (`ransac._rigid_possible`), and a hypothesis's overlap search
+stops once it cannot reach the best count so far (`nearest_sq_dist_bounded`). This runs
+the four forms (einsum; compiled; compiled + filter; compiled + filter + bound, as
+shipped) on the same cases of the size BPNet's head sees at
 the `cpu` preset (``--points`` correspondences in the normalised frame, 85-97% of them
 wrong, inlier distance 0.1, at most 20000 hypotheses, the confidence stop), interleaved
 case by case (order alternating), one thread, and reports seconds per call (median over
-``--repeats``), the ratios, and whether all three give the same pose, inlier count and
+``--repeats``), the ratios, and whether all four give the same pose, inlier count and
 hypothesis count. The machine's dense matmul rate at the start and the end (`machine_limit`).
 
 Writes ``benchmarks/results/ransac.json``.
@@ -37,8 +39,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from machine_limit import describe, matmul_reference  # noqa: E402
 
 
-def overlap_einsum(X: np.ndarray, T: np.ndarray, d2: float) -> tuple[np.ndarray, np.ndarray]:
-    """The overlap as it was computed before the compiled kernel (the baseline)."""
+def overlap_einsum(X: np.ndarray, T: np.ndarray, d2: float, need: int = -1) -> tuple[np.ndarray, np.ndarray]:
+    """The overlap as it was computed before the compiled kernel (the baseline; every row in full)."""
     T2 = (T**2).sum(-1)
     counts, sses = [], []
     for i in range(0, len(X), 64):
@@ -83,8 +85,11 @@ def main(argv=None) -> int:
     def everything(a, b, idx, distance):
         return np.ones(len(idx), dtype=bool)
 
-    forms = {"einsum": (overlap_einsum, everything), "compiled": (compiled, everything),
-             "compiled+filter": (compiled, prefilter)}
+    def unbounded(X, T, d2, need=-1):
+        return compiled(X, T, d2)
+
+    forms = {"einsum": (overlap_einsum, everything), "compiled": (unbounded, everything),
+             "compiled+filter": (unbounded, prefilter), "compiled+filter+bound": (compiled, prefilter)}
     rng = np.random.default_rng(0)
     cases = [_case(rng, args.points) for _ in range(args.cases)]
     ransac.ransac_rigid(*cases[0], 0.1, 600, np.random.default_rng(0))  # compile the kernel
@@ -116,7 +121,9 @@ def main(argv=None) -> int:
         return [p / q for p, q in zip(times[x], times[y])]
 
     ratios = {"einsum/compiled": ratio("einsum", "compiled"), "compiled/compiled+filter": ratio("compiled", "compiled+filter"),
-              "einsum/compiled+filter": ratio("einsum", "compiled+filter")}
+              "compiled+filter/compiled+filter+bound": ratio("compiled+filter", "compiled+filter+bound"),
+              "compiled/compiled+filter+bound": ratio("compiled", "compiled+filter+bound"),
+              "einsum/compiled+filter+bound": ratio("einsum", "compiled+filter+bound")}
     print(f"\n{args.cases} cases, {args.points} correspondences, {min(hyps)}-{max(hyps)} hypotheses drawn\n")
     print("| form | seconds per call (median) |\n|---|---|")
     for k, v in med.items():

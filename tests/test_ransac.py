@@ -37,6 +37,32 @@ def test_vectorised_search_equals_the_loop_reference(n, outliers, iterations, su
     np.testing.assert_allclose(fast.pose, slow.pose, atol=1e-12)
 
 
+@pytest.mark.parametrize("need", [0, 40, 100, 149])
+def test_bounded_overlap_abandons_only_rows_that_cannot_reach_the_bound(need):
+    """`nearest_sq_dist_bounded` fills every row that keeps ``need`` points within reach
+    bitwise as `nearest_sq_dist` does, and abandons only rows whose full count is below
+    ``need``; `_overlap` gives those count -1 and the others the full search's count and sum."""
+    from autosynth.nn._kernels import nearest_sq_dist, nearest_sq_dist_bounded
+
+    rng = np.random.default_rng(need)
+    T = rng.normal(size=(192, 3))
+    X = np.concatenate([T[None, :150] + rng.normal(scale=s, size=(1, 150, 3)) for s in
+                        np.linspace(0.0, 0.6, 30)])  # from every point within reach to few
+    X = np.concatenate([X, rng.normal(size=(10, 150, 3))])
+    d2 = 0.05
+    full = np.empty(X.shape[:2])
+    nearest_sq_dist(X, T, full)
+    out, alive = np.empty(X.shape[:2]), np.empty(len(X), dtype=bool)
+    nearest_sq_dist_bounded(X, T, d2, need, out, alive)
+    counts = (full < d2).sum(1)
+    np.testing.assert_array_equal(alive, counts >= need)
+    np.testing.assert_array_equal(out[alive], full[alive])
+    cnt, sse = ransac._overlap(X, T, d2, need)
+    np.testing.assert_array_equal(cnt, np.where(counts >= need, counts, -1))
+    np.testing.assert_array_equal(sse[alive], np.where(full < d2, full, 0).sum(1)[alive])
+    assert 0 < alive.sum() < len(X) or need == 0
+
+
 def test_edge_length_prefilter_keeps_every_sample_the_fit_accepts():
     """`_rigid_possible` may drop only samples that fail the check after the Kabsch fit: over
     20000 samples of a case with 80% wrong correspondences (and samples placed right at the

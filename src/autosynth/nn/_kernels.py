@@ -179,6 +179,34 @@ def nearest_sq_dist(x: np.ndarray, y: np.ndarray, out: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
+def nearest_sq_dist_bounded(x: np.ndarray, y: np.ndarray, d2: float, need: int, out: np.ndarray,
+                            alive: np.ndarray) -> None:
+    """`nearest_sq_dist` for hypotheses that matter: row h of ``out`` is filled (exactly as
+    `nearest_sq_dist` fills it) unless fewer than ``need`` points of x[h] could end within
+    ``d2``: once the points found so far plus the points left cannot reach ``need``, the
+    row is abandoned and ``alive[h]`` set to False (its row of ``out`` is then undefined)."""
+    n_h, n_p, _ = x.shape
+    m = y.shape[0]
+    d = np.empty(m, dtype=np.float64)
+    for h in range(n_h):
+        xh = x[h]
+        alive[h] = True
+        hits = 0
+        for i in range(n_p):
+            _distance_row(xh, i, y, d)
+            best = d[0]
+            for j in range(1, m):
+                if d[j] < best:
+                    best = d[j]
+            out[h, i] = best
+            if best < d2:
+                hits += 1
+            elif hits + (n_p - i - 1) < need:
+                alive[h] = False
+                break
+
+
+@njit(cache=True, nogil=True)
 def nearest_brute(x: np.ndarray, y: np.ndarray, x_to_y: np.ndarray, y_to_x: np.ndarray) -> None:
     """Nearest neighbours both ways by exhaustive search, x (B, n, D), y (B, m, D) float64.
 

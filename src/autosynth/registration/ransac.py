@@ -84,18 +84,28 @@ def _corres_ratio(a: np.ndarray, b: np.ndarray, idx: np.ndarray, T: np.ndarray, 
     return float((r < d2).mean())
 
 
-def _overlap(X: np.ndarray, T: np.ndarray, d2: float) -> tuple[np.ndarray, np.ndarray]:
+def _overlap(X: np.ndarray, T: np.ndarray, d2: float, need: int = -1) -> tuple[np.ndarray, np.ndarray]:
     """Per hypothesis: (count of points of X (H, P, 3) whose nearest point of T (Q, 3) is closer
     than sqrt(d2), sum of those squared distances). The nearest squared distance is exact
-    (a compiled exhaustive search, `autosynth.nn._kernels.nearest_sq_dist`; 7-8x the
+    (a compiled exhaustive search, `autosynth.nn._kernels.nearest_sq_dist_bounded`; 7-8x the
     expanded-form ``einsum`` + ``argmin`` it replaced, which could pick a slightly farther
-    point in a near tie)."""
-    from ..nn._kernels import nearest_sq_dist
+    point in a near tie). A hypothesis that cannot reach ``need`` points is abandoned part
+    way and gets count -1 and sum 0 (it could not win: the search keeps the most points,
+    ties to the lower RMSE); every other row is what the full search gives, bitwise."""
+    from ..nn._kernels import nearest_sq_dist_bounded
 
     r = np.empty(X.shape[:2], dtype=np.float64)
-    nearest_sq_dist(np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(T, dtype=np.float64), r)
-    inl = r < d2
-    return inl.sum(axis=1), np.where(inl, r, 0.0).sum(axis=1)
+    alive = np.empty(X.shape[0], dtype=np.bool_)
+    nearest_sq_dist_bounded(np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(T, dtype=np.float64),
+                            float(d2), int(need), r, alive)
+    cnt = np.full(X.shape[0], -1, dtype=np.int64)
+    sse = np.zeros(X.shape[0], dtype=np.float64)
+    if alive.any():
+        ra = r[alive]
+        inl = ra < d2
+        cnt[alive] = inl.sum(axis=1)
+        sse[alive] = np.where(inl, ra, 0.0).sum(axis=1)
+    return cnt, sse
 
 
 def _rigid_possible(a: np.ndarray, b: np.ndarray, idx: np.ndarray, distance: float) -> np.ndarray:
@@ -155,7 +165,7 @@ def ransac_rigid(src: np.ndarray, tgt: np.ndarray, distance: float, iterations: 
             valid = np.flatnonzero((res_s < d2).all(axis=1))
         if len(valid):
             X = np.einsum("hij,pj->hpi", R[valid], a) + t[valid][:, None]
-            cnt, sse = _overlap(X, b, d2)
+            cnt, sse = _overlap(X, b, d2, best[0])  # rows that cannot reach the best count are cut short
             rmse = np.sqrt(sse / np.maximum(cnt, 1))
             top = int(cnt.max())
             if top > best[0] or (top == best[0] and rmse[cnt == top].min() < best[1]):
