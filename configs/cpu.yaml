@@ -147,7 +147,7 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     val_images: 4         # ... with this many images each
     checkpoint_every: 100
     log_every: 10
-    workers: 1            # DataLoader processes making pairs
+    workers: 2            # DataLoader processes making pairs (2 on two cores: steady 1.64x the steps/s of 1, same weights; benchmarks/bench_train_workers.py)
     ema: 0.0              # > 0: validate and save the moving average of the weights with this decay (0 = the trained weights)
 
 eval:                 # BOP evaluation; lengths relative to the object diameter d
