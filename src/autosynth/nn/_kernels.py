@@ -15,8 +15,10 @@ Two loops that PyTorch only offers as several full passes over a (rows, k, F) te
   neighbours (kNN graph) of small 3-D clouds by exhaustive search in float64, the same
   squared distances as the kd-tree's; below a few hundred points per cloud this is faster
   than building kd-trees (``BRUTE_PAIRS`` in `autosynth.nn.chamfer` / `autosynth.nn.dgcnn`).
-  `nearest_sq_dist`: the same search for many transformed copies of one cloud (the
-  overlap of RANSAC's hypotheses; reference: the kd-tree of `ransac_rigid_naive`).
+  `nearest_sq_dist`: the same search for many transformed copies of one cloud;
+  `nearest_sq_dist_bounded` (the overlap of RANSAC's hypotheses) the same with rows that
+  cannot reach a count abandoned (references: `nearest_sq_dist` row by row, and the
+  kd-tree of `ransac_rigid_naive`).
 
 * `affine_relu_max_forward` / `affine_relu_max_backward`: BPNet's edge-layer output
   ``ReLU(a z + d)`` (Match Normalization and BatchNorm folded into a per-item, per-channel

@@ -136,8 +136,8 @@ def ransac_rigid(src: np.ndarray, tgt: np.ndarray, distance: float, iterations: 
     Draws up to ``iterations`` 3-point samples among the correspondences ``keep`` (indices;
     default all) (`draw_triples`, in chunks of `CHUNK` from ``rng``), fits each with Kabsch
     (except those whose edge lengths already rule a fit out, `_rigid_possible`: the same
-    result, 1.7x faster on 85-97% wrong matches), drops those whose own three points do not
-    lie within ``distance`` after the fit, and
+    result, fewer fits), drops those whose own three points do not lie within ``distance``
+    after the fit, and
     keeps the hypothesis under which most points of ``src`` have their nearest point of
     ``tgt`` within ``distance`` (ties: the lower RMSE of those distances, then the earlier
     sample). It stops after the chunk in which the drawn count reaches what ``confidence``
