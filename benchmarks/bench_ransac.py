@@ -82,8 +82,8 @@ def main(argv=None) -> int:
     print(describe(limit_start))
     compiled, prefilter = ransac._overlap, ransac._rigid_possible
 
-    def everything(a, b, idx, distance):
-        return np.ones(len(idx), dtype=bool)
+    def everything(pa, pb, distance):
+        return np.ones(len(pa), dtype=bool)
 
     def unbounded(X, T, d2, need=-1):
         return compiled(X, T, d2)

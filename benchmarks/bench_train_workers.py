@@ -44,11 +44,11 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from machine_limit import describe, matmul_reference  # noqa: E402
 
 LABELS = "4,8,1,4,7,2,3,6,2,1,8"
+ENV = {**os.environ, "PYTHONPATH": str(ROOT / "src")}  # the commands run this tree's code
 
 
 def _cli() -> list[str]:
-    exe = shutil.which("autosynth", path=str(Path(sys.executable).parent))
-    return [exe] if exe else [sys.executable, "-m", "autosynth"]
+    return [sys.executable, "-m", "autosynth"]  # with PYTHONPATH=src below: this tree's code
 
 
 def steady_rate(log: Path, steps: int) -> float:
@@ -71,7 +71,7 @@ def run(data: Path, out: Path, workers: int, steps: int, seed: int) -> dict:
                     "--set", f"registration.train.iterations={steps}", "--set", f"registration.train.val_every={steps}",
                     "--set", f"registration.train.checkpoint_every={steps}"]
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+    subprocess.run(cmd, check=True, env=ENV)
     wall = time.perf_counter() - t0
     return {"workers": workers, "wall_s": wall, "steps_per_s": steady_rate(out / "log.csv", steps),
             "load_avg": list(os.getloadavg())}
@@ -102,7 +102,7 @@ def main(argv=None) -> int:
     data = Path(args.data) if args.data else work / "dsyn.h5"
     if not args.data and not data.is_file():
         subprocess.run(_cli() + ["generate", "--labels", LABELS, "--num-shapes", "256", "--points", "1024", "--seed", "0",
-                                 "--preset", "cpu", "--out", str(data)], check=True)
+                                 "--preset", "cpu", "--out", str(data)], check=True, env=ENV)
     runs = []
     for r in range(args.repeats):
         for w in ((1, 2) if r % 2 == 0 else (2, 1)):

@@ -75,14 +75,14 @@ def test_edge_length_prefilter_keeps_every_sample_the_fit_accepts():
     T = kabsch(src[idx], tgt[idx])
     res = ((np.einsum("hij,hkj->hki", T[:, :3, :3], src[idx]) + T[:, None, :3, 3] - tgt[idx]) ** 2).sum(-1)
     accepted = (res < d * d).all(axis=1)
-    kept = ransac._rigid_possible(src, tgt, idx, d)
+    kept = ransac._rigid_possible(src[idx], tgt[idx], d)
     assert accepted.sum() > 50
     assert not (accepted & ~kept).any()
     assert (~kept).sum() > 0.8 * (~accepted).sum()
     # three points whose partners sit just inside the distance: the fit passes and the filter keeps them
     a = np.array([[0.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0]])
     b = a + np.array([[-1, 0, 0], [1, 0, 0], [0, 0, 0]]) * (d * (1 - 1e-12))
-    assert ransac._rigid_possible(a, b, np.array([[0, 1, 2]]), d).all()
+    assert ransac._rigid_possible(a[None], b[None], d).all()
 
 
 def test_search_with_the_prefilter_equals_the_full_search_bitwise():

@@ -161,6 +161,17 @@ def _distance_row(a: np.ndarray, i: int, b: np.ndarray, out: np.ndarray) -> None
             out[j] = s
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _nearest_in_row(a: np.ndarray, i: int, b: np.ndarray, d: np.ndarray) -> float:
+    """Smallest squared distance of a[i] to the points of b (``d``: scratch of len(b))."""
+    _distance_row(a, i, b, d)
+    best = d[0]
+    for j in range(1, b.shape[0]):
+        if d[j] < best:
+            best = d[j]
+    return best
+
+
 @njit(cache=True, nogil=True)
 def nearest_sq_dist(x: np.ndarray, y: np.ndarray, out: np.ndarray) -> None:
     """out[h, p] <- squared distance from x[h, p] to its nearest point of y, x (H, P, 3),
@@ -170,14 +181,8 @@ def nearest_sq_dist(x: np.ndarray, y: np.ndarray, out: np.ndarray) -> None:
     m = y.shape[0]
     d = np.empty(m, dtype=np.float64)
     for h in range(n_h):
-        xh = x[h]
         for i in range(n_p):
-            _distance_row(xh, i, y, d)
-            best = d[0]
-            for j in range(1, m):
-                if d[j] < best:
-                    best = d[j]
-            out[h, i] = best
+            out[h, i] = _nearest_in_row(x[h], i, y, d)
 
 
 @njit(cache=True, nogil=True)
@@ -195,11 +200,7 @@ def nearest_sq_dist_bounded(x: np.ndarray, y: np.ndarray, d2: float, need: int, 
         alive[h] = True
         hits = 0
         for i in range(n_p):
-            _distance_row(xh, i, y, d)
-            best = d[0]
-            for j in range(1, m):
-                if d[j] < best:
-                    best = d[j]
+            best = _nearest_in_row(xh, i, y, d)
             out[h, i] = best
             if best < d2:
                 hits += 1

@@ -108,8 +108,9 @@ def _overlap(X: np.ndarray, T: np.ndarray, d2: float, need: int = -1) -> tuple[n
     return cnt, sse
 
 
-def _rigid_possible(a: np.ndarray, b: np.ndarray, idx: np.ndarray, distance: float) -> np.ndarray:
-    """Mask of the samples ``idx`` (n, 3) that the fit's own check could accept.
+def _rigid_possible(pa: np.ndarray, pb: np.ndarray, distance: float) -> np.ndarray:
+    """Mask of the samples (source points ``pa``, target points ``pb``, (n, 3, 3) each) that
+    the fit's own check could accept.
 
     If a rigid motion puts every point of a sample within ``distance`` of its partner
     (``|R a_i + t - b_i| < distance``), each edge keeps its length up to twice that:
@@ -119,8 +120,7 @@ def _rigid_possible(a: np.ndarray, b: np.ndarray, idx: np.ndarray, distance: flo
     widened by a relative 1e-9 so that rounding never drops a sample the check would keep:
     the hypotheses that survive, their order and the result are those of the full search.
     """
-    pa, pb = a[idx], b[idx]  # (n, 3, 3)
-    keep = np.ones(len(idx), dtype=bool)
+    keep = np.ones(len(pa), dtype=bool)
     bound = 2.0 * distance * (1.0 + 1e-9)
     for i, j in ((0, 1), (0, 2), (1, 2)):
         la = np.sqrt(((pa[:, i] - pa[:, j]) ** 2).sum(-1))
@@ -156,12 +156,14 @@ def ransac_rigid(src: np.ndarray, tgt: np.ndarray, distance: float, iterations: 
         n = min(CHUNK, int(iterations) - drawn)
         idx = idx_all[draw_triples(rng, len(idx_all), n)]
         drawn += n
-        idx = idx[_rigid_possible(a, b, idx, float(distance))]  # only samples a fit could pass: the same result
+        pa, pb = a[idx], b[idx]  # (n, 3, 3)
+        keep = _rigid_possible(pa, pb, float(distance))  # only samples a fit could pass: the same result
+        pa, pb = pa[keep], pb[keep]
         valid = []
-        if len(idx):
-            T = kabsch(a[idx], b[idx])  # (m, 4, 4)
+        if len(pa):
+            T = kabsch(pa, pb)  # (m, 4, 4)
             R, t = T[:, :3, :3], T[:, :3, 3]
-            res_s = ((np.einsum("hij,hkj->hki", R, a[idx]) + t[:, None] - b[idx]) ** 2).sum(-1)
+            res_s = ((np.einsum("hij,hkj->hki", R, pa) + t[:, None] - pb) ** 2).sum(-1)
             valid = np.flatnonzero((res_s < d2).all(axis=1))
         if len(valid):
             X = np.einsum("hij,pj->hpi", R[valid], a) + t[valid][:, None]
