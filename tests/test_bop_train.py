@@ -248,12 +248,13 @@ def test_cli_train_bop_finetune_and_bad_input(bop_root, tmp_path, capsys):
     assert "--init" in r.stdout and "bop:" in r.stdout
 
 
-def test_bop_pairs_dense_features_equal_the_direct_computation(bop_root):
-    """BopPairDataset keeps each model's dense FPFH table; the features must be those of
-    `models.DenseFeatures` called on the pair's clouds, on first and repeated use."""
+@pytest.mark.parametrize("scales", [(1.0,), (1.0, 2.0)])
+def test_bop_pairs_dense_features_equal_the_direct_computation(bop_root, scales):
+    """BopPairDataset keeps each model's dense FPFH tables (one per scale); the features must
+    be those of `models.DenseFeatures` called on the pair's clouds, on first and repeated use."""
     pcfg = PairConfig.from_config(load_preset("smoke")["registration"]["pairs"])
     items, model_pts = load_bop_items(parse_bop_split(f"bop:{bop_root / 'tudl' / 'train'}"), pcfg, seed=0)
-    dense = models.DenseFeatures((0.12, 0.3))
+    dense = models.DenseFeatures((0.12, 0.3), scales)
     ds = BopPairDataset(items, model_pts, pcfg, seed=0, features=dense)
     for i in (0, 1, 2, 0, len(items)):
         p = ds.pair(i)
@@ -261,3 +262,4 @@ def test_bop_pairs_dense_features_equal_the_direct_computation(bop_root):
         fs, ft = dense(model_pts[it.obj_id], it.observed, p.source, p.target, p.info["scale"])
         np.testing.assert_array_equal(p.features[0], fs)
         np.testing.assert_array_equal(p.features[1], ft)
+        assert fs.shape == (len(p.source), 33 * len(scales))

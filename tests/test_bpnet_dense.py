@@ -210,3 +210,55 @@ def test_fpfh_metric_is_the_identity_untrained_and_the_worked_formula_trained():
         bpnet.build({**SMALL, "learned": "mlp"})
     with pytest.raises(Exception, match="fpfh_dense"):
         bpnet.build({**SMALL, "features": "xyz", "learned": "fpfh_metric"})
+
+
+def test_dense_features_scales_concatenate_the_base_and_wider_histograms():
+    """``fpfh_scales``: one histogram per scale, the base first; scale s is `dense_fpfh` with
+    both radii times s (so its own, coarser thinning voxel); (1.0,) is `dense_fpfh` itself."""
+    dense = _surface(3000, 1)
+    pts = dense[::15]
+    one = models.DenseFeatures((0.12, 0.3))
+    two = models.DenseFeatures((0.12, 0.3), (1.0, 2.0))
+    fs1, ft1 = one(dense, dense[:1500], pts, pts[:50], 1.4)
+    np.testing.assert_array_equal(fs1, models.dense_fpfh(dense, pts, 1.4, (0.12, 0.3)))
+    fs2, ft2 = two(dense, dense[:1500], pts, pts[:50], 1.4)
+    assert fs2.shape == (len(pts), 66) and ft2.shape == (50, 66)
+    np.testing.assert_array_equal(fs2[:, :33], fs1)
+    np.testing.assert_array_equal(ft2[:, :33], ft1)
+    np.testing.assert_array_equal(fs2[:, 33:], models.dense_fpfh(dense, pts, 1.4, (0.24, 0.6)))
+    assert np.abs(fs2[:, 33:] - fs1).max() > 5.0  # the wider neighbourhood gives other histograms
+    assert models.dense_features_for({"features": "fpfh_dense", "fpfh_radius": [0.12, 0.3],
+                                      "fpfh_scales": [1, 2]}) == two
+    assert models.dense_features_for({"features": "fpfh_dense", "fpfh_radius": [0.12, 0.3]}) == one
+
+
+def test_fpfh_metric_with_scales_starts_at_the_base_prior_and_mixes_the_wider_histogram_trained():
+    """With two scales the untrained metric returns the base histogram, so the network scores
+    exactly as the one-scale prior does on the base features; trained, the residual reads
+    both scales (worked formula) and the output keeps 33 bins."""
+    g = torch.Generator().manual_seed(7)
+    src = torch.randn(2, 30, 3, generator=g, dtype=torch.float64)
+    tgt = torch.randn(2, 20, 3, generator=g, dtype=torch.float64)
+    f2 = (torch.rand(2, 30, 66, generator=g, dtype=torch.float64), torch.rand(2, 20, 66, generator=g, dtype=torch.float64))
+    base = tuple(f[..., :33] for f in f2)
+    cfg = {**SMALL, "learned": "fpfh_metric", "metric_hidden": 8}
+    one = models.init_weights(bpnet.build(cfg), 0).double().eval()
+    two = models.init_weights(bpnet.build({**cfg, "fpfh_scales": [1.0, 2.0]}), 0).double().eval()
+    assert two.metric.inner.weight.shape == (8, 66) and two.metric.outer.shape == (33, 8)
+    with torch.no_grad():
+        torch.testing.assert_close(two(src, tgt, f2), one(src, tgt, base), rtol=0, atol=0)
+        two.metric.outer.copy_(torch.randn(two.metric.outer.shape, generator=g, dtype=torch.float64))
+        W1, b1, W2 = (x.numpy() for x in (two.metric.inner.weight, two.metric.inner.bias, two.metric.outer))
+        for f in f2:
+            a = f.numpy()
+            want = a[..., :33] + np.maximum(a @ W1.T + b1, 0) @ W2.T
+            np.testing.assert_allclose(two.metric(f).numpy(), want, rtol=1e-12, atol=1e-12)
+        wider = f2[0].clone()
+        wider[0, 4, 40] += 1.0  # a change in the wider histogram alone moves that point's metric
+        d = (two.metric(wider) - two.metric(f2[0])).abs().sum(dim=-1)
+        assert d[0, 4] > 0 and float(d.sum() - d[0, 4]) == 0.0
+    for bad in ([], [0.0, 1.0], "2", [True]):
+        with pytest.raises(Exception, match="fpfh_scales"):
+            bpnet.build({**cfg, "fpfh_scales": bad})
+    with pytest.raises(Exception, match="fpfh_metric"):
+        bpnet.build({**SMALL, "fpfh_scales": [1.0, 2.0]})

@@ -82,6 +82,7 @@ DEFAULTS: dict[str, Any] = {
     "context": True,
     "learned": "dgcnn",
     "metric_hidden": 64,
+    "fpfh_scales": [1.0],
 }
 FEATURES = ("xyz", "fpfh", "fpfh_dense")
 LEARNED = ("dgcnn", "fpfh_metric")
@@ -632,22 +633,26 @@ class MatchNormDGCNN(nn.Module):
 
 
 class FPFHMetric(nn.Module):
-    """A learned metric on the input FPFH: ``m(a) = a + W2 relu(W1 a + b1)``, W2 starting at 0
-    (so the untrained metric is the identity and the network matches as dense FPFH does).
+    """A learned metric on the input FPFH: ``m(a) = a_0 + W2 relu(W1 a + b1)``, W2 starting at
+    0 (so the untrained metric returns the base histogram ``a_0`` and the network matches as
+    dense FPFH does).
 
-    It sees one point's 33 histogram bins and nothing else: no neighbourhood, no coordinates,
-    no other point of either cloud, so what it learns (which bins to trust, which to merge)
-    cannot encode which object it is looking at.
+    ``a`` is one point's histograms at ``scales`` radii (``fpfh_scales``: 33 bins each, the
+    base one first); the output has the base histogram's 33 bins. It sees those and nothing
+    else: no coordinates, no other point of either cloud, so what it learns (which bins to
+    trust, which to merge, how much the wider neighbourhood's shape should count) cannot
+    encode which object it is looking at.
     """
 
-    def __init__(self, dim: int, hidden: int):
+    def __init__(self, dim: int, hidden: int, scales: int = 1):
         super().__init__()
-        self.inner = nn.Linear(int(dim), int(hidden))
-        self.outer = nn.Parameter(torch.zeros(int(dim), int(hidden)))
+        self.dim = int(dim)
+        self.inner = nn.Linear(self.dim * int(scales), int(hidden))
+        self.outer = nn.Parameter(torch.zeros(self.dim, int(hidden)))
         self.constant_init = ("outer",)  # init_parameters keeps the zero residual
 
     def forward(self, a):
-        return a + torch.relu(self.inner(a)) @ self.outer.T
+        return a[..., :self.dim] + torch.relu(self.inner(a)) @ self.outer.T
 
 
 class BPNet(nn.Module):
@@ -674,6 +679,13 @@ class BPNet(nn.Module):
         if learned == "fpfh_metric" and cfg["features"] != "fpfh_dense":
             raise InputError("registration.bpnet.learned: fpfh_metric learns a metric on the dense FPFH and needs "
                              f"features: fpfh_dense, got features: {cfg['features']}")
+        scales = cfg.get("fpfh_scales", [1.0])
+        if (not isinstance(scales, (list, tuple)) or not scales
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in scales)):
+            raise InputError(f"registration.bpnet.fpfh_scales must be a non-empty list of positive numbers, got {scales!r}")
+        if len(scales) > 1 and learned != "fpfh_metric":
+            raise InputError("registration.bpnet.fpfh_scales: more than one scale needs learned: fpfh_metric "
+                             f"(the dgcnn path reads the base histogram only), got learned: {learned}")
         self.cfg = dict(cfg)
         self.register_buffer("dustbin", torch.tensor(float(cfg["dustbin"])))
         self.naive = False
@@ -681,7 +693,7 @@ class BPNet(nn.Module):
             # the whole learned path is a per-point metric on the FPFH (`FPFHMetric`): no DGCNN,
             # no attention, no residual gain; scores = exp(log_beta) * centred cosine of m(FPFH)
             self.emb = self.pointer = None
-            self.metric = FPFHMetric(33, int(cfg.get("metric_hidden", 64)))
+            self.metric = FPFHMetric(33, int(cfg.get("metric_hidden", 64)), len(scales))
             self.log_beta = nn.Parameter(torch.tensor(math.log(10.0)))
             self.constant_init = ("log_beta",)
             return

@@ -114,13 +114,32 @@ def read_fpfh(table, points: np.ndarray) -> np.ndarray:
 @dataclasses.dataclass(frozen=True)
 class DenseFeatures:
     """Per-pair dense FPFH for networks with ``features: fpfh_dense`` (`dense_fpfh` on both
-    clouds; picklable, so DataLoader workers compute them beside the pair rendering)."""
+    clouds; picklable, so DataLoader workers compute them beside the pair rendering).
+
+    ``scales`` (BPNet's ``fpfh_scales``): one 33-bin histogram per scale, concatenated in
+    that order; scale ``s`` multiplies both radii (and so the thinning voxel) by ``s``. The
+    first scale is the base histogram every FPFH score starts from; ``(1.0,)`` (the
+    default) gives exactly `dense_fpfh`.
+    """
 
     radii: tuple[float, float] = (0.12, 0.3)
+    scales: tuple[float, ...] = (1.0,)
+
+    def radii_at(self, scale: float) -> tuple[float, float]:
+        return (float(scale) * self.radii[0], float(scale) * self.radii[1])
+
+    def tables(self, dense: np.ndarray, radius: float) -> list:
+        """One `dense_fpfh_table` of ``dense`` per scale (for a cloud read many times)."""
+        return [dense_fpfh_table(dense, radius, self.radii_at(s)) for s in self.scales]
+
+    @staticmethod
+    def read(tables: list, points: np.ndarray) -> np.ndarray:
+        """(P, 33 * scales) descriptors of `tables` at ``points``."""
+        return np.concatenate([read_fpfh(t, points) for t in tables], axis=1)
 
     def __call__(self, source_dense, target_dense, source, target, radius: float):
-        return (dense_fpfh(source_dense, source, radius, self.radii),
-                dense_fpfh(target_dense, target, radius, self.radii))
+        return (self.read(self.tables(source_dense, radius), source),
+                self.read(self.tables(target_dense, radius), target))
 
 
 def dense_features_for(net_cfg: dict) -> DenseFeatures | None:
@@ -128,4 +147,5 @@ def dense_features_for(net_cfg: dict) -> DenseFeatures | None:
     if net_cfg.get("features") != "fpfh_dense":
         return None
     r = net_cfg.get("fpfh_radius", (0.12, 0.3))
-    return DenseFeatures((float(r[0]), float(r[1])))
+    scales = tuple(float(s) for s in net_cfg.get("fpfh_scales", (1.0,)))
+    return DenseFeatures((float(r[0]), float(r[1])), scales)

@@ -101,13 +101,11 @@ class BopPairDataset(_PairStream):
                                          seed=seeding.derive_int(self.seed, self.split, int(i)))
         feats = None
         if self.features is not None:
-            from ..learned.models import dense_fpfh, dense_fpfh_table, read_fpfh  # lazy: loads numba, torch
-
             # the model, hence its radius and dense FPFH, is the same for every pair of an object
             if it.obj_id not in self._model_fpfh:
-                self._model_fpfh[it.obj_id] = dense_fpfh_table(self.model_points[it.obj_id], radius, self.features.radii)
-            feats = (read_fpfh(self._model_fpfh[it.obj_id], src).astype(np.float32),
-                     dense_fpfh(it.observed, tgt, radius, self.features.radii).astype(np.float32))
+                self._model_fpfh[it.obj_id] = self.features.tables(self.model_points[it.obj_id], radius)
+            feats = (self.features.read(self._model_fpfh[it.obj_id], src).astype(np.float32),
+                     self.features.read(self.features.tables(it.observed, radius), tgt).astype(np.float32))
         return Pair(source=src, target=tgt, pose=np.array(it.pose, dtype=np.float64),
                     info={"scale": float(radius), "visible": int(len(it.observed)), "mesh_index": int(it.obj_id),
                           "scene_id": it.scene_id, "im_id": it.im_id, "gt_id": it.gt_id}, features=feats)
