@@ -116,6 +116,7 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     context: true         # cross-attention between the clouds (BPNet's); false = embeddings from kNN patches only
     learned: fpfh_metric  # fpfh_metric (a per-point learned metric on the dense FPFH: what transfers from D_syn, docs/results.md learned_metric) | dgcnn (DGCNN [+ attention] residual on the FPFH, BPNet's)
     metric_hidden: 64     # hidden width of the fpfh_metric residual MLP
+    fpfh_scales: [1.0, 2.0]  # fpfh_metric: histograms the metric reads, both radii x each scale (base first; [1.0] = the base only); the untrained metric returns the base (docs/results.md fpfh_scales)
   idam:
     features: fpfh        # gnn | fpfh
     k: 8
