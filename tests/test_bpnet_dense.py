@@ -257,8 +257,11 @@ def test_fpfh_metric_with_scales_starts_at_the_base_prior_and_mixes_the_wider_hi
         wider[0, 4, 40] += 1.0  # a change in the wider histogram alone moves that point's metric
         d = (two.metric(wider) - two.metric(f2[0])).abs().sum(dim=-1)
         assert d[0, 4] > 0 and float(d.sum() - d[0, 4]) == 0.0
-    for bad in ([], [0.0, 1.0], "2", [True]):
+    for bad in ([], [0.0, 1.0], "2", [True], [1.0, float("inf")], ["a"]):
         with pytest.raises(Exception, match="fpfh_scales"):
             bpnet.build({**cfg, "fpfh_scales": bad})
     with pytest.raises(Exception, match="fpfh_metric"):
         bpnet.build({**SMALL, "fpfh_scales": [1.0, 2.0]})
+    for bad in ("2", ["a"], [1.0, -2.0]):  # the pair maker's features refuse them too, naming the key
+        with pytest.raises(Exception, match="fpfh_scales"):
+            models.dense_features_for({"features": "fpfh_dense", "fpfh_radius": [0.12, 0.3], "fpfh_scales": bad})

@@ -679,10 +679,7 @@ class BPNet(nn.Module):
         if learned == "fpfh_metric" and cfg["features"] != "fpfh_dense":
             raise InputError("registration.bpnet.learned: fpfh_metric learns a metric on the dense FPFH and needs "
                              f"features: fpfh_dense, got features: {cfg['features']}")
-        scales = cfg.get("fpfh_scales", [1.0])
-        if (not isinstance(scales, (list, tuple)) or not scales
-                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in scales)):
-            raise InputError(f"registration.bpnet.fpfh_scales must be a non-empty list of positive numbers, got {scales!r}")
+        scales = models.check_scales(cfg.get("fpfh_scales", [1.0]))
         if len(scales) > 1 and learned != "fpfh_metric":
             raise InputError("registration.bpnet.fpfh_scales: more than one scale needs learned: fpfh_metric "
                              f"(the dgcnn path reads the base histogram only), got learned: {learned}")

@@ -10,11 +10,13 @@ Open3D's reference instead).
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import numpy as np
 
 from ...array_checks import check_shape
+from ...errors import InputError
 from ...geometry.fpfh import fpfh
 from ..resampling import voxel_downsample
 
@@ -142,10 +144,19 @@ class DenseFeatures:
                 self.read(self.tables(target_dense, radius), target))
 
 
+def check_scales(scales) -> tuple[float, ...]:
+    """``registration.bpnet.fpfh_scales`` as a tuple of floats: a non-empty list of finite
+    positive numbers, or an InputError naming the key."""
+    ok = isinstance(scales, (list, tuple)) and len(scales) > 0 and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0 for x in scales)
+    if not ok:
+        raise InputError(f"registration.bpnet.fpfh_scales must be a non-empty list of finite positive numbers, got {scales!r}")
+    return tuple(float(x) for x in scales)
+
+
 def dense_features_for(net_cfg: dict) -> DenseFeatures | None:
     """The `DenseFeatures` a network config asks for (``features: fpfh_dense``), or None."""
     if net_cfg.get("features") != "fpfh_dense":
         return None
     r = net_cfg.get("fpfh_radius", (0.12, 0.3))
-    scales = tuple(float(s) for s in net_cfg.get("fpfh_scales", (1.0,)))
-    return DenseFeatures((float(r[0]), float(r[1])), scales)
+    return DenseFeatures((float(r[0]), float(r[1])), check_scales(net_cfg.get("fpfh_scales", (1.0,))))

@@ -37,13 +37,13 @@ from .checkpoints import (
     resolve_checkpoint,
     save_checkpoint,
 )
-from .descriptors import DenseFeatures, dense_features_for, dense_fpfh, dense_fpfh_table, fpfh_features, read_fpfh
+from .descriptors import DenseFeatures, check_scales, dense_features_for, dense_fpfh, dense_fpfh_table, fpfh_features, read_fpfh
 from .frames import Normalised, denormalise_pose, normalise, normalise_pose, predict_poses, to_matrix
 from .registry import NetSpec, get_net, net_config, register_net
 from .weights import init_weights
 
 __all__ = [
-    "BEST", "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "LAST", "DenseFeatures", "LearnedRegistrar", "NetSpec",
+    "BEST", "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "LAST", "DenseFeatures", "LearnedRegistrar", "NetSpec", "check_scales",
     "Normalised", "dense_features_for", "dense_fpfh", "dense_fpfh_table", "denormalise_pose", "fpfh_features",
     "get_net", "init_weights", "load_model", "load_network", "load_registrar", "net_config", "normalise",
     "normalise_pose", "predict_poses", "read_checkpoint", "read_fpfh", "register_net", "resolve_checkpoint",
