@@ -97,6 +97,14 @@ def test_resume_continues_exactly(tmp_path):
     mb = json.loads((part / "metrics.json").read_text())
     assert [h["rot_median_deg"] for h in ma["history"]] == [h["rot_median_deg"] for h in mb["history"]]
     assert (part / "log.csv").read_text().count("\n4,") == 1
+    # a run saved before a network key existed (here fpfh_scales) resumes with that key's default
+    old = train("bpnet", "shapes", _cfg(2), tmp_path / "old", seed=3, progress=False, meshes=_meshes())
+    ck = torch.load(old / "last.pt", weights_only=False)
+    del ck["net_config"]["fpfh_scales"]
+    torch.save(ck, old / "last.pt")
+    train("bpnet", "shapes", _cfg(4), old, seed=3, resume=True, progress=False, meshes=_meshes())
+    c = torch.load(old / "last.pt", weights_only=True)
+    assert c["step"] == 4 and all(torch.equal(a["model"][k], c["model"][k]) for k in a["model"])
     # --resume on a fresh folder starts the run; on a folder with other files it refuses
     fresh = train("bpnet", "shapes", _cfg(2), tmp_path / "fresh", seed=3, resume=True, progress=False, meshes=_meshes())
     assert (fresh / "last.pt").is_file()

@@ -234,10 +234,12 @@ def _read_init(init: str | os.PathLike, net: str, ncfg: dict) -> tuple[dict, dic
     if ck["net"] != net:
         raise InputError(f"--init: checkpoint holds a {ck['net']!r} network, not {net!r}", path)
     want = json.loads(dumps_json(ncfg))
-    if ck["net_config"] != want:
-        diff = sorted(k for k in set(want) | set(ck["net_config"]) if ck["net_config"].get(k) != want.get(k))
+    # a checkpoint saved before a config key existed holds that key's default
+    have = json.loads(dumps_json(models.net_config(net, ck["net_config"])))
+    if have != want:
+        diff = sorted(k for k in set(want) | set(have) if have.get(k) != want.get(k))
         raise InputError(f"--init: checkpoint's {net} architecture differs from this preset's registration.{net} ("
-                         + ", ".join(f"{k}: {ck['net_config'].get(k)!r} there vs {want.get(k)!r} here" for k in diff)
+                         + ", ".join(f"{k}: {have.get(k)!r} there vs {want.get(k)!r} here" for k in diff)
                          + ")", path)
     info = {"checkpoint": str(path.resolve()), "sha256": sha256_file(path), "net": ck["net"],
             "step": int(ck.get("step", 0)), "data": (ck.get("extra") or {}).get("data"),
@@ -456,7 +458,7 @@ class _Run:
         ck = models.read_checkpoint(self.last_path)
         if ck["net"] != self.net:
             raise InputError(f"--resume: run folder holds a {ck['net']!r} run, not {self.net!r}", self.out)
-        if ck["net_config"] != self.ncfg:
+        if models.net_config(self.net, ck["net_config"]) != self.ncfg:  # keys newer than the run: their defaults
             raise InputError(f"--resume: network config differs from the run's ({ck['net_config']} vs {self.ncfg})", self.out)
         if (self.averaged is not None) != ("train_model" in ck):
             raise InputError("--resume: registration.train.ema differs from the run's (a weight average is "
