@@ -127,21 +127,21 @@ class DenseFeatures:
     radii: tuple[float, float] = (0.12, 0.3)
     scales: tuple[float, ...] = (1.0,)
 
-    def radii_at(self, scale: float) -> tuple[float, float]:
-        return (float(scale) * self.radii[0], float(scale) * self.radii[1])
-
     def tables(self, dense: np.ndarray, radius: float) -> list:
         """One `dense_fpfh_table` of ``dense`` per scale (for a cloud read many times)."""
-        return [dense_fpfh_table(dense, radius, self.radii_at(s)) for s in self.scales]
+        return [dense_fpfh_table(dense, radius, (s * self.radii[0], s * self.radii[1])) for s in self.scales]
 
     @staticmethod
     def read(tables: list, points: np.ndarray) -> np.ndarray:
         """(P, 33 * scales) descriptors of `tables` at ``points``."""
         return np.concatenate([read_fpfh(t, points) for t in tables], axis=1)
 
+    def at(self, dense: np.ndarray, points: np.ndarray, radius: float) -> np.ndarray:
+        """(P, 33 * scales) descriptors of the dense cloud ``dense`` read at ``points``."""
+        return self.read(self.tables(dense, radius), points)
+
     def __call__(self, source_dense, target_dense, source, target, radius: float):
-        return (self.read(self.tables(source_dense, radius), source),
-                self.read(self.tables(target_dense, radius), target))
+        return self.at(source_dense, source, radius), self.at(target_dense, target, radius)
 
 
 def check_scales(scales) -> tuple[float, ...]:

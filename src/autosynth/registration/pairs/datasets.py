@@ -105,7 +105,7 @@ class BopPairDataset(_PairStream):
             if it.obj_id not in self._model_fpfh:
                 self._model_fpfh[it.obj_id] = self.features.tables(self.model_points[it.obj_id], radius)
             feats = (self.features.read(self._model_fpfh[it.obj_id], src).astype(np.float32),
-                     self.features.read(self.features.tables(it.observed, radius), tgt).astype(np.float32))
+                     self.features.at(it.observed, tgt, radius).astype(np.float32))
         return Pair(source=src, target=tgt, pose=np.array(it.pose, dtype=np.float64),
                     info={"scale": float(radius), "visible": int(len(it.observed)), "mesh_index": int(it.obj_id),
                           "scene_id": it.scene_id, "im_id": it.im_id, "gt_id": it.gt_id}, features=feats)
