@@ -52,7 +52,12 @@ def _worker(threads: int) -> None:
     """Serve commands on stdin, one JSON per line, answer one JSON line each."""
     import torch
 
-    torch.set_num_threads(threads)
+    try:  # the tree's own thread setting, with whatever else it does for a training process
+        from autosynth.device import set_threads
+
+        set_threads(threads)
+    except ImportError:
+        torch.set_num_threads(threads)
     state: dict = {}
     for line in sys.stdin:
         cmd = json.loads(line)
@@ -93,8 +98,9 @@ def _serve(cmd: dict, state: dict) -> dict:
 
         cfg = load_preset(cmd["preset"])
         spec = models.get_net("bpnet")
-        ncfg = models.net_config("bpnet", {**cfg["registration"]["bpnet"], "learned": "dgcnn"})
-        # the DGCNN step is what this benchmark times (`cpu`/`quick` train `learned: fpfh_metric`)
+        # the parent's section (`_dgcnn_section`), less the keys this tree predates
+        known = cfg["registration"]["bpnet"]
+        ncfg = models.net_config("bpnet", {k: v for k, v in cmd["bpnet"].items() if k in known})
         model = models.init_weights(spec.build(ncfg), 0)
         state.update(spec=spec, model=model, batches=torch.load(cmd["batches"]), i=0,
                      opt=torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=1e-4, foreach=True))
@@ -217,6 +223,16 @@ def _commit(package_dir: str) -> str:
     return head + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
 
 
+def _dgcnn_section(preset: str) -> dict:
+    """The preset's ``registration.bpnet`` with the DGCNN network of 1ee8098 (what this
+    benchmark times: `cpu` / `quick` now train ``learned: fpfh_metric``, whose step is
+    milliseconds) and its one-scale dense FPFH. A baseline tree that predates a key gets
+    the section without it (``context: true`` and one scale are what it always did)."""
+    from autosynth.config import load_preset
+
+    return {**load_preset(preset)["registration"]["bpnet"], "learned": "dgcnn", "fpfh_scales": [1.0]}
+
+
 def _make_pairs(preset: str, steps: int, path: str) -> None:
     """The benchmark's batches, made once with this tree's pair code (features included)."""
     import torch
@@ -230,7 +246,7 @@ def _make_pairs(preset: str, steps: int, path: str) -> None:
     cfg = load_preset(preset)
     reg = cfg["registration"]
     B = int(reg["train"]["batch_size"])
-    ncfg = models.net_config("bpnet", reg["bpnet"])
+    ncfg = models.net_config("bpnet", _dgcnn_section(preset))
     ds = PairDataset(_meshes(), PairConfig.from_config(reg["pairs"]), 0, features=models.dense_features_for(ncfg))
     items = [ds[i] for i in range(B * steps)]
     torch.save([{k: torch.stack([it[k] for it in items[s * B:(s + 1) * B]]) for k in BATCH_KEYS if k in items[0]}
@@ -265,13 +281,53 @@ def _ratio(base: list[float], new: list[float]) -> dict:
             "speedup_range_pairwise": [float(pairs[0]), float(pairs[-1])]}
 
 
+def _bpnet(args, workers: dict, t: Path, lim: dict, res: dict) -> None:
+    """The BPNet part: interleaved steps, FLOPs, agreement of loss, output and gradients."""
+    _make_pairs(args.bpnet_preset, args.steps + 1, str(t / "batches.pt"))
+    for k, w in workers.items():
+        w(op="bpnet_setup", preset=args.bpnet_preset, bpnet=_dgcnn_section(args.bpnet_preset), batches=str(t / "batches.pt"),
+          weights=str(t / "w0.pt") if k == "new" else None)
+    times: dict = {"base": [], "new": []}
+    losses: dict = {"base": [], "new": []}
+    for s in range(args.steps + 1):
+        order = ("base", "new") if s % 2 == 0 else ("new", "base")
+        for k in order:
+            r = workers[k](op="bpnet_step")
+            losses[k].append(r["loss"])
+            if s:
+                times[k].append(r["seconds"])
+    bp = _ratio(times["base"], times["new"])
+    # each tree's own count: a form may do less arithmetic for the same result
+    fl = {k: workers[k](op="bpnet_flops")["flops"] for k in workers}
+    bp["flops_per_step"], bp["flops_per_step_base"] = fl["new"], fl["base"]
+    bp["achieved_new"] = achieved(fl["new"], bp["new_s"], lim, args.threads)
+    bp["achieved_base"] = achieved(fl["base"], bp["base_s"], lim, args.threads)
+    bp["loss_curve_max_diff"] = float(np.max(np.abs(np.subtract(losses["base"], losses["new"]))))
+    dumps = {}
+    for dt in ("float32", "float64"):
+        for k in ("base", "new"):
+            workers[k](op="bpnet_dump", weights=str(t / "w0.pt"), dtype=dt, out=str(t / f"{k}_{dt}.pt"))
+        workers["new"](op="bpnet_dump", weights=str(t / "w0.pt"), dtype=dt, naive=True, out=str(t / f"ref_{dt}.pt"))
+        dumps[f"new_vs_base_{dt}"] = (str(t / f"new_{dt}.pt"), str(t / f"base_{dt}.pt"))
+        dumps[f"new_vs_reference_form_{dt}"] = (str(t / f"new_{dt}.pt"), str(t / f"ref_{dt}.pt"))
+    bp["agreement"] = _agreement(dumps)
+    res["bpnet"] = bp
+    print(f"BPNet step ({args.bpnet_preset}): base {bp['base_s']:.3f} s, new {bp['new_s']:.3f} s, "
+          f"{bp['speedup']:.2f}x (pairwise {bp['speedup_range_pairwise'][0]:.2f}-{bp['speedup_range_pairwise'][1]:.2f}); "
+          f"{bp['flops_per_step'] / 1e9:.2f} GFLOP (base {bp['flops_per_step_base'] / 1e9:.2f}): new "
+          f"{100 * bp['achieved_new']['fraction_of_limit']:.0f}%, base {100 * bp['achieved_base']['fraction_of_limit']:.0f}% "
+          "of the matmul rate", flush=True)
+    for key, a in bp["agreement"].items():
+        print(f"  {key}: loss {a['loss_diff']:.1e}, output {a['output_max_diff']:.1e}, grad rel {a['grad_max_rel_diff']:.1e}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--baseline", default=os.environ.get("AUTOSYNTH_BASELINE_SRC"),
                     help="src/ folder of the baseline tree (e.g. a git worktree of 1ee8098); default $AUTOSYNTH_BASELINE_SRC")
     ap.add_argument("--bpnet-preset", default="cpu")
     ap.add_argument("--surrogate-preset", default="quick")
-    ap.add_argument("--steps", type=int, default=8, help="timed BPNet steps per tree (after one warm-up)")
+    ap.add_argument("--steps", type=int, default=8, help="timed BPNet steps per tree (after one warm-up); 0: no BPNet part")
     ap.add_argument("--iterations", type=int, default=100, help="surrogate steps per timed train_surrogate call")
     ap.add_argument("--repeats", type=int, default=3, help="timed train_surrogate calls per tree")
     ap.add_argument("--trials", type=int, default=0, help="whole surrogate trials per tree")
@@ -300,43 +356,8 @@ def main(argv=None) -> int:
                    "new": Worker("new", str(ROOT / "src"), args.threads)}
         try:
             res["commits"] = {k: _commit(w(op="where")["autosynth"]) for k, w in workers.items()}
-            # BPNet
-            _make_pairs(args.bpnet_preset, args.steps + 1, str(t / "batches.pt"))
-            for k, w in workers.items():
-                w(op="bpnet_setup", preset=args.bpnet_preset, batches=str(t / "batches.pt"),
-                  weights=str(t / "w0.pt") if k == "new" else None)
-            times: dict = {"base": [], "new": []}
-            losses: dict = {"base": [], "new": []}
-            for s in range(args.steps + 1):
-                order = ("base", "new") if s % 2 == 0 else ("new", "base")
-                for k in order:
-                    r = workers[k](op="bpnet_step")
-                    losses[k].append(r["loss"])
-                    if s:
-                        times[k].append(r["seconds"])
-            bp = _ratio(times["base"], times["new"])
-            # each tree's own count: a form may do less arithmetic for the same result
-            fl = {k: workers[k](op="bpnet_flops")["flops"] for k in workers}
-            bp["flops_per_step"], bp["flops_per_step_base"] = fl["new"], fl["base"]
-            bp["achieved_new"] = achieved(fl["new"], bp["new_s"], lim, args.threads)
-            bp["achieved_base"] = achieved(fl["base"], bp["base_s"], lim, args.threads)
-            bp["loss_curve_max_diff"] = float(np.max(np.abs(np.subtract(losses["base"], losses["new"]))))
-            dumps = {}
-            for dt in ("float32", "float64"):
-                for k in ("base", "new"):
-                    workers[k](op="bpnet_dump", weights=str(t / "w0.pt"), dtype=dt, out=str(t / f"{k}_{dt}.pt"))
-                workers["new"](op="bpnet_dump", weights=str(t / "w0.pt"), dtype=dt, naive=True, out=str(t / f"ref_{dt}.pt"))
-                dumps[f"new_vs_base_{dt}"] = (str(t / f"new_{dt}.pt"), str(t / f"base_{dt}.pt"))
-                dumps[f"new_vs_reference_form_{dt}"] = (str(t / f"new_{dt}.pt"), str(t / f"ref_{dt}.pt"))
-            bp["agreement"] = _agreement(dumps)
-            res["bpnet"] = bp
-            print(f"BPNet step ({args.bpnet_preset}): base {bp['base_s']:.3f} s, new {bp['new_s']:.3f} s, "
-                  f"{bp['speedup']:.2f}x (pairwise {bp['speedup_range_pairwise'][0]:.2f}-{bp['speedup_range_pairwise'][1]:.2f}); "
-                  f"{bp['flops_per_step'] / 1e9:.2f} GFLOP (base {bp['flops_per_step_base'] / 1e9:.2f}): new "
-                  f"{100 * bp['achieved_new']['fraction_of_limit']:.0f}%, base {100 * bp['achieved_base']['fraction_of_limit']:.0f}% "
-                  "of the matmul rate", flush=True)
-            for key, a in bp["agreement"].items():
-                print(f"  {key}: loss {a['loss_diff']:.1e}, output {a['output_max_diff']:.1e}, grad rel {a['grad_max_rel_diff']:.1e}")
+            if args.steps:
+                _bpnet(args, workers, t, lim, res)
             # surrogate
             from autosynth import seeding
             from autosynth.config import load_preset

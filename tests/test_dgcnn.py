@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -184,3 +185,64 @@ def test_select_k_smallest_nan_rows_stay_in_range():
     select_k_smallest(d, 5, out)
     assert ((out >= 0) & (out < 64)).all()
     assert np.array_equal(out[2], np.argsort(np.where(np.isnan(d[2]), np.inf, d[2]), kind="stable")[:5])
+
+
+def test_neighbor_max_sum_cpu_ties_go_to_the_first_neighbour():
+    """Rows of p repeated, so that maxima tie: the CPU form sends the max's gradient to the
+    first neighbour slot attaining it (as ``max(dim)`` picks one index), worked in loops."""
+    rng = np.random.default_rng(5)
+    base = rng.standard_normal((6, 4))
+    p_np = base[rng.integers(0, 6, size=20)]  # 20 rows drawn from 6: many exact ties
+    idx_np = np.stack([rng.choice(20, 5, replace=False) for _ in range(20)])
+    p = torch.from_numpy(p_np)[None].requires_grad_()
+    idx = torch.from_numpy(idx_np)[None]
+    g_max = rng.standard_normal((20, 4))
+    g_sum = rng.standard_normal((20, 4))
+    pmax, psum = neighbor_max_sum(p, idx, impl="cpu")
+    (gp,) = torch.autograd.grad((pmax[0] * torch.from_numpy(g_max)).sum() + (psum[0] * torch.from_numpy(g_sum)).sum(), p)
+    want_max = np.empty((20, 4))
+    want_grad = np.zeros((20, 4))
+    ties = 0
+    for i in range(20):
+        for c in range(4):
+            vals = p_np[idx_np[i], c]
+            first = int(np.argmax(vals))  # numpy: the first slot attaining the max
+            ties += int((vals == vals.max()).sum() > 1)
+            want_max[i, c] = vals[first]
+            want_grad[idx_np[i, first], c] += g_max[i, c]
+            for t in range(5):
+                want_grad[idx_np[i, t], c] += g_sum[i, c]
+    assert ties > 10  # the case this test is about
+    np.testing.assert_array_equal(pmax[0].detach().numpy(), want_max)
+    np.testing.assert_allclose(psum[0].detach().numpy(), p_np[idx_np].sum(axis=1), rtol=1e-12)
+    np.testing.assert_allclose(gp[0].numpy(), want_grad, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_max_mean_pool_cpu_backward_is_torchs_to_the_last_bit(dtype):
+    """The compiled backward of the global max + mean pooling gives autograd's gradient
+    of ``cat([f.amax(1), f.mean(1)], 1)`` bitwise, ties (split evenly, as ``amax`` does)
+    included; the forward is torch's own."""
+    from autosynth.nn.dgcnn import max_mean_pool
+
+    g = torch.Generator().manual_seed(3)
+    for trial in range(10):
+        f0 = torch.randn(3, 37, 9, generator=g, dtype=dtype)
+        f0[1, 5] = f0[1, 7]  # a repeated point: its features tie everywhere
+        f0[2, :, 3] = 0.5  # a constant channel: all 37 points tie
+        f0 = torch.nn.functional.leaky_relu(f0, 0.2) * (1.0 + trial)
+        w = torch.randn(3, 18, generator=g, dtype=dtype)
+        outs = []
+        for impl in ("torch", "cpu"):
+            f = f0.clone().requires_grad_(True)
+            y = max_mean_pool(f, impl)
+            (gf,) = torch.autograd.grad((y * w).sum(), f)
+            outs.append((y.detach(), gf))
+        assert torch.equal(outs[0][0], outs[1][0])
+        assert torch.equal(outs[0][1], outs[1][1])
+    # the constant channel: every point gets 1/37 of the max's gradient plus the mean's share
+    torch.testing.assert_close(outs[1][1][2, :, 3], (w[2, 3] / 37 + w[2, 12] / 37).expand(37))
+    with pytest.raises(ValueError):
+        max_mean_pool(f0, impl="gpu")
+    with pytest.raises(ValueError):
+        max_mean_pool(f0.to(torch.float16), impl="cpu")

@@ -111,3 +111,29 @@ def test_training_rejects_bad_data():
     bad[1, 2, 0] = np.nan
     with pytest.raises(InputError):
         train_surrogate(m, bad, iterations=1, batch_size=2, lr=1e-3, seed=0)
+
+
+def test_cached_input_graph_trains_bitwise_as_searching_every_batch(monkeypatch):
+    """`train_surrogate` computes the first kNN graph of every training cloud once and
+    hands each batch its rows; the trained weights equal those of a run that searches the
+    graph of every batch again (`fitness.GRAPH_CACHE_ELEMS` = 0), to the last bit."""
+    import autosynth.fitness as fitness
+
+    data = generate_points(Policy.from_labels("2,1,1,1,1,1,2,2,2,1,1"), 12, SMALL["points"], 3)
+    runs = []
+    for limit in (fitness.GRAPH_CACHE_ELEMS, 0):
+        monkeypatch.setattr(fitness, "GRAPH_CACHE_ELEMS", limit)
+        m = _model(seed=4)
+        train_surrogate(m, data, iterations=12, batch_size=4, lr=1e-3, seed=2)
+        runs.append(m.state_dict())
+    assert all(torch.equal(runs[0][k], runs[1][k]) for k in runs[1])
+    # and the graph handed to forward is the one forward computes itself
+    m = _model(seed=4)
+    x = torch.from_numpy(np.asarray(data[:5], dtype=np.float32))
+    graphs = m.input_graphs(x)
+    assert graphs.shape == (5, SMALL["points"], SMALL["k"])
+    assert torch.equal(m(x, graphs), m(x))
+    with pytest.raises(ValueError):  # a graph of the wrong shape is refused, not silently read
+        m(x, graphs[:, :, :3])
+    m.set_naive(True, public_knn=True)  # the public code's kNN: benchmarks time it per step
+    assert m.input_graphs(x) is None

@@ -33,13 +33,49 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
+#: glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+#: blocks below this come from the heap and stay there when freed (glibc's ceiling is 32 MiB)
+MMAP_THRESHOLD = 32 << 20
+_allocator_tuned: bool | None = None
+
+
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed blocks of up to ``MMAP_THRESHOLD`` for reuse instead
+    of returning them to the kernel. A training step allocates and frees its tensors every
+    step (a surrogate step: ~300 blocks of up to 1 MB); with glibc's defaults many of
+    them are fresh mappings, and every page of a fresh mapping costs a page fault and
+    zeroing on first touch (290-420 faults and 0.6-1.2 ms of kernel time per `quick`
+    surrogate step here, ~2 faults after this; docs/results.md "Speed"). Numbers do not
+    change: torch aligns its blocks to 64 bytes either way. The process keeps its peak
+    heap instead of shrinking after it. Once per process; False (and nothing done) where
+    the C library is not glibc."""
+    global _allocator_tuned
+    if _allocator_tuned is None:
+        _allocator_tuned = False
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None)
+            mallopt = getattr(libc, "mallopt", None)
+            if mallopt is not None and hasattr(libc, "gnu_get_libc_version"):
+                _allocator_tuned = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and \
+                    bool(mallopt(_M_TRIM_THRESHOLD, 1 << 30))
+        except OSError:  # pragma: no cover - no C library to load
+            pass
+    return _allocator_tuned
+
+
 def set_threads(threads: int | None = 0) -> int:
     """Set torch's intra-op thread count. 0/None = all cores of this process's CPU set.
 
     Returns the count in force. Called once per process (trial workers set 1 each when
-    several run side by side, so they do not oversubscribe the cores).
+    several run side by side, so they do not oversubscribe the cores). Also keeps freed
+    memory for reuse (`keep_freed_memory`): every process that trains calls this first.
     """
     import torch
+
+    keep_freed_memory()
 
     threads = max(1, int(threads or available_cores()))
     if torch.get_num_threads() != threads:

@@ -230,12 +230,14 @@ def _train_steps(model, opt, x_all, batches: _Batches, steps: range, iterations:
 
     curve: list[dict[str, float]] = []
     window: list[float] = []
+    graphs = _input_graphs(model, x_all)
     for it in steps:
         if rate is not None:
             for group in opt.param_groups:
                 group["lr"] = rate(it)
-        batch = x_all[torch.from_numpy(batches.take()).to(device)]
-        loss = chamfer(model(batch), batch).mean()
+        sel = torch.from_numpy(batches.take()).to(device)
+        batch = x_all[sel]
+        loss = chamfer(model(batch) if graphs is None else model(batch, graphs[sel]), batch).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -254,6 +256,23 @@ def _train_steps(model, opt, x_all, batches: _Batches, steps: range, iterations:
             on_score(it, model)
             model.train()
     return curve
+
+
+#: most neighbour indices `_input_graphs` keeps (256 MB of int64); the paper preset's D_syn
+#: (1024 clouds x 1024 points x k 20) is 21M
+GRAPH_CACHE_ELEMS = 1 << 25
+
+
+def _input_graphs(model, x_all):
+    """The first kNN graph of every training cloud, computed once for a run of steps
+    (`SurrogateAE.input_graphs`), or None: a model without it, or where the model declines
+    (see there), or more than ``GRAPH_CACHE_ELEMS`` indices. Each batch then reads its rows
+    instead of searching again: the same indices, so the same training to the last bit."""
+    make = getattr(model, "input_graphs", None)
+    spec = getattr(model, "spec", None)
+    if make is None or spec is None or x_all.shape[0] * x_all.shape[1] * int(spec.k) > GRAPH_CACHE_ELEMS:
+        return None
+    return make(x_all)
 
 
 def evaluate_chamfer(model, data: np.ndarray, batch_size: int = 25, device: str = "cpu") -> np.ndarray:

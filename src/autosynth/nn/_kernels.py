@@ -7,9 +7,9 @@ Two loops that PyTorch only offers as several full passes over a (rows, k, F) te
   only when the entry beats the current k-th best, so about N + k ln(N/k) k operations
   per row instead of ``torch.topk``'s partial sort.
 * `neighbor_max_sum_forward` / `neighbor_max_sum_backward`: per point i and channel f,
-  the max and the sum of p[j, f] over i's k neighbours j, the source row of the max, and
-  the backward that sends the max's gradient to that row and the sum's gradient to every
-  neighbour. No (rows, k, F) tensor is formed.
+  the max and the sum of p[j, f] over i's k neighbours j, the neighbour slot of the max,
+  and the backward that sends the max's gradient to that neighbour and the sum's gradient
+  to every neighbour. No (rows, k, F) tensor is formed.
 
 * `nearest_brute` / `knn_brute`: nearest neighbours (both ways, Chamfer) and k nearest
   neighbours (kNN graph) of small 3-D clouds by exhaustive search in float64, the same
@@ -104,40 +104,49 @@ def select_k_smallest(d: np.ndarray, k: int, out: np.ndarray) -> None:
 
 @njit(cache=True, nogil=True)
 def neighbor_max_sum_forward(p: np.ndarray, nbr: np.ndarray, pmax: np.ndarray, psum: np.ndarray,
-                             src: np.ndarray) -> None:
-    """p (M, F); nbr (R, k) row indices into p -> pmax, psum (R, F), src (R, F) argmax rows."""
+                             arg: np.ndarray) -> None:
+    """p (M, F); nbr (R, k) row indices into p -> pmax, psum (R, F) and arg (R, F) int32:
+    the neighbour slot t of the max (its row is ``nbr[i, arg[i, c]]``; ties: the first).
+
+    The max and the slot are updated by selects, not a branch, so the channel loop
+    vectorises (2x a branch that also wrote the int64 row); the sums run in slot order."""
     rows, k = nbr.shape
     f = p.shape[1]
     for i in range(rows):
-        j0 = nbr[i, 0]
+        mx = pmax[i]
+        sm = psum[i]
+        ar = arg[i]
+        p0 = p[nbr[i, 0]]
         for c in range(f):
-            v = p[j0, c]
-            pmax[i, c] = v
-            psum[i, c] = v
-            src[i, c] = j0
+            v = p0[c]
+            mx[c] = v
+            sm[c] = v
+            ar[c] = 0
         for t in range(1, k):
-            j = nbr[i, t]
+            pj = p[nbr[i, t]]
             for c in range(f):
-                v = p[j, c]
-                psum[i, c] += v
-                if v > pmax[i, c]:
-                    pmax[i, c] = v
-                    src[i, c] = j
+                v = pj[c]
+                sm[c] += v
+                up = v > mx[c]
+                mx[c] = v if up else mx[c]
+                ar[c] = t if up else ar[c]
 
 
 @njit(cache=True, nogil=True)
-def neighbor_max_sum_backward(g_max: np.ndarray, g_sum: np.ndarray, nbr: np.ndarray, src: np.ndarray,
+def neighbor_max_sum_backward(g_max: np.ndarray, g_sum: np.ndarray, nbr: np.ndarray, arg: np.ndarray,
                               grad_p: np.ndarray) -> None:
-    """grad_p (M, F) += max gradient at src rows + sum gradient at every neighbour row."""
+    """grad_p (M, F) += the sum gradient at every neighbour row, then the max gradient at
+    the max's row (``nbr[i, arg[i, c]]``), row i by row i."""
     rows, k = nbr.shape
     f = grad_p.shape[1]
     for i in range(rows):
+        gs = g_sum[i]
         for t in range(k):
-            j = nbr[i, t]
+            gp = grad_p[nbr[i, t]]
             for c in range(f):
-                grad_p[j, c] += g_sum[i, c]
+                gp[c] += gs[c]
         for c in range(f):
-            grad_p[src[i, c], c] += g_max[i, c]
+            grad_p[nbr[i, arg[i, c]], c] += g_max[i, c]
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -323,3 +332,36 @@ def moments_absmax(z: np.ndarray, s1: np.ndarray, s2: np.ndarray, amax: np.ndarr
                         at = i * c + ch
         amax[bi] = best
         aidx[bi] = at
+
+
+@njit(cache=True, nogil=True)
+def max_mean_pool_backward(f: np.ndarray, fmax: np.ndarray, g_max: np.ndarray, g_mean: np.ndarray,
+                           out: np.ndarray) -> None:
+    """Gradient of ``cat([f.amax(1), f.mean(1)], 1)`` for f (B, N, C), in one pass, with
+    torch's arithmetic: the mean's share ``g_mean / N`` everywhere, plus the max's share
+    ``g_max / count`` where f equals its max (``count``: how many points do, torch's
+    even split of ties). fmax, g_max, g_mean (B, C), the last two overwritten by the
+    shares; out (B, N, C). A NaN in f gets the mean's share only (torch: the same)."""
+    b, n, c = f.shape
+    # N and the counts in f's dtype, so that every division rounds as torch's does
+    count = np.zeros(c, dtype=f.dtype)
+    size = np.zeros(1, dtype=f.dtype)
+    size[0] = n
+    for bi in range(b):
+        mx = fmax[bi]
+        gm = g_mean[bi]
+        gx = g_max[bi]
+        count[:] = 0
+        for i in range(n):
+            fr = f[bi, i]
+            for ch in range(c):
+                count[ch] += 1 if fr[ch] == mx[ch] else 0
+        for ch in range(c):  # the rows hold the two shares now
+            gm[ch] = gm[ch] / size[0]
+            gx[ch] = gx[ch] / count[ch] if count[ch] > 0 else gx[ch]
+        for i in range(n):
+            fr = f[bi, i]
+            o = out[bi, i]
+            for ch in range(c):
+                o[ch] = gm[ch] + gx[ch] if fr[ch] == mx[ch] else gm[ch]
+

@@ -302,9 +302,9 @@ class _NeighborMaxSumCPU(torch.autograd.Function):
         pn = p.detach().reshape(b * n, f).numpy()
         pmax = np.empty((b * n, f), dtype=pn.dtype)
         psum = np.empty((b * n, f), dtype=pn.dtype)
-        src = np.empty((b * n, f), dtype=np.int64)
-        _kernels.neighbor_max_sum_forward(pn, nbr, pmax, psum, src)
-        ctx.nbr, ctx.src, ctx.shape, ctx.np_dtype = nbr, src, (b, n, f), pn.dtype
+        arg = np.empty((b * n, f), dtype=np.int32)
+        _kernels.neighbor_max_sum_forward(pn, nbr, pmax, psum, arg)
+        ctx.nbr, ctx.arg, ctx.shape, ctx.np_dtype = nbr, arg, (b, n, f), pn.dtype
         return torch.from_numpy(pmax).view(b, n, f), torch.from_numpy(psum).view(b, n, f)
 
     @staticmethod
@@ -318,7 +318,7 @@ class _NeighborMaxSumCPU(torch.autograd.Function):
         grad_p = np.zeros((b * n, f), dtype=ctx.np_dtype)
         _kernels.neighbor_max_sum_backward(g_max.detach().reshape(b * n, f).contiguous().numpy(),
                                            g_sum.detach().reshape(b * n, f).contiguous().numpy(),
-                                           ctx.nbr, ctx.src, grad_p)
+                                           ctx.nbr, ctx.arg, grad_p)
         return torch.from_numpy(grad_p).view(b, n, f), None
 
 
@@ -338,6 +338,46 @@ def neighbor_max_sum(p: torch.Tensor, idx: torch.Tensor, impl: str = "auto") -> 
     if impl == "cpu" or (impl == "auto" and cpu_ok):
         return _NeighborMaxSumCPU.apply(p, idx)
     return _NeighborMaxSumTorch.apply(p, idx)
+
+
+class _MaxMeanPoolCPU(torch.autograd.Function):
+    """``cat([f.amax(1), f.mean(1)], 1)`` with torch's forward and a one-pass compiled
+    backward (`autosynth.nn._kernels.max_mean_pool_backward`) giving torch's gradient to
+    the last bit, ties split as ``amax`` splits them; torch's own backward makes five
+    (B, N, C) passes (mask, two products, a quotient, a sum)."""
+
+    @staticmethod
+    def forward(ctx, f):
+        fmax = f.amax(dim=1)
+        ctx.save_for_backward(f, fmax)
+        return torch.cat([fmax, f.mean(dim=1)], dim=1)
+
+    @staticmethod
+    def backward(ctx, g):
+        from . import _kernels  # lazy: loads numba
+
+        f, fmax = ctx.saved_tensors
+        c = f.shape[2]
+        out = torch.empty_like(f, memory_format=torch.contiguous_format)
+        _kernels.max_mean_pool_backward(f.detach().contiguous().numpy(), fmax.detach().contiguous().numpy(),
+                                        g[:, :c].contiguous().numpy().copy(), g[:, c:].contiguous().numpy().copy(),
+                                        out.numpy())
+        return out
+
+
+def max_mean_pool(f: torch.Tensor, impl: str = "auto") -> torch.Tensor:
+    """Global max and mean pooling of per-point features f (B, N, C) -> (B, 2C):
+    ``cat([f.amax(1), f.mean(1)], 1)``. ``impl``: ``auto`` (the compiled backward for
+    float32/float64 CPU tensors, else torch), ``cpu`` or ``torch``; the same values and
+    gradients either way (tests/test_dgcnn.py compares them bitwise)."""
+    if impl not in ("auto", "cpu", "torch"):
+        raise ValueError(f"unknown max_mean_pool impl {impl!r}; valid: auto, cpu, torch")
+    cpu_ok = _compiled_ok(f)
+    if impl == "cpu" and not cpu_ok:
+        raise ValueError(f"impl='cpu' needs a float32/float64 CPU tensor, got {f.dtype} on {f.device}")
+    if impl == "cpu" or (impl == "auto" and cpu_ok):
+        return _MaxMeanPoolCPU.apply(f)
+    return torch.cat([f.amax(dim=1), f.mean(dim=1)], dim=1)
 
 
 def _edge_stats(p: torch.Tensor, q: torch.Tensor, psum: torch.Tensor, idx: torch.Tensor):
@@ -432,8 +472,19 @@ class DGCNN(nn.Module):
     def _knn(self, h: torch.Tensor) -> torch.Tensor:
         return knn_public(h, self.k) if getattr(self, "public_knn", False) else knn(h, self.k)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        idx = self._knn(x)
+    def input_graph(self, x: torch.Tensor) -> torch.Tensor:
+        """The kNN graph of the input points x (B, N, C): (B, N, k), what `forward`
+        computes first. Each item's graph depends on that item alone, so a fixed set of
+        clouds can have its graphs computed once and passed to `forward` (``graph``)."""
+        return self._knn(x)
+
+    def forward(self, x: torch.Tensor, graph: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, N, C) -> (B, N, embedding); ``graph``: `input_graph` (x) when known."""
+        if graph is None:
+            idx = self._knn(x)
+        else:
+            check_shape(graph, f"{x.shape[0]} {x.shape[1]} {self.k}", "DGCNN input graph")
+            idx = graph
         feats = []
         h = x
         for i, conv in enumerate(self.convs):

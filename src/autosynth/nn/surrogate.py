@@ -19,7 +19,7 @@ from torch import nn
 
 from ..array_checks import ShapeError, check_shape
 from ..errors import InputError
-from .dgcnn import DGCNN
+from .dgcnn import DGCNN, max_mean_pool
 
 
 @dataclass(frozen=True)
@@ -100,21 +100,32 @@ class SurrogateAE(nn.Module):
         ``public_knn`` also builds the kNN graphs as the public code does."""
         self.encoder.set_naive(naive, public_knn=public_knn)
 
-    def encode(self, x: torch.Tensor) -> torch.Tensor:
-        """x (B, N, 3) -> latent codes (B, latent)."""
+    def input_graphs(self, x: torch.Tensor) -> torch.Tensor | None:
+        """The encoder's first kNN graph of every cloud x (B, N, 3), to pass to `forward`
+        as ``graph`` when the same clouds come back (a trial's D_syn: 512 clouds drawn
+        8000 times); bitwise what `forward` computes itself. None where that would not
+        hold: off the CPU (batched GPU products may round by batch), and with the public
+        code's kNN (`set_naive`, ``public_knn``), which the benchmarks time per step."""
+        if x.device.type != "cpu" or getattr(self.encoder, "public_knn", False):
+            return None
+        check_shape(x, "B N 3", "surrogate input x")
+        return self.encoder.input_graph(x)
+
+    def encode(self, x: torch.Tensor, graph: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, N, 3) -> latent codes (B, latent); ``graph``: `input_graphs` (x) or None."""
         n = check_shape(x, "B N 3", "surrogate input x")["N"]
         if n < self.spec.k:
             raise ShapeError(f"surrogate input x: needs at least k={self.spec.k} points, got {n}")
-        f = self.encoder(x)  # (B, N, E)
-        pooled = torch.cat([f.amax(dim=1), f.mean(dim=1)], dim=1)
+        f = self.encoder(x, graph)  # (B, N, E)
+        pooled = max_mean_pool(f, "torch" if self.encoder.convs[0].naive else "auto")  # (B, 2E)
         return self.to_latent(pooled)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """latent codes (B, latent) -> clouds (B, points, 3)."""
         return self.decoder(z).view(z.shape[0], self.spec.points, 3)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.decode(self.encode(x))
+    def forward(self, x: torch.Tensor, graph: torch.Tensor | None = None) -> torch.Tensor:
+        return self.decode(self.encode(x, graph))
 
 
 def build_surrogate(section: Mapping[str, Any], naive: bool = False) -> SurrogateAE:
