@@ -137,6 +137,42 @@ def test_registrar_with_dense_features_recovers_an_arbitrary_pose_of_a_real_scan
     assert "features" in res.timings
 
 
+def test_registrar_keeps_the_source_work_and_gives_the_same_poses(tmp_path, data_dir, monkeypatch):
+    """The registrar computes a source cloud's dense FPFH tables once (an evaluation
+    registers every instance of an object from the same model points): a second target
+    with the same source reuses them, and every pose equals that of a registrar that
+    computes everything again; a different source (by content) gets its own."""
+    from autosynth.geometry.meshio import load_object
+
+    obj = load_object(data_dir / "bop_lmo" / "models" / "obj_000005.ply", normalise=False)
+    import trimesh
+
+    pts = np.asarray(trimesh.sample.sample_surface(obj.mesh, 3000, seed=1)[0]) / 1000.0
+    rng = np.random.default_rng(2)
+    source = pts[rng.choice(len(pts), 800, replace=False)]
+    targets = []
+    for rv in ([0.3, 2.0, 0.5], [1.5, -0.4, 0.9]):
+        R = Rotation.from_rotvec(rv).as_matrix()
+        targets.append(pts[rng.choice(len(pts), 600, replace=False)] @ R.T + np.array([0.0, 0.1, 0.7]))
+    cfg = models.net_config("bpnet", {"features": "fpfh_dense", "learned": "fpfh_metric", "fpfh_scales": [1.0, 2.0],
+                                      "pose": "ransac", "icp_refine": True})
+    net = models.init_weights(bpnet.build(cfg), 0)
+    ck = tmp_path / "net.pt"
+    models.save_checkpoint(ck, net="bpnet", net_cfg=cfg, pair_cfg={"source_points": 256, "target_points": 192, "voxel": 0.08},
+                           model=net)
+    calls = []
+    real = models.DenseFeatures.tables
+    monkeypatch.setattr(models.DenseFeatures, "tables", lambda self, dense, radius: calls.append(len(dense)) or real(self, dense, radius))
+    kept = models.load_registrar(ck, expect="bpnet", device="cpu")
+    poses = [kept.register(source, tg).pose for tg in targets]
+    assert calls == [len(source), len(targets[0]), len(targets[1])]  # the source once, each target once
+    for tg, pose in zip(targets, poses):
+        fresh = models.load_registrar(ck, expect="bpnet", device="cpu")
+        np.testing.assert_array_equal(fresh.register(source, tg).pose, pose)
+    other = source[::-1].copy()  # the same points in another order: another cloud, another entry
+    kept.register(other, targets[0])
+    assert calls.count(len(source)) == 1 + 2 + 1  # kept, the two fresh registrars, the reordered cloud
+
 
 def test_context_false_drops_the_attention_and_keeps_the_untrained_scores():
     """``context: false``: no transformer (fewer parameters, none of its weights in the

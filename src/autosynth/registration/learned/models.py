@@ -17,7 +17,9 @@ The jobs live in modules of their own, and every name is also importable from he
 
 from __future__ import annotations
 
+import hashlib
 import os
+from collections import OrderedDict
 from typing import Any
 
 import numpy as np
@@ -61,9 +63,16 @@ class LearnedRegistrar:
     (Open3D) on the input clouds (thinned with half the network's voxel when they are
     much denser than the network's sizes) with a correspondence distance of
     ``icp_distance`` times the source radius.
+
+    What depends on the source cloud alone (its dense FPFH tables, its ICP thinning) is
+    kept for the last ``SOURCE_CACHE`` distinct source clouds (by content): an evaluation
+    registers every instance of an object from the same model points. The results are
+    those of computing them again (the same functions on the same points).
     """
 
     min_points = 8
+    #: source clouds whose per-source work is kept
+    SOURCE_CACHE = 32
 
     def __init__(self, spec: NetSpec, model, ckpt: dict, device: str = "cpu", refine: bool | None = None,
                  icp_distance: float | None = None):
@@ -77,6 +86,20 @@ class LearnedRegistrar:
         self.refine = bool(cfg.get("icp_refine", False)) if refine is None else bool(refine)
         self.icp_distance = float(cfg.get("icp_distance", 0.1)) if icp_distance is None else float(icp_distance)
         self.dense = dense_features_for(cfg)  # features: fpfh_dense reads FPFH off the input clouds
+        self._sources: OrderedDict = OrderedDict()
+
+    def _source_work(self, src: np.ndarray, radius: float) -> dict:
+        """The cache entry of one source cloud at one radius (filled as the parts are needed)."""
+        key = (hashlib.blake2b(np.ascontiguousarray(src).tobytes(), digest_size=16).digest(),
+               src.shape, src.dtype.str, float(radius))
+        entry = self._sources.get(key)
+        if entry is None:
+            entry = self._sources[key] = {}
+            while len(self._sources) > self.SOURCE_CACHE:
+                self._sources.popitem(last=False)
+        else:
+            self._sources.move_to_end(key)
+        return entry
 
     def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
         import torch
@@ -89,9 +112,12 @@ class LearnedRegistrar:
         if not radius > 0:
             raise InputError("source points all coincide: no shape to register")
         feats = None
+        work = self._source_work(src, radius)
         if self.dense is not None:
             with timer("features"):
-                fs, ft = self.dense(src, tgt, s, t, radius)
+                if "tables" not in work:
+                    work["tables"] = self.dense.tables(src, radius)
+                fs, ft = self.dense.read(work["tables"], s), self.dense.at(tgt, t, radius)
                 feats = (torch.from_numpy(fs)[None].to(self.device), torch.from_numpy(ft)[None].to(self.device))
         with timer("network"):
             st = torch.from_numpy(s)[None].to(self.device)
@@ -107,7 +133,9 @@ class LearnedRegistrar:
                 # on the input clouds (voxel-thinned to the network's density when denser), not
                 # on the network's subsample: the refinement is what sets the final accuracy
                 v = self.voxel * radius
-                s_f = voxel_downsample(src, 0.5 * v) if v > 0 and len(src) > 4 * self.n_src else src
+                if "icp_source" not in work:
+                    work["icp_source"] = voxel_downsample(src, 0.5 * v) if v > 0 and len(src) > 4 * self.n_src else src
+                s_f = work["icp_source"]
                 t_f = voxel_downsample(tgt, 0.5 * v) if v > 0 and len(tgt) > 4 * self.n_tgt else tgt
                 pose = icp(s_f, t_f, pose, self.icp_distance * radius).pose
         return RegistrationResult.timed(timer, pose=pose, score=float(conf[0]), failed=failed or float(conf[0]) <= 0.0, info=info)
