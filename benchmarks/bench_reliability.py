@@ -30,6 +30,11 @@ Intervals: F-distribution intervals for the ICCs (Shrout & Fleiss 1979, McGraw &
     python benchmarks/bench_reliability.py --fidelity      # the same statistics of bench_fidelity.json
     python benchmarks/bench_reliability.py --agreement 4000 --policy-seed S   # quick vs a 4x budget (+ .png)
     python benchmarks/bench_reliability.py --plot-agreement benchmarks/results/bench_reliability_agreement.json
+    python benchmarks/bench_reliability.py --seeds 8 --repeats 2,4 --report   # + the mean of r trainings per policy
+
+``--repeats r,...``: what ``fitness.repeats: r`` (the mean of r independent trainings)
+would give, read from the same trials: the seeds split at random into groups of r, each
+group's mean a replicate (`repeats_splits`; needs >= 2r seeds).
 
 ``--agreement LONG``: for each policy and seed one trial at the preset's budget T and one at
 LONG iterations (both with the preset's fitness, ``--set`` applied; LONG's tail points are
@@ -117,10 +122,9 @@ def run_one(labels: str, seed: int, args) -> dict:
     from autosynth.fitness import run_trial
 
     # raw scores: tail and crn off whatever the preset says (tail@T is computed from them)
-    sets = ["threads=1", "device=cpu", f"fitness.ema={args.ema}", "fitness.tail=1", "fitness.crn=false"]
-    if args.iterations:
+    sets = ["threads=1", "device=cpu", f"fitness.ema={args.ema}", "fitness.tail=1", "fitness.crn=false", *args.set]
+    if args.iterations:  # after --set: --agreement's long budget must win over a --set fitness.iterations (the quick one)
         sets.append(f"fitness.iterations={args.iterations}")
-    sets += list(args.set)
     cfg = load_preset(args.preset, sets)
     t0 = time.perf_counter()
     r = run_trial(labels, None, cfg, seed, score_at=args.score_at)
@@ -277,6 +281,39 @@ def _limit() -> dict:
     return matmul_reference()
 
 
+def repeats_splits(x: np.ndarray, r: int, draws: int = 200, boot: int = 300, seed: int = 0) -> dict:
+    """Reliability of the mean of ``r`` independent trainings per policy (``fitness.repeats:
+    r``) from x (policies, seeds): the seeds split at random into groups of r (``draws``
+    splits), each group's mean a replicate; ICC(1) of the replicates and the Spearman
+    between two replicates (mean over group pairs and splits); percentile bootstrap over
+    policies for the Spearman (``boot`` draws of 20 splits each)."""
+    import itertools
+
+    from autosynth import reliability as rel
+
+    rng = np.random.default_rng(seed)
+
+    def stats(m: np.ndarray, n: int, with_icc: bool) -> tuple[float, float]:
+        g = m.shape[1] // r
+        iccs, rhos = [], []
+        for _ in range(n):
+            groups = rng.permutation(m.shape[1])[: g * r].reshape(g, r)
+            reps = np.stack([m[:, grp].mean(axis=1) for grp in groups], axis=1)
+            if with_icc:
+                iccs.append(rel.icc1(reps)["icc"])
+            rhos.append(np.mean([rel.spearman(reps[:, a], reps[:, b]) for a, b in itertools.combinations(range(g), 2)]))
+        return float(np.mean(iccs)) if with_icc else float("nan"), float(np.mean(rhos))
+
+    icc, rho = stats(x, draws, True)
+    vals = []
+    for _ in range(boot):
+        idx = rng.integers(0, len(x), len(x))
+        if len(set(idx.tolist())) >= 3:
+            vals.append(stats(x[idx], 20, False)[1])
+    return {"repeats": r, "icc1": icc, "spearman": rho, "spearman_ci95": [float(v) for v in np.percentile(vals, [2.5, 97.5])],
+            "splits": draws}
+
+
 def summarise(matrix: dict[str, np.ndarray], names: list[str], boot: int, seed: int) -> dict:
     from autosynth import reliability as rel
 
@@ -359,6 +396,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ema", type=float, default=0.995)
     ap.add_argument("--score-at", type=lambda s: [int(v) for v in s.split(",")], default=[250, 500, 600, 700, 800, 900])
     ap.add_argument("--tail", type=int, default=5, help="score points averaged by tail@T")
+    ap.add_argument("--repeats", type=lambda v: [int(x) for x in v.split(",")], default=[],
+                    help="also the mean of r trainings per policy, e.g. 2,4 (needs >= 2r seeds; from the same trials)")
     ap.add_argument("--boot", type=int, default=4000)
     ap.add_argument("--budget-s", type=float, default=0, help="stop starting trials after this many seconds (0 = none)")
     ap.add_argument("--cache", default=str(ROOT / "runs" / "bench_reliability"))
@@ -428,12 +467,24 @@ def main(argv=None) -> int:
             for t in [*args.score_at, max(int(k) for k in recs[(names[0], seeds[0])]["seconds_at"])]}
     print(table(summary))
     print("seconds to reach T (mean over trials, scoring on the way excluded):", {k: round(v, 1) for k, v in secs.items()})
+    splits = {}
+    for r in args.repeats:  # the mean of r trainings (fitness.repeats: r), every way of grouping the seeds
+        if len(seeds) // r < 2:
+            continue
+        for e in order:
+            if e.startswith("tail@") or e == f"last@{top}":
+                res = repeats_splits(matrix[e], r, boot=min(args.boot, 200))
+                res["seconds"] = r * secs[e.split("@")[1]]
+                splits[f"r{r} {e}"] = res
+                print(f"fitness.repeats {r}, {e}: {res['seconds']:.0f} s, ICC(1) of the mean {res['icc1']:.3f}, "
+                      f"seed-to-seed Spearman {res['spearman']:.3f} [{res['spearman_ci95'][0]:.2f}, {res['spearman_ci95'][1]:.2f}]")
     out = {
         "preset": args.preset, "iterations": args.iterations or None, "ema": args.ema, "score_at": args.score_at,
         "sets": args.set,
         "tail": args.tail, "policy_seed": args.policy_seed, "policies": {n: pols[n] for n in names},
         "seeds": seeds, "trials": len(names) * len(seeds), "summary": summary,
         "fitness": {e: {n: matrix[e][i].tolist() for i, n in enumerate(names)} for e in order},
+        "repeats_splits": splits,
         "seconds_at_mean": secs,
         "trial_seconds": [recs[(n, s)]["seconds"] for n in names for s in seeds],
         "timings_mean": {k: float(np.mean([recs[(n, s)]["timings"][k] for n in names for s in seeds]))

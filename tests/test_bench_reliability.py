@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
@@ -69,3 +71,35 @@ def test_agreement_reads_the_preset_fitness_of_each_budget_from_cached_trials(tm
     assert d["quick_iterations"] == 1000 and d["long_iterations"] == 4000 and "machine_limit" in d
     assert d["quick_is_prefix_of_long"] is True
     assert out.with_suffix(".png").stat().st_size > 0  # the scatter of quick against long
+
+
+def test_repeats_splits_one_training_is_the_plain_seed_to_seed_spearman():
+    """r = 1 with two seeds: the one split is the two columns, Spearman exactly theirs;
+    policies far apart against their noise give ICC and Spearman near 1 for r = 2."""
+    from autosynth import reliability as rel
+
+    x = np.array([[1.0, 1.4], [2.0, 1.1], [3.0, 3.5], [4.0, 2.9], [5.0, 5.2]])
+    res = br.repeats_splits(x, 1, draws=5, boot=20)
+    assert res["spearman"] == rel.spearman(x[:, 0], x[:, 1])
+    rng = np.random.default_rng(0)
+    y = np.arange(8.0)[:, None] * 10 + rng.standard_normal((8, 6))
+    res = br.repeats_splits(y, 2, draws=20, boot=20)
+    assert res["icc1"] > 0.99 and res["spearman"] == 1.0 and res["repeats"] == 2
+
+
+def test_run_one_trains_the_iterations_it_is_given_over_a_set_budget(monkeypatch):
+    """--agreement passes the long budget as ``iterations`` while ``--set
+    fitness.iterations=Q`` names the quick one: the trial must train the long budget."""
+    import autosynth.fitness as fitness
+
+    seen = {}
+
+    def fake_trial(labels, target, cfg, seed, score_at=()):
+        seen["iterations"] = cfg["fitness"]["iterations"]
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(fitness, "run_trial", fake_trial)
+    args = argparse.Namespace(preset="smoke", iterations=40, ema=0.0, score_at=[10], set=["fitness.iterations=10"])
+    with pytest.raises(RuntimeError):
+        br.run_one("1,1,1,1,1,1,1,1,1,1,1", 0, args)
+    assert seen["iterations"] == 40

@@ -45,7 +45,7 @@ def keep_freed_memory() -> bool:
     of returning them to the kernel. A training step allocates and frees its tensors every
     step (a surrogate step: ~300 blocks of up to 1 MB); with glibc's defaults many of
     them are fresh mappings, and every page of a fresh mapping costs a page fault and
-    zeroing on first touch (290-420 faults and 0.6-1.2 ms of kernel time per `quick`
+    zeroing on first touch (290-500 faults and 0.6-1.3 ms of kernel time per `quick`
     surrogate step here, ~2 faults after this; docs/results.md "Speed"). Numbers do not
     change: torch aligns its blocks to 64 bytes either way. The process keeps its peak
     heap instead of shrinking after it. Once per process; False (and nothing done) where

@@ -115,8 +115,8 @@ class LearnedRegistrar:
         work = self._source_work(src, radius)
         if self.dense is not None:
             with timer("features"):
-                if "tables" not in work:
-                    work["tables"] = self.dense.tables(src, radius)
+                if "tables" not in work:  # on a copy: nothing kept may alias the caller's array
+                    work["tables"] = self.dense.tables(np.array(src), radius)
                 fs, ft = self.dense.read(work["tables"], s), self.dense.at(tgt, t, radius)
                 feats = (torch.from_numpy(fs)[None].to(self.device), torch.from_numpy(ft)[None].to(self.device))
         with timer("network"):
@@ -134,7 +134,7 @@ class LearnedRegistrar:
                 # on the network's subsample: the refinement is what sets the final accuracy
                 v = self.voxel * radius
                 if "icp_source" not in work:
-                    work["icp_source"] = voxel_downsample(src, 0.5 * v) if v > 0 and len(src) > 4 * self.n_src else src
+                    work["icp_source"] = voxel_downsample(src, 0.5 * v) if v > 0 and len(src) > 4 * self.n_src else np.array(src)
                 s_f = work["icp_source"]
                 t_f = voxel_downsample(tgt, 0.5 * v) if v > 0 and len(tgt) > 4 * self.n_tgt else tgt
                 pose = icp(s_f, t_f, pose, self.icp_distance * radius).pose
