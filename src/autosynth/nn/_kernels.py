@@ -25,6 +25,9 @@ Two loops that PyTorch only offers as several full passes over a (rows, k, F) te
   affine map) and its max over the neighbours in one pass, and the backward of both in
   one pass (`autosynth.registration.learned.bpnet.affine_relu_max`); the torch
   composition (addcmul, relu, max) is the reference.
+* `max_mean_pool_backward`: the gradient of the surrogate's global max + mean pooling in
+  one pass, with torch's arithmetic (`autosynth.nn.dgcnn.max_mean_pool`; reference:
+  autograd through ``amax`` and ``mean``, compared bitwise).
 * `moments_absmax`: the per-item, per-channel mean and variance of an edge layer's
   pre-activations and the item's largest magnitude (Match Normalization's divisor) in one
   reading pass (`autosynth.registration.learned.bpnet.edge_moments`; reference: torch's
