@@ -172,6 +172,18 @@ def _compiled_ok(t: torch.Tensor) -> bool:
     return t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
 
 
+def _use_compiled(t: torch.Tensor, impl: str, what: str) -> bool:
+    """Whether ``what`` (an op with ``impl`` auto / cpu / torch) runs its compiled CPU form
+    on ``t``: ``cpu`` always (refused for a tensor the loops do not take), ``auto`` when they
+    take it, ``torch`` never."""
+    if impl not in ("auto", "cpu", "torch"):
+        raise ValueError(f"unknown {what} impl {impl!r}; valid: auto, cpu, torch")
+    ok = _compiled_ok(t)
+    if impl == "cpu" and not ok:
+        raise ValueError(f"impl='cpu' needs a float32/float64 CPU tensor, got {t.dtype} on {t.device}")
+    return impl == "cpu" or (impl == "auto" and ok)
+
+
 def gather_neighbors(p: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """p (B, N, F), idx (B, N, k) -> (B, N, k, F) with out[b, i, j] = p[b, idx[b, i, j]]."""
     b, n, f = p.shape
@@ -330,12 +342,7 @@ def neighbor_max_sum(p: torch.Tensor, idx: torch.Tensor, impl: str = "auto") -> 
     attaining the max (ties are measure-zero for real data) and the sum's gradient to
     all neighbours.
     """
-    if impl not in ("auto", "cpu", "torch"):
-        raise ValueError(f"unknown neighbor_max_sum impl {impl!r}; valid: auto, cpu, torch")
-    cpu_ok = _compiled_ok(p)
-    if impl == "cpu" and not cpu_ok:
-        raise ValueError(f"impl='cpu' needs a float32/float64 CPU tensor, got {p.dtype} on {p.device}")
-    if impl == "cpu" or (impl == "auto" and cpu_ok):
+    if _use_compiled(p, impl, "neighbor_max_sum"):
         return _NeighborMaxSumCPU.apply(p, idx)
     return _NeighborMaxSumTorch.apply(p, idx)
 
@@ -360,7 +367,7 @@ class _MaxMeanPoolCPU(torch.autograd.Function):
         c = f.shape[2]
         out = torch.empty_like(f, memory_format=torch.contiguous_format)
         _kernels.max_mean_pool_backward(f.detach().contiguous().numpy(), fmax.detach().contiguous().numpy(),
-                                        g[:, :c].contiguous().numpy().copy(), g[:, c:].contiguous().numpy().copy(),
+                                        np.array(g[:, :c].detach().numpy()), np.array(g[:, c:].detach().numpy()),
                                         out.numpy())
         return out
 
@@ -370,12 +377,7 @@ def max_mean_pool(f: torch.Tensor, impl: str = "auto") -> torch.Tensor:
     ``cat([f.amax(1), f.mean(1)], 1)``. ``impl``: ``auto`` (the compiled backward for
     float32/float64 CPU tensors, else torch), ``cpu`` or ``torch``; the same values and
     gradients either way (tests/test_dgcnn.py compares them bitwise)."""
-    if impl not in ("auto", "cpu", "torch"):
-        raise ValueError(f"unknown max_mean_pool impl {impl!r}; valid: auto, cpu, torch")
-    cpu_ok = _compiled_ok(f)
-    if impl == "cpu" and not cpu_ok:
-        raise ValueError(f"impl='cpu' needs a float32/float64 CPU tensor, got {f.dtype} on {f.device}")
-    if impl == "cpu" or (impl == "auto" and cpu_ok):
+    if _use_compiled(f, impl, "max_mean_pool"):
         return _MaxMeanPoolCPU.apply(f)
     return torch.cat([f.amax(dim=1), f.mean(dim=1)], dim=1)
 

@@ -112,7 +112,7 @@ class LearnedRegistrar:
         if not radius > 0:
             raise InputError("source points all coincide: no shape to register")
         feats = None
-        work = self._source_work(src, radius)
+        work = self._source_work(src, radius) if self.dense is not None or self.refine else {}
         if self.dense is not None:
             with timer("features"):
                 if "tables" not in work:  # on a copy: nothing kept may alias the caller's array
