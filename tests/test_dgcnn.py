@@ -157,7 +157,7 @@ def test_neighbor_max_sum_impls_agree_and_bad_impl():
         neighbor_max_sum(p.detach().to(torch.float16), idx, impl="cpu")
 
 
-@pytest.mark.parametrize("n,k", [(1, 1), (5, 5), (33, 1), (200, 7), (513, 40)])
+@pytest.mark.parametrize("n,k", [(1, 1), (5, 5), (33, 1), (200, 7), (256, 10), (513, 40), (1024, 20)])
 def test_select_k_smallest_matches_sort(n, k):
     import numpy as np
 
@@ -167,6 +167,7 @@ def test_select_k_smallest_matches_sort(n, k):
     for dtype in (np.float32, np.float64):
         d = rng.standard_normal((17, n)).astype(dtype)
         d[3] = 0.5  # a row of ties: the lowest columns win
+        d[5] = np.round(d[5], 1)  # many ties at and around the bound of the block minima
         out = np.empty((17, k), dtype=np.int64)
         select_k_smallest(d, k, out)
         ref = np.argsort(d, axis=1, kind="stable")[:, :k]

@@ -3,9 +3,9 @@
 Two loops that PyTorch only offers as several full passes over a (rows, k, F) tensor:
 
 * `select_k_smallest`: the k smallest entries of every row of a distance block (the
-  kNN selection). A k-slot insertion buffer per row: one compare per entry, a shift
-  only when the entry beats the current k-th best, so about N + k ln(N/k) k operations
-  per row instead of ``torch.topk``'s partial sort.
+  kNN selection). A bound from block minima, a branch-free list of the entries within
+  it, and a k-slot insertion buffer for those only: about 2N compares per row and a
+  few dozen shifts, instead of ``torch.topk``'s partial sort.
 * `neighbor_max_sum_forward` / `neighbor_max_sum_backward`: per point i and channel f,
   the max and the sum of p[j, f] over i's k neighbours j, the neighbour slot of the max,
   and the backward that sends the max's gradient to that neighbour and the sum's gradient
@@ -66,15 +66,18 @@ def select_k_smallest(d: np.ndarray, k: int, out: np.ndarray) -> None:
 
     Per row: the minima of blocks of ``_BLOCK`` entries give a bound T (the k-th
     smallest block minimum: k blocks hold an entry <= T, so the k-th smallest entry is
-    <= T); one more pass inserts only entries <= T into a k-slot sorted buffer. Both
-    passes are a compare per entry, the second rarely taken. NaN entries are never
-    selected while k finite entries exist; indices stay in range whatever the input.
+    <= T); a branch-free pass lists the columns with entries <= T (about 15 of 256 at
+    k = 10), and only those are inserted, in column order, into a k-slot sorted buffer:
+    the same result as inserting every entry in column order, without a mispredicted
+    branch per candidate. NaN entries are never selected while k finite entries exist;
+    indices stay in range whatever the input.
     """
     rows, n = d.shape
     nb = (n + _BLOCK - 1) // _BLOCK
     vals = np.empty(k, dtype=d.dtype)
     idx = np.empty(k, dtype=np.int64)
     mins = np.empty(nb, dtype=d.dtype)
+    cand = np.empty(n, dtype=np.int64)
     inf = np.inf
     for r in range(rows):
         row = d[r]
@@ -94,12 +97,17 @@ def select_k_smallest(d: np.ndarray, k: int, out: np.ndarray) -> None:
                 if mins[b] < vals[k - 1]:
                     _insert(vals, idx, k, mins[b], b)
             bound = vals[k - 1]
+        c = 0  # the columns within the bound, in column order (no branch)
+        for j in range(n):
+            cand[c] = j
+            c += 1 if row[j] <= bound else 0
         for t in range(k):
             vals[t] = inf
             idx[t] = t
-        for j in range(n):
+        for u in range(c):
+            j = cand[u]
             v = row[j]
-            if v <= bound and v < vals[k - 1]:
+            if v < vals[k - 1]:
                 _insert(vals, idx, k, v, j)
         for t in range(k):
             out[r, t] = idx[t]
