@@ -10,7 +10,10 @@ estimators of the same policy's fitness at no extra training:
 
 * ``last@T``: D_tgt Chamfer of the last weights after T iterations (today's fitness at T);
 * ``tail@T``: mean of the last weights' scores at the ``--tail`` score points ending at T;
-* ``ema@T``: the averaged weights after T iterations (``fitness.ema``).
+* ``ema@T``: the averaged weights after T iterations (``fitness.ema``);
+* with ``--set fitness.score=relative --set fitness.holdout=N`` the three are the ratio of
+  D_tgt's Chamfer to that of N held-out shapes of the policy, and ``tgt_last@T`` /
+  ``tgt_tail@T`` the same trials' D_tgt Chamfer (the paper's fitness).
 
 Two regimes are read from the same trials (`autosynth.reliability`):
 
@@ -130,6 +133,7 @@ def run_one(labels: str, seed: int, args) -> dict:
     r = run_trial(labels, None, cfg, seed, score_at=args.score_at)
     return {"labels": labels, "seed": seed, "preset": args.preset, "sets": sets,
             "fitness": r["fitness"], "fitness_at": r["fitness_at"], "fitness_last_at": r["fitness_last_at"],
+            **{k: r[k] for k in ("fitness_score", "target_at", "holdout_at") if k in r},
             "seconds_at": r["seconds_at"], "seconds": time.perf_counter() - t0, "timings": r["timings"],
             "iters_per_s": r["iters_per_s"], "threads": r["threads"], "load_average": list(os.getloadavg())}
 
@@ -146,6 +150,13 @@ def estimators(rec: dict, tail: int) -> dict[str, float]:
         i = pts.index(t)
         if i + 1 >= tail:
             out[f"tail@{t}"] = float(np.mean([last[u] for u in pts[i + 1 - tail:i + 1]]))
+    if rec.get("fitness_score") == "relative" and rec.get("target_at"):
+        # the same trials' D_tgt Chamfer (the paper's fitness) beside the ratio: ``tgt_last@T``, ``tgt_tail@T``
+        tgt = {int(k): v for k, v in rec["target_at"].items()}
+        for i, t in enumerate(pts):
+            out[f"tgt_last@{t}"] = tgt[t]
+            if i + 1 >= tail:
+                out[f"tgt_tail@{t}"] = float(np.mean([tgt[u] for u in pts[i + 1 - tail:i + 1]]))
     return out
 
 

@@ -48,6 +48,8 @@ fitness:              # one trial
   lr_schedule: constant  # constant | cosine (decay to lr * lr_final at fitness.iterations; not with search.rungs)
   lr_final: 0.0       # cosine only: the last step's rate as a fraction of lr
   repeats: 1          # independent trainings (own D_syn, weights, batches) per trial; the fitness is their mean
+  holdout: 0          # shapes of the policy held out of training, scored beside D_tgt (target_at / holdout_at)
+  score: target       # target (D_tgt Chamfer, the paper's) | relative (D_tgt / held-out Chamfer; needs holdout)
 
 search:               # Algorithm 1
   strategy: evolution # evolution | random | full-range

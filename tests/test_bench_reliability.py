@@ -31,14 +31,24 @@ def test_estimators_of_one_trial_record():
     assert e["last@1000"] == 1.0 and e["ema@600"] == 30.0
     assert e["tail@1000"] == pytest.approx(2.0) and e["tail@700"] == pytest.approx(3.0)
     assert "tail@600" not in e  # fewer than 3 score points end there
+    # a relative-score trial: the ratios are the fitness, the D_tgt Chamfer of the same trial beside them
+    rel = {**rec, "fitness_score": "relative", "target_at": {"500": 8.0, "600": 6.0, "700": 5.0, "1000": 1.0}}
+    e = br.estimators(rel, tail=3)
+    assert e["tail@1000"] == pytest.approx(2.0) and e["tgt_last@600"] == 6.0
+    assert e["tgt_tail@1000"] == pytest.approx(4.0) and e["tgt_tail@700"] == pytest.approx(19.0 / 3)
+    assert "tgt_tail@600" not in e and "tgt_last@500" in e
+    assert not any(k.startswith("tgt_") for k in br.estimators({**rel, "fitness_score": "target"}, tail=3))
 
 
 def test_agreement_reads_the_preset_fitness_of_each_budget_from_cached_trials(tmp_path):
     """--agreement --report on a cache written by hand: the quick fitness is the mean of the
-    raw scores at 600..1000 (quick's tail 5 every 100), the long one at 3600..4000, both read
-    from the one long trial (constant rate); Spearman of the seed means and per seed, worked by hand."""
+    raw scores at 600..1000 (a 1000-iteration fitness with tail 5 every 100, set as the quick
+    preset had it until 2026-12-24), the long one at 3600..4000, both read from the one long
+    trial (constant rate); Spearman of the seed means and per seed, worked by hand."""
     import argparse
     import json
+
+    sets = ["fitness.iterations=1000", "fitness.tail=5", "fitness.tail_every=100", "fitness.repeats=1"]
 
     pols = br.ordinary_policies(4, 5)
     # policy i, seed s: raw score at every tail point = base + offset; the tail mean is then base + mean(offset)
@@ -52,12 +62,13 @@ def test_agreement_reads_the_preset_fitness_of_each_budget_from_cached_trials(tm
             for b, table in ((1000, quick), (4000, long)):
                 scores.update({str(b - j * 100): table[i][s] + offsets[j] for j in range(5)})
             sub = argparse.Namespace(preset="quick", iterations=4000, ema=0.0,
-                                     score_at=sorted(int(t) for t in scores if t != "4000"), set=[])
+                                     score_at=sorted(int(t) for t in scores if t != "4000"), set=sets)
             rec = {"fitness_last_at": scores, "seconds": 40.0, "load_average": [1.0, 1.0, 1.0]}
             br.cache_file(tmp_path, sub, labels, s).write_text(json.dumps(rec))
     out = tmp_path / "agree.json"
     assert br.main(["--agreement", "4000", "--policies", "4", "--policy-seed", "5", "--seeds", "2", "--report",
-                    "--cache", str(tmp_path), "--out", str(out), "--boot", "200"]) == 0
+                    "--cache", str(tmp_path), "--out", str(out), "--boot", "200",
+                    *[a for v in sets for a in ("--set", v)]]) == 0
     d = json.loads(out.read_text())
     assert d["quick"][list(pols)[2]] == pytest.approx([3.2, 3.1])
     assert d["long"][list(pols)[1]] == pytest.approx([1.2, 1.3])

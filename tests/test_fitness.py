@@ -628,3 +628,48 @@ def test_new_fitness_options_at_their_defaults_keep_the_checkpoint_key_of_earlie
     cos = load_preset("smoke", ["fitness.lr_schedule=cosine"])
     cos99 = load_preset("smoke", ["fitness.lr_schedule=cosine", "fitness.iterations=99"])
     assert len({_checkpoint_key(pol, 1, c) for c in (cfg, cos, cos99)}) == 3
+
+
+def test_held_out_shapes_leave_the_trial_unchanged_and_the_relative_score_is_their_ratio(data_dir, tmp_path):
+    """fitness.holdout draws shapes training never sees from their own stream: the D_tgt
+    scores stay those of the trial without them to the last bit; fitness.score: relative
+    makes every score D_tgt's Chamfer over the held-out shapes', worked here from the
+    record's own target_at / holdout_at and from a direct evaluation of the held-out set."""
+    import torch
+
+    from autosynth import seeding
+    from autosynth.fitness import SCALE, _checkpoint_key, evaluate_chamfer
+    from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec
+    from autosynth.policy import Policy
+    from autosynth.synth import generate_points
+
+    sets = ("fitness.iterations=6", "fitness.tail=2", "fitness.tail_every=2")
+    plain = run_trial(POLICY, None, _smoke(*sets), seed=3, score_at=[4])
+    held = run_trial(POLICY, None, _smoke(*sets, "fitness.holdout=5"), seed=3, score_at=[4])
+    assert held["fitness_at"] == plain["fitness_at"] and held["curve"] == plain["curve"]
+    assert held["fitness_score"] == plain["fitness_score"] == "target" and "holdout_at" not in plain
+    assert held["target_at"] == plain["fitness_last_at"] and set(held["holdout_at"]) == {"4", "6"}
+    ck = tmp_path / "rel.ckpt"
+    rel = run_trial(POLICY, None, _smoke(*sets, "fitness.holdout=5", "fitness.score=relative"), seed=3,
+                    score_at=[4], checkpoint=ck)
+    assert rel["target_at"] == held["target_at"] and rel["holdout_at"] == held["holdout_at"]
+    ratio = {t: held["target_at"][t] / held["holdout_at"][t] for t in ("4", "6")}
+    assert rel["fitness_last_at"] == ratio and rel["fitness_score"] == "relative"
+    assert rel["fitness"] == (ratio["4"] + ratio["6"]) / 2 and rel["fitness_at"]["6"] == rel["fitness"]
+    assert rel["fitness_target"] == held["fitness_target"] == held["fitness"] == plain["fitness_target"]
+    # the held-out shapes: the policy's own, from their own seed, scored by the trained weights
+    cfg = _smoke(*sets, "fitness.holdout=5")
+    spec = SurrogateSpec.from_config(cfg["surrogate"])
+    shapes = generate_points(Policy.from_labels(POLICY), 5, spec.points, seeding.derive_int(3, "fitness", "holdout"))
+    model = SurrogateAE(spec)
+    model.load_state_dict(torch.load(ck, weights_only=True)["model"])
+    assert float(evaluate_chamfer(model, shapes).mean() * SCALE) == pytest.approx(rel["holdout_at"]["6"], rel=1e-6)
+    # the options at their defaults keep earlier checkpoints' key; set, they make their own
+    pol = Policy.from_labels(POLICY)
+    keys = {_checkpoint_key(pol, 3, _smoke(*s)) for s in (sets, (*sets, "fitness.holdout=0", "fitness.score=target"))}
+    assert len(keys) == 1
+    assert _checkpoint_key(pol, 3, cfg) not in keys
+    for bad, match in ((["fitness.score=relative"], "holdout"), (["fitness.score=ratio", "fitness.holdout=2"], "score"),
+                       (["fitness.holdout=-1"], "holdout")):
+        with pytest.raises(InputError, match=match):
+            run_trial(POLICY, None, _smoke(*sets, *bad), seed=3)

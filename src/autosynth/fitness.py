@@ -299,13 +299,15 @@ def fit_tail(config: Mapping[str, Any]) -> int:
 def _checkpoint_key(pol: Policy, seed: int, config: Mapping[str, Any]) -> str:
     """What a checkpoint must match to be continued: everything but fitness.iterations
     (with a decaying ``lr_schedule`` the iterations too: the rate of every step depends on them)."""
-    # crn / ema / a constant schedule at their defaults are left out: checkpoints of earlier versions still match
+    # crn / ema / a constant schedule / no holdout / the target score at their defaults are left out: checkpoints
+    # of earlier versions still match
     raw = dict(config.get("fitness") or {})
     decaying = (raw.get("lr_schedule") or "constant") != "constant"
     fit = {k: v for k, v in raw.items()
            if (k != "iterations" or decaying) and not (k in ("crn", "ema") and not v)
            and not (k == "lr_schedule" and not decaying) and not (k == "lr_final" and not decaying)
-           and not (k == "repeats" and v == 1)
+           and not (k == "repeats" and v == 1) and not (k == "holdout" and not v)
+           and not (k == "score" and (v or "target") == "target")
            and not (k == "tail" and v == 1) and not (k == "tail_every" and fit_tail(config) == 1)}
     sections = {k: config.get(k) for k in ("synth", "target", "surrogate", "device")}
     if fit.get("crn"):  # the search's seed drives the trial's streams
@@ -402,6 +404,8 @@ class TrialConfig:
     target_points: int
     target_seed: int
     space: SearchSpace | None
+    holdout: int = 0  # fitness.holdout: shapes of the policy held out of training, scored beside D_tgt
+    score: str = "target"  # fitness.score: target | relative (D_tgt's Chamfer over the held-out shapes')
 
     def tail_points(self, t: int) -> list[int]:
         """The iterations whose scores a t-iteration trial's fitness averages: t and up to
@@ -443,6 +447,21 @@ def _schedule_options(fit: Mapping[str, Any]) -> tuple[str, float]:
     return str(schedule), final
 
 
+SCORES = ("target", "relative")
+
+
+def _score_options(fit: Mapping[str, Any]) -> tuple[int, str]:
+    """(holdout, score) of a fitness section, checked (defaults: 0, target)."""
+    holdout = _pos_int(fit, "holdout", "fitness", 0) if "holdout" in fit else 0
+    score = fit.get("score", "target") or "target"
+    if score not in SCORES:
+        raise InputError(f"fitness.score must be one of {', '.join(SCORES)}, got {score!r}")
+    if score == "relative" and holdout < 1:
+        raise InputError("fitness.score: relative divides by the Chamfer of held-out shapes: set fitness.holdout >= 1 "
+                         "(e.g. 128)")
+    return holdout, str(score)
+
+
 def _stream_seed(config: Mapping[str, Any], seed: int, crn: bool) -> int:
     """The seed of a trial's random streams: common random numbers (``fitness.crn``) draw
     D_syn's shapes, the initial weights and the batch order of every trial of a search
@@ -473,6 +492,7 @@ def trial_config(config: Mapping[str, Any], seed: int, target=None) -> TrialConf
     train_eval = _pos_int(fit, "train_eval_shapes", "fitness", 0) if "train_eval_shapes" in fit else 0
     crn, ema, tail, tail_every = _fitness_options(fit)
     lr_schedule, lr_final = _schedule_options(fit)
+    holdout, score = _score_options(fit)
     stream = _stream_seed(config, seed, crn)
     try:
         lr = float(fit["lr"])
@@ -488,7 +508,8 @@ def trial_config(config: Mapping[str, Any], seed: int, target=None) -> TrialConf
     tseed = int(tgt.get("seed", 0) or 0)
     space = SearchSpace.from_yaml(resolve_data_path(syn["space"])) if syn.get("space") else None
     return TrialConfig(syn, tgt, fit, spec, num_shapes, iterations, batch_size, log_every, eval_batch, train_eval,
-                       crn, ema, tail, tail_every, lr_schedule, lr_final, stream, lr, target_path, rotations, tpoints, tseed, space)
+                       crn, ema, tail, tail_every, lr_schedule, lr_final, stream, lr, target_path, rotations, tpoints, tseed, space,
+                       holdout, score)
 
 
 @contextlib.contextmanager
@@ -536,6 +557,17 @@ def _initial_state(pol: Policy, tc: TrialConfig, ck: Mapping[str, Any] | None,
     return model, d_syn, t_gen
 
 
+def _holdout_set(pol: Policy, tc: TrialConfig) -> np.ndarray | None:
+    """``fitness.holdout`` shapes of the policy that training never sees (None for 0), drawn
+    from their own stream (``derive_int(stream, "fitness", "holdout")``), so D_syn, the
+    weights and the training are those of a trial without them, to the last bit."""
+    if not tc.holdout:
+        return None
+    return generate_points(pol, tc.holdout, tc.spec.points, seeding.derive_int(tc.stream, "fitness", "holdout"),
+                           workers=int(tc.synth.get("workers", 1) or 1), space=tc.space,
+                           union=str(tc.synth.get("union", "fast")))
+
+
 def _initial_average(model, tc: TrialConfig, ck: Mapping[str, Any] | None, resume, device: str):
     """The weight average a trial starts from (``fitness.ema`` > 0; else None): the initial
     weights, or the average stored in the checkpoint it continues."""
@@ -569,24 +601,54 @@ class _Scorer:
     """``on_score`` of a trial's training: scores D_tgt on the way (the scored model: the
     average with fitness.ema, else the last weights) into ``scores``; for the iterations
     reported, also the last weights' score (``last_at``) and the seconds a trial stopping
-    there would have taken (``seconds_at``, scoring on the way excluded)."""
+    there would have taken (``seconds_at``, scoring on the way excluded).
+
+    With held-out shapes (``fitness.holdout``) the scored model's Chamfer on them is kept
+    beside D_tgt's (``target_at``, ``holdout_at`` for the iterations reported), and under
+    ``fitness.score: relative`` a score is their ratio, D_tgt over held-out: how much worse
+    the surrogate reconstructs the target than unseen shapes of its own training
+    distribution, which does not fall just because training went on."""
 
     def __init__(self, d_tgt: np.ndarray, tc: TrialConfig, device: str, averaged, scores: dict[int, float],
-                 reported: set[int], t_start: float):
+                 reported: set[int], t_start: float, holdout: np.ndarray | None = None):
         self.d_tgt, self.eval_batch, self.device, self.averaged = d_tgt, tc.eval_batch, device, averaged
+        self.holdout, self.relative = holdout, tc.score == "relative"
         self.scores, self.reported, self.t_start = scores, reported, t_start
         self.last_at: dict[str, float] = {}
+        self.target_at: dict[str, float] = {}
+        self.holdout_at: dict[str, float] = {}
+        self.target_scores: dict[int, float] = {}  # D_tgt's Chamfer at every score point (the scored model)
         self.seconds_at: dict[str, float] = {}
         self.scoring = 0.0  # seconds spent scoring on the way (not part of a shorter trial)
 
-    def chamfer(self, model) -> float:
-        """Mean Chamfer x1e3 of ``model`` on D_tgt."""
-        return float((evaluate_chamfer(model, self.d_tgt, self.eval_batch, self.device) * SCALE).mean())
+    def chamfer(self, model, data: np.ndarray | None = None) -> float:
+        """Mean Chamfer x1e3 of ``model`` on D_tgt (or on ``data``)."""
+        data = self.d_tgt if data is None else data
+        return float((evaluate_chamfer(model, data, self.eval_batch, self.device) * SCALE).mean())
+
+    def measure(self, model, with_holdout: bool) -> tuple[float, float | None]:
+        """(D_tgt Chamfer, held-out Chamfer or None) of ``model``; the held-out one only
+        when the score needs it or ``with_holdout`` (an iteration reported)."""
+        target = self.chamfer(model)
+        if self.holdout is None or not (self.relative or with_holdout):
+            return target, None
+        return target, self.chamfer(model, self.holdout)
+
+    def score(self, target: float, held: float | None) -> float:
+        """A score from `measure`: D_tgt's Chamfer, or under ``fitness.score: relative`` its
+        ratio to the held-out shapes' Chamfer."""
+        return target / held if self.relative else target
 
     def __call__(self, it: int, m) -> None:
         s0 = time.perf_counter()
-        last = self.chamfer(m)
-        self.scores[it] = self.chamfer(self.averaged) if self.averaged is not None else last
+        reported = it in self.reported
+        t_last, h_last = self.measure(m, reported)
+        last = self.score(t_last, h_last)
+        t_s, h_s = (t_last, h_last) if self.averaged is None else self.measure(self.averaged, reported)
+        self.scores[it] = self.score(t_s, h_s)
+        self.target_scores[it] = t_s
+        if reported and h_s is not None:
+            self.target_at[str(it)], self.holdout_at[str(it)] = t_s, h_s
         s1 = time.perf_counter()
         if it in self.reported:
             self.last_at[str(it)] = last
@@ -598,6 +660,16 @@ class _Scorer:
         """The fitness at t: the mean of the scores at the tail points of t (t itself when tail = 1)."""
         pts = tc.tail_points(t)
         return float(sum(self.scores[p] for p in pts) / len(pts))
+
+    def fitness_target(self, t: int, tc: TrialConfig) -> float | None:
+        """The fitness at t under ``fitness.score: target`` (the tail mean of D_tgt's Chamfer),
+        whatever the score; None where a resumed relative trial lacks a tail point's Chamfer."""
+        if not self.relative:
+            return self.fitness(t, tc)
+        pts = tc.tail_points(t)
+        if any(p not in self.target_scores for p in pts):
+            return None
+        return float(sum(self.target_scores[p] for p in pts) / len(pts))
 
 
 @dataclass
@@ -622,8 +694,13 @@ def _final_scores(model, averaged, d_syn: np.ndarray, tc: TrialConfig, scorer: _
     it = tc.iterations
     scored = averaged if averaged is not None else model
     per_rot = evaluate_chamfer(scored, scorer.d_tgt, tc.eval_batch, device) * SCALE
-    scorer.scores[it] = float(per_rot.mean())
-    scorer.last_at[str(it)] = scorer.chamfer(model) if averaged is not None else scorer.scores[it]
+    target = float(per_rot.mean())
+    held = scorer.chamfer(scored, scorer.holdout) if scorer.holdout is not None else None
+    scorer.scores[it] = scorer.score(target, held)
+    scorer.target_scores[it] = target
+    if held is not None:
+        scorer.target_at[str(it)], scorer.holdout_at[str(it)] = target, held
+    scorer.last_at[str(it)] = scorer.score(*scorer.measure(model, False)) if averaged is not None else scorer.scores[it]
     if checkpoint is not None:
         save_checkpoint(checkpoint, key=key, iteration=it, model=model, optimizer_state=optimizer_state,
                         d_syn=d_syn, ema=averaged.state_dict() if averaged is not None else None,
@@ -649,10 +726,13 @@ def _train_and_score(pol: Policy, tc: TrialConfig, config: Mapping[str, Any], se
     if start > tc.iterations:
         raise InputError(f"{resume}: checkpoint at iteration {start}, beyond fitness.iterations={tc.iterations}")
     model, d_syn, t_gen = _initial_state(pol, tc, ck, progress)
+    t0 = time.perf_counter()
+    holdout = _holdout_set(pol, tc)
+    t_gen += time.perf_counter() - t0
     averaged = _initial_average(model, tc, ck, resume, device)
     model.to(device)
     scores, wanted, needed = _score_plan(tc, start, score_at, ck, resume)
-    scorer = _Scorer(d_tgt, tc, device, averaged, scores, set(wanted), t_start)
+    scorer = _Scorer(d_tgt, tc, device, averaged, scores, set(wanted), t_start, holdout)
     tr = train_surrogate(model, d_syn, iterations=tc.iterations, batch_size=tc.batch_size, lr=tc.lr,
                          seed=seeding.derive_int(tc.stream, "fitness", "train"), device=device,
                          log_every=tc.log_every, progress=progress,
@@ -717,6 +797,13 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
     ``fitness.tail_every`` iterations before it, none in the first half of the trial
     (fewer in a short trial); the scoring adds up to n - 1 evaluations of D_tgt, and
     ``fitness_at[t]`` is that mean ending at t, a t-iteration trial's fitness.
+    ``fitness.holdout`` = n > 0 also draws n shapes of the policy that training never sees
+    (their own seed stream: the training is that of a trial without them) and reports the
+    scored model's Chamfer on them beside D_tgt's at every reported iteration
+    (``target_at``, ``holdout_at``); ``fitness.score: relative`` makes every score (and so
+    the fitness, ``fitness_at`` and ``fitness_last_at``) the ratio D_tgt / held-out instead
+    of D_tgt's Chamfer (``fitness_score`` in the result says which; ``fitness_target`` is
+    always the fitness a ``score: target`` trial would report, the tail mean of D_tgt's Chamfer).
     ``fitness.repeats`` = n > 1 trains n times independently and returns the mean (see
     `_repeated_trial`; ``repeats`` in the result; not with ``checkpoint`` / ``resume``).
     """
@@ -737,6 +824,13 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
     with _torch_settings(device, threads):
         run = _train_and_score(pol, tc, config, seed, device, t_start, progress, score_at, checkpoint, resume)
     return _trial_record(pol, tc, config, seed, device, threads, t_start, run)
+
+
+def fitness_unit(config: Mapping[str, Any]) -> str:
+    """What a fitness value under ``config`` measures (``fitness.score``), for tables and
+    messages: D_tgt's Chamfer x 10^3, or its ratio to the held-out shapes' Chamfer."""
+    score = (config.get("fitness") or {}).get("score") or "target"
+    return "D_tgt / held-out Chamfer" if score == "relative" else "Chamfer x10^3"
 
 
 def fit_repeats(config: Mapping[str, Any]) -> int:
@@ -776,8 +870,11 @@ def _repeated_trial(pol: Policy, target, config: Mapping[str, Any], seed: int, r
     def mean(key: str) -> dict[str, float]:
         return {t: float(np.mean([r[key][t] for r in recs])) for t in recs[0][key]}
 
+    targets = [r.get("fitness_target") for r in recs]
     out.update(fitness=float(np.mean([r["fitness"] for r in recs])), fitness_at=mean("fitness_at"),
+               fitness_target=None if None in targets else float(np.mean(targets)),
                fitness_last_at=mean("fitness_last_at"),
+               **({k: mean(k) for k in ("target_at", "holdout_at") if k in recs[0]}),
                seconds_at={t: float(sum(r["seconds_at"][t] for r in recs)) for t in recs[0]["seconds_at"]},
                train_fitness=float(np.mean([r["train_fitness"] for r in recs])) if recs[0].get("train_fitness")
                is not None else None,
@@ -809,6 +906,9 @@ def _trial_record(pol: Policy, tc: TrialConfig, config: Mapping[str, Any], seed:
         "fitness": fitness,
         "fitness_at": fitness_at,
         "fitness_last_at": run.scorer.last_at,
+        "fitness_score": tc.score,
+        "fitness_target": run.scorer.fitness_target(tc.iterations, tc),
+        **({"target_at": run.scorer.target_at, "holdout_at": run.scorer.holdout_at} if tc.holdout else {}),
         "seconds_at": seconds_at,
         "crn": tc.crn,
         "stream_seed": tc.stream,

@@ -116,6 +116,8 @@ def write_report(cfg, opts, out: Path, sets: list[str], specs: dict[str, str], d
     fig = out / "figures"
     fig.mkdir(parents=True, exist_ok=True)
     lines: list[str] = ["# AutoSynth pipeline report", ""]
+    from .fitness import fitness_unit  # lazy: loads torch
+
     best = aio.read_json(out / "best_policy.json", "best policy")
     pol = best.get("policy", {})
     lines += [
@@ -123,7 +125,7 @@ def write_report(cfg, opts, out: Path, sets: list[str], specs: dict[str, str], d
         "",
         "## Searched policy P*",
         "",
-        "| " + " | ".join(pol) + " | fitness (Chamfer x10^3) |",
+        "| " + " | ".join(pol) + f" | fitness ({fitness_unit(cfg)}) |",
         "|" + "---:|" * (len(pol) + 1),
         "| " + " | ".join(str(v) for v in pol.values()) + f" | {_fmt(best.get('fitness'))} |",
         "",

@@ -20,13 +20,16 @@ def fitness_cmd(
     target: str | None = typer.Option(None, "--target", help="Target object (mesh or point cloud; any units, it is normalised). Default: the preset's target.path (the Stanford bunny)."),
     preset: str = PresetOpt,
     seed: int | None = typer.Option(None, "--seed", help="Trial seed (default: the preset's seed). D_syn, initialisation and batches derive from it."),
-    out: Path = typer.Option(..., "--out", help="Trial JSON to write (fitness = mean Chamfer on the target x 10^3, "
-                             "lower is better); an existing file is refused unless --force."),
+    out: Path = typer.Option(..., "--out", help="Trial JSON to write (fitness: the preset's fitness.score, the mean "
+                             "Chamfer on the target x 10^3 or its ratio to held-out shapes'; lower is better); an "
+                             "existing file is refused unless --force."),
     force: bool = typer.Option(False, "--force", help="Replace --out if it exists."),
     device: str | None = typer.Option(None, "--device", help="auto | cpu | cuda | cuda:N (default: the preset's device)."),
     sets: list[str] | None = SetOpt,
 ) -> None:
-    """Train the surrogate autoencoder on D_syn(POLICY) and report its Chamfer distance on the target.
+    """Train the surrogate autoencoder on D_syn(POLICY) and report its fitness on the target
+    (its Chamfer distance there, or with fitness.score: relative that over the Chamfer of
+    held-out shapes of the policy).
 
     Sizes come from the preset's synth, target, surrogate and fitness sections. Threads:
     the preset's ``threads`` (0 = all cores); override with --set threads=N.
@@ -34,7 +37,7 @@ def fitness_cmd(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    from ..fitness import run_trial  # lazy: loads torch, trimesh
+    from ..fitness import fitness_unit, run_trial  # lazy: loads torch, trimesh
     from ..policy import Policy  # lazy: loads trimesh
     from ..target import make_target  # lazy: loads trimesh
 
@@ -69,7 +72,7 @@ def fitness_cmd(
         result = run_trial(pol, tgt, cfg, seed_v, progress=progress)
     write_json(out, result)
     typer.echo(
-        f"fitness {result['fitness']:.4f} (Chamfer x1e3 on {result['target']['rotations']} rotations of "
+        f"fitness {result['fitness']:.4f} ({fitness_unit(cfg)} on {result['target']['rotations']} rotations of "
         f"{Path(str(result['target']['path'])).name}; policy {result['labels']}, seed {seed_v}, "
         f"{result['seconds']:.1f} s, {result['iters_per_s']:.2f} it/s) -> {out}"
     )

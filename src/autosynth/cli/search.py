@@ -40,7 +40,9 @@ def search_cmd(
 ) -> None:
     """Search the policy whose synthetic shapes best train the surrogate for TARGET.
 
-    Fitness is the surrogate's mean Chamfer distance on the target (x 1e3, lower is better).
+    Fitness is the surrogate's mean Chamfer distance on the target (x 1e3), or with
+    fitness.score: relative its ratio to the Chamfer of held-out shapes of the
+    policy; lower is better.
 
     Ctrl-C stops after recording the finished trials; --resume continues the run.
     """
