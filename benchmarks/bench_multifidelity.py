@@ -172,7 +172,10 @@ def main(argv=None) -> int:
         rungs, eval_it = [10, 40], 60
     else:
         preset, name = args.preset, "bench_multifidelity"
-        common, rungs, eval_it = [], [int(r) for r in args.rungs.split(",")], args.eval_iterations
+        # the quick fitness of this measurement (2026-12-20): one training, the last D_tgt score
+        # (rungs continue one training from its checkpoint, which fitness.repeats > 1 cannot)
+        common = ["fitness.repeats=1", "fitness.tail=1", "fitness.holdout=0", "fitness.score=target"]
+        rungs, eval_it = [int(r) for r in args.rungs.split(",")], args.eval_iterations
     seeds = [int(s) for s in args.seeds.split(",")]
     eval_seeds = [int(s) for s in args.eval_seeds.split(",")]
     cache = Path(args.cache) if args.cache else ROOT / "runs" / name
