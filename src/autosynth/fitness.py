@@ -642,7 +642,8 @@ class _Scorer:
     def __call__(self, it: int, m) -> None:
         s0 = time.perf_counter()
         reported = it in self.reported
-        t_last, h_last = self.measure(m, reported)
+        # the held-out Chamfer is kept for the scored model only: of the last weights when they are scored
+        t_last, h_last = self.measure(m, reported and self.averaged is None)
         last = self.score(t_last, h_last)
         t_s, h_s = (t_last, h_last) if self.averaged is None else self.measure(self.averaged, reported)
         self.scores[it] = self.score(t_s, h_s)
@@ -650,7 +651,7 @@ class _Scorer:
         if reported and h_s is not None:
             self.target_at[str(it)], self.holdout_at[str(it)] = t_s, h_s
         s1 = time.perf_counter()
-        if it in self.reported:
+        if reported:
             self.last_at[str(it)] = last
             # what an `it`-iteration trial would have taken (without train_fitness)
             self.seconds_at[str(it)] = s1 - self.t_start - self.scoring
