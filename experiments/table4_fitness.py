@@ -41,6 +41,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, machine_line, md_table, run_cli, save_json, spearman_bootstrap, write_section  # noqa: E402
+from ladder import _rows as ladder_rows  # noqa: E402
+from ladder import _score  # noqa: E402
 
 #: the fitness definitions compared (``--set`` overrides of the preset, applied after threads/device)
 VARIANTS = {
@@ -70,19 +72,11 @@ def _trial(job: tuple[str, str, list[str], int, str]) -> dict:
 
 
 def _rows(rep: Path, label: str) -> dict[tuple, dict]:
-    import csv
-
-    with open(rep / "instances.csv") as fh:
-        rows = {(r["scene_id"], r["im_id"], r["gt_id"]): r for r in csv.DictReader(fh) if r["method"] == label}
+    """The instances of method ``label`` in an evaluation report (`ladder._rows`), refused when absent."""
+    rows = ladder_rows(rep).get(label)
     if not rows:
         raise SystemExit(f"{rep / 'instances.csv'}: no rows of method {label!r}")
     return rows
-
-
-def _score(r: dict, metric: str) -> float:
-    if metric == "AR":
-        return float(r["ar"])
-    return float(float(r["rot_err_deg"]) < 10.0)  # R@10deg
 
 
 def main(argv=None) -> None:
