@@ -20,6 +20,12 @@ change of load on the shared machine hits both forms alike; only one computes at
   ``--iterations`` steps of `autosynth.fitness.train_surrogate` on the same D_syn, the
   largest difference of the trained weights, and with ``--trials`` > 0 whole quick
   trials (`run_trial`: D_syn, training, scoring) with their fitness, bitwise compared.
+  ``--trial-set KEY=VALUE`` (repeatable) overrides this tree's trial config only, so that
+  both trees run the same recipe when this tree's preset has changed: since 2026-12-24
+  ``quick`` trains twice for 500 iterations and scores held-out shapes, and 1ee8098's
+  trial is ``--trial-set fitness.iterations=1000 --trial-set fitness.repeats=1
+  --trial-set fitness.tail=1 --trial-set fitness.holdout=0 --trial-set
+  fitness.score=target``.
 * The machine's dense matmul rate before and after (`machine_limit`), and the FLOPs per
   step with the achieved fraction of that rate.
 
@@ -187,7 +193,7 @@ def _serve(cmd: dict, state: dict) -> dict:
         from autosynth.config import load_preset
         from autosynth.fitness import run_trial
 
-        cfg = load_preset(cmd["preset"], [f"threads={torch.get_num_threads()}"])
+        cfg = load_preset(cmd["preset"], [f"threads={torch.get_num_threads()}", *cmd.get("sets", [])])
         r = run_trial(POLICY, None, cfg, seed=int(cmd["seed"]))
         return {k: r[k] for k in ("fitness", "seconds", "iters_per_s", "timings")}
     raise ValueError(f"unknown op {op!r}")
@@ -331,6 +337,8 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=100, help="surrogate steps per timed train_surrogate call")
     ap.add_argument("--repeats", type=int, default=3, help="timed train_surrogate calls per tree")
     ap.add_argument("--trials", type=int, default=0, help="whole surrogate trials per tree")
+    ap.add_argument("--trial-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override of this tree's trial config (repeatable; the baseline's is its preset)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per worker (training uses 1 beside a pair worker)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "speed.json"))
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -396,7 +404,8 @@ def main(argv=None) -> int:
                 tr: dict = {"base": [], "new": []}
                 for r in range(args.trials):
                     for k in (("base", "new") if r % 2 == 0 else ("new", "base")):
-                        tr[k].append(workers[k](op="trial", preset=args.surrogate_preset, seed=0))
+                        sets = args.trial_set if k == "new" else []
+                        tr[k].append(workers[k](op="trial", preset=args.surrogate_preset, seed=0, sets=sets))
                         print(f"  trial {k}: {tr[k][-1]['seconds']:.1f} s, fitness {tr[k][-1]['fitness']!r}", flush=True)
                 ratio = _ratio([x["seconds"] for x in tr["base"]], [x["seconds"] for x in tr["new"]])
                 ratio["fitness"] = {k: [x["fitness"] for x in v] for k, v in tr.items()}

@@ -247,3 +247,101 @@ def test_max_mean_pool_cpu_backward_is_torchs_to_the_last_bit(dtype):
         max_mean_pool(f0, impl="gpu")
     with pytest.raises(ValueError):
         max_mean_pool(f0.to(torch.float16), impl="cpu")
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-11), (torch.float32, 3e-5)])
+@pytest.mark.parametrize("b,n,cin,cout,k,offset", [(2, 16, 3, 8, 4, 0.0), (3, 100, 3, 32, 10, 40.0),
+                                                    (2, 64, 24, 16, 20, -3.0), (1, 9, 5, 3, 9, 0.0)])
+def test_edgeconv_fused_equals_its_torch_composition(b, n, cin, cout, k, offset, dtype, tol):
+    """The compiled training-mode EdgeConv (`edgeconv_bn`: max, statistics, output and their
+    backward in a few passes) against the torch composition it replaces (``fused = False``:
+    `neighbor_max_sum`, `_edge_stats`, batch-norm arithmetic, autograd): outputs, the
+    gradients of the input and of every parameter, and the running statistics; inputs far
+    from zero (``offset``: the variance must not cancel), BN scales of both signs and one
+    of zero (abs has gradient 0 there in both), repeated points (maxima tie)."""
+    fused, _ = _pair_edgeconv(cin, cout, k, seed=b + n + cout)
+    ref = EdgeConv(cin, cout, k).double()
+    ref.load_state_dict(fused.state_dict())
+    ref.fused = False
+    fused, ref = fused.to(dtype), ref.to(dtype)
+    with torch.no_grad():
+        fused.bn.weight[0] = 0.0
+        ref.bn.weight[0] = 0.0
+    x0 = _x(b, n, cin, seed=2, dtype=dtype) + offset
+    x0[:, 1] = x0[:, 0]  # a repeated point in every item
+    idx = knn(x0, k)
+    w = _x(b, n, cout, seed=7, dtype=dtype)
+    fused.train()
+    ref.train()
+    for _ in range(2):  # the running statistics of two batches
+        x1, x2 = x0.clone().requires_grad_(), x0.clone().requires_grad_()
+        y1, y2 = fused(x1, idx), ref(x2, idx)
+        scale = float(y2.detach().abs().max())
+        torch.testing.assert_close(y1, y2, rtol=0, atol=tol * scale)
+        g1 = torch.autograd.grad((y1 * w).sum(), [x1, fused.weight, fused.bn.weight, fused.bn.bias])
+        g2 = torch.autograd.grad((y2 * w).sum(), [x2, ref.weight, ref.bn.weight, ref.bn.bias])
+        for a, r in zip(g1, g2):
+            torch.testing.assert_close(a, r, rtol=0, atol=10 * tol * max(1.0, float(r.abs().max())))
+    assert float(g1[2][0]) == 0.0
+    torch.testing.assert_close(fused.bn.running_mean, ref.bn.running_mean, rtol=tol, atol=tol)
+    torch.testing.assert_close(fused.bn.running_var, ref.bn.running_var, rtol=tol, atol=tol)
+    assert int(fused.bn.num_batches_tracked) == int(ref.bn.num_batches_tracked) == 2
+
+
+def test_edgeconv_fused_kernel_worked_by_hand():
+    """`edgeconv_bn_forward` on a case small enough to write out: 3 points, 2 neighbours
+    each, one channel; mean and variance over the 6 edges, then the activation."""
+    from autosynth.nn import _kernels
+
+    p = np.array([[1.0], [2.0], [4.0]])
+    q = np.array([[0.5], [-1.0], [0.0]])
+    nbr = np.array([[0, 1], [1, 2], [2, 0]])
+    edges = np.array([[1.5, 2.5], [1.0, 3.0], [4.0, 1.0]])  # p[j] + q[i]
+    mean, var = edges.mean(), edges.var()
+    gamma, beta, eps, slope = -2.0, 0.25, 1e-5, 0.2
+    u = (edges.max(axis=1) - mean) * abs(gamma) / np.sqrt(var + eps) + beta
+    want = np.where(u > 0, u, slope * u)
+    y, pmax, psum = np.empty((3, 1)), np.empty((3, 1)), np.empty((3, 1))
+    arg, deg, m, v = np.empty((3, 1), np.int32), np.empty(3), np.empty(1), np.empty(1)
+    _kernels.edgeconv_bn_forward(p, q, nbr, np.array([abs(gamma)]), np.array([beta]), eps, slope, y, pmax, arg,
+                                 psum, deg, m, v)
+    np.testing.assert_allclose(m, [mean], rtol=1e-15)
+    np.testing.assert_allclose(v, [var], rtol=1e-14)
+    np.testing.assert_allclose(y[:, 0], want, rtol=1e-14)
+    assert arg[:, 0].tolist() == [1, 1, 0] and deg.tolist() == [2.0, 2.0, 2.0]
+    assert psum[:, 0].tolist() == [3.0, 6.0, 5.0]
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-11), (torch.float32, 3e-5)])
+@pytest.mark.parametrize("offset", [0.0, 25.0])
+def test_point_linear_fused_equals_batch_norm_and_leaky_relu(dtype, tol, offset):
+    """The compiled training-mode batch norm + LeakyReLU of `PointLinear` (`bn_leaky`)
+    against ``nn.BatchNorm1d`` + ``F.leaky_relu`` (``fused = False``): outputs, gradients of
+    the input and every parameter, running statistics over two batches; eval mode is torch's
+    in both (the same to the running statistics' rounding)."""
+    from autosynth.nn.dgcnn import PointLinear
+
+    fused = init_parameters(PointLinear(12, 20), torch.Generator().manual_seed(3)).to(dtype)
+    with torch.no_grad():
+        g = torch.Generator().manual_seed(4)
+        fused.bn.weight.copy_(torch.randn(20, generator=g, dtype=torch.float64))
+        fused.bn.bias.copy_(torch.randn(20, generator=g, dtype=torch.float64))
+    ref = PointLinear(12, 20).to(dtype)
+    ref.load_state_dict(fused.state_dict())
+    ref.fused = False
+    w = _x(3, 50, 20, seed=8, dtype=dtype)
+    for step in range(2):
+        x0 = _x(3, 50, 12, seed=10 + step, dtype=dtype) + offset
+        x1, x2 = x0.clone().requires_grad_(), x0.clone().requires_grad_()
+        y1, y2 = fused(x1), ref(x2)
+        torch.testing.assert_close(y1, y2, rtol=0, atol=tol * float(y2.detach().abs().max()))
+        g1 = torch.autograd.grad((y1 * w).sum(), [x1, fused.weight, fused.bn.weight, fused.bn.bias])
+        g2 = torch.autograd.grad((y2 * w).sum(), [x2, ref.weight, ref.bn.weight, ref.bn.bias])
+        for a, r in zip(g1, g2):
+            torch.testing.assert_close(a, r, rtol=0, atol=10 * tol * max(1.0, float(r.abs().max())))
+    torch.testing.assert_close(fused.bn.running_mean, ref.bn.running_mean, rtol=tol, atol=tol * (1 + offset))
+    torch.testing.assert_close(fused.bn.running_var, ref.bn.running_var, rtol=tol, atol=tol)
+    assert int(fused.bn.num_batches_tracked) == int(ref.bn.num_batches_tracked) == 2
+    fused.eval()
+    ref.eval()
+    torch.testing.assert_close(fused(x0), ref(x0), rtol=tol, atol=tol * (1 + offset))

@@ -538,10 +538,10 @@ def test_cosine_rate_is_the_worked_formula_and_constant_leaves_the_optimiser_alo
 
 def test_cosine_trial_steps_at_the_scheduled_rates_and_is_not_continued_to_another_budget(data_dir, tmp_path,
                                                                                          monkeypatch):
-    import torch
+    from autosynth.nn.flat_adam import FlatAdam
 
     seen: list[float] = []
-    step = torch.optim.Adam.step
+    step = FlatAdam.step
 
     def spy(self, *a, **k):  # records the rate each step used, then steps as usual
         seen.append(self.param_groups[0]["lr"])
@@ -549,7 +549,7 @@ def test_cosine_trial_steps_at_the_scheduled_rates_and_is_not_continued_to_anoth
 
     sets = ("fitness.iterations=6", "fitness.lr_schedule=cosine", "fitness.lr_final=0.2", "fitness.lr=0.004")
     with monkeypatch.context() as m:
-        m.setattr(torch.optim.Adam, "step", spy)
+        m.setattr(FlatAdam, "step", spy)
         cos = run_trial(POLICY, None, _smoke(*sets), seed=4)
     from autosynth.fitness import lr_rate
 

@@ -36,6 +36,7 @@ from .errors import InputError
 from .io import provenance
 from .nn.averaging import WeightAverage
 from .nn.chamfer import chamfer
+from .nn.flat_adam import FlatAdam
 from .nn.surrogate import SurrogateAE, SurrogateSpec, count_parameters, init_parameters
 from .paths import resolve_data_path
 from .policy import Policy, SearchSpace, as_policy
@@ -187,8 +188,9 @@ def train_surrogate(model, data: np.ndarray, *, iterations: int, batch_size: int
 
     data = _training_data(data)
     x_all = torch.from_numpy(np.array(data, dtype=np.float32)).to(device)
-    # foreach: one multi-tensor update per step instead of a dozen small ops per parameter
-    opt = torch.optim.Adam(model.parameters(), lr=float(lr), foreach=True)
+    # torch's Adam (foreach) on one flat tensor holding every parameter: bitwise its update,
+    # ten ops per step instead of ten per parameter tensor (`autosynth.nn.flat_adam`)
+    opt = FlatAdam(model.parameters(), lr=float(lr))
     start = int(start_iteration)
     if start < 0 or start > int(iterations):
         raise InputError(f"start_iteration must be in [0, iterations={iterations}], got {start}")

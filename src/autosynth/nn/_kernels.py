@@ -376,3 +376,233 @@ def max_mean_pool_backward(f: np.ndarray, fmax: np.ndarray, g_max: np.ndarray, g
             for ch in range(c):
                 o[ch] = gm[ch] + gx[ch] if fr[ch] == mx[ch] else gm[ch]
 
+
+
+@njit(cache=True, nogil=True)
+def edgeconv_bn_forward(p: np.ndarray, q: np.ndarray, nbr: np.ndarray, gabs: np.ndarray, beta: np.ndarray,
+                        eps: float, slope: float, y: np.ndarray, pmax: np.ndarray, arg: np.ndarray,
+                        psum: np.ndarray, deg: np.ndarray, mean: np.ndarray, var: np.ndarray) -> None:
+    """An EdgeConv layer's training-mode output after its per-point linear maps, in three
+    passes: ``y = LeakyReLU((max_j e_ij - mean) * |gamma| / sqrt(var + eps) + beta)`` with
+    e_ij = p[nbr[i, t]] + q[i] over the neighbour slots t, mean and biased variance over
+    all edges (batch norm).
+
+    p, q (R, F); nbr (R, k) rows of p; gabs = |gamma|, beta (F,) float64. Writes y (R, F),
+    pmax (R, F) (max_j p_j) with arg (R, F) int32 (its slot; ties: the first), psum (R, F)
+    (sum_j p_j, in p's dtype), deg (R,) float64 (how many rows list each row as a neighbour),
+    mean and var (F,) float64. The statistics are float64 sums of the closed form
+    ``sum e = sum deg p + k sum q``, ``sum (e - c)^2 = sum deg pc^2 + k sum qc^2 + 2 sum qc
+    (s - k c_p)`` around the channel means c_p, c_q (pc = p - c_p, qc = q - c_q, c = c_p + c_q),
+    so no edge tensor is formed and the variance does not cancel.
+    """
+    rows, k = nbr.shape
+    f = p.shape[1]
+    cp = np.zeros(f)
+    cq = np.zeros(f)
+    for r in range(p.shape[0]):
+        for c in range(f):
+            cp[c] += p[r, c]
+    for i in range(rows):
+        for c in range(f):
+            cq[c] += q[i, c]
+    for c in range(f):
+        cp[c] /= p.shape[0]
+        cq[c] /= rows
+    deg[:] = 0.0
+    s1q = np.zeros(f)
+    s2q = np.zeros(f)
+    sqs = np.zeros(f)
+    for i in range(rows):
+        mx = pmax[i]
+        sm = psum[i]
+        ar = arg[i]
+        j0 = nbr[i, 0]
+        deg[j0] += 1.0
+        p0 = p[j0]
+        for c in range(f):
+            v = p0[c]
+            mx[c] = v
+            sm[c] = v
+            ar[c] = 0
+        for t in range(1, k):
+            j = nbr[i, t]
+            deg[j] += 1.0
+            pj = p[j]
+            for c in range(f):
+                v = pj[c]
+                sm[c] += v
+                up = v > mx[c]
+                mx[c] = v if up else mx[c]
+                ar[c] = t if up else ar[c]
+        qi = q[i]
+        for c in range(f):
+            qc = qi[c] - cq[c]
+            s1q[c] += qc
+            s2q[c] += qc * qc
+            sqs[c] += qc * (sm[c] - k * cp[c])
+    s1p = np.zeros(f)
+    s2p = np.zeros(f)
+    for r in range(p.shape[0]):
+        d = deg[r]
+        pr = p[r]
+        for c in range(f):
+            pc = pr[c] - cp[c]
+            s1p[c] += d * pc
+            s2p[c] += d * pc * pc
+    count = rows * k
+    scale = np.empty(f)
+    for c in range(f):
+        m1 = (s1p[c] + k * s1q[c]) / count
+        v = (s2p[c] + k * s2q[c] + 2.0 * sqs[c]) / count - m1 * m1
+        var[c] = v if v > 0.0 else 0.0
+        mean[c] = m1 + cp[c] + cq[c]
+        scale[c] = gabs[c] / np.sqrt(var[c] + eps)
+    for i in range(rows):
+        mx = pmax[i]
+        qi = q[i]
+        yi = y[i]
+        for c in range(f):
+            u = (mx[c] + qi[c] - mean[c]) * scale[c] + beta[c]
+            yi[c] = u if u > 0.0 else slope * u
+
+
+@njit(cache=True, nogil=True)
+def edgeconv_bn_backward(g_y: np.ndarray, p: np.ndarray, q: np.ndarray, nbr: np.ndarray, pmax: np.ndarray,
+                         arg: np.ndarray, psum: np.ndarray, deg: np.ndarray, mean: np.ndarray, var: np.ndarray,
+                         gabs: np.ndarray, beta: np.ndarray, eps: float, slope: float, grad_p: np.ndarray,
+                         grad_q: np.ndarray, g_scale: np.ndarray, g_beta: np.ndarray) -> None:
+    """Backward of `edgeconv_bn_forward` (its saved pmax, arg, psum, deg, mean, var): the
+    gradients of p and q (R, F) through the max (to the arg-max slot's row) and through the
+    batch statistics, and, float64 (F,), ``g_scale`` = dL/d|gamma| and ``g_beta`` = dL/dbeta.
+
+    With u the normalised input of the activation and g_u its gradient,
+    ``dL/dmean = -scale sum g_u``, ``dL/dvar = -scale / (2 (var + eps)) sum g_u (ext - mean)``;
+    each edge e_ij then gets ``a + b e_ij`` (a = dL/dmean / M - 2 mean b, b = 2 dL/dvar / M,
+    M = R k), which sums to ``k a + b (k q_i + s_i)`` at q_i and to ``deg_j (a + b p_j) +
+    b sum_{i: j in N(i)} q_i`` at p_j: one scatter over the edges. Sums in float64.
+    """
+    rows, k = nbr.shape
+    f = p.shape[1]
+    scale = np.empty(f)
+    for c in range(f):
+        scale[c] = gabs[c] / np.sqrt(var[c] + eps)
+    gs = np.zeros(f)
+    gb = np.zeros(f)
+    grad_p[:] = 0.0
+    for i in range(rows):  # the activation's gradient, its sums, the max's share (grad_q holds it for now)
+        mx = pmax[i]
+        qi = q[i]
+        gyi = g_y[i]
+        ar = arg[i]
+        gqi = grad_q[i]
+        for c in range(f):
+            xm = mx[c] + qi[c] - mean[c]
+            u = xm * scale[c] + beta[c]
+            gu = gyi[c] if u > 0.0 else slope * gyi[c]
+            gb[c] += gu
+            gs[c] += gu * xm
+            gqi[c] = gu * scale[c]
+        for c in range(f):
+            grad_p[nbr[i, ar[c]], c] += gqi[c]
+    count = rows * k
+    # per-channel constants of the statistics' share, in the gradients' dtype
+    a = np.empty(f, dtype=grad_p.dtype)
+    b = np.empty(f, dtype=grad_p.dtype)
+    for c in range(f):
+        g_mean = -scale[c] * gb[c]
+        g_var = -0.5 * scale[c] / (var[c] + eps) * gs[c]
+        bc = 2.0 * g_var / count
+        b[c] = bc
+        a[c] = g_mean / count - bc * mean[c]
+        g_scale[c] = gs[c] / np.sqrt(var[c] + eps)
+        g_beta[c] = gb[c]
+    e = np.empty(f, dtype=grad_p.dtype)
+    for i in range(rows):
+        qi = q[i]
+        si = psum[i]
+        gqi = grad_q[i]
+        for c in range(f):
+            e[c] = a[c] + b[c] * qi[c]
+            gqi[c] += k * e[c] + b[c] * si[c]
+        for t in range(k):
+            gj = grad_p[nbr[i, t]]
+            for c in range(f):
+                gj[c] += e[c]
+    for r in range(p.shape[0]):
+        d = deg[r]
+        pr = p[r]
+        gr = grad_p[r]
+        for c in range(f):
+            gr[c] += d * b[c] * pr[c]
+
+
+@njit(cache=True, nogil=True)
+def bn_leaky_forward(z: np.ndarray, gamma: np.ndarray, beta: np.ndarray, eps: float, slope: float,
+                     y: np.ndarray, mean: np.ndarray, var: np.ndarray) -> None:
+    """Training-mode batch norm over the rows of z (R, F) followed by LeakyReLU:
+    ``y = LeakyReLU((z - mean) gamma / sqrt(var + eps) + beta)`` with the rows' mean and
+    biased variance (float64, two passes: the sum, then the centred squares)."""
+    rows, f = z.shape
+    s = np.zeros(f)
+    for r in range(rows):
+        zr = z[r]
+        for c in range(f):
+            s[c] += zr[c]
+    for c in range(f):
+        mean[c] = s[c] / rows
+    s[:] = 0.0
+    for r in range(rows):
+        zr = z[r]
+        for c in range(f):
+            d = zr[c] - mean[c]
+            s[c] += d * d
+    scale = np.empty(f)
+    for c in range(f):
+        var[c] = s[c] / rows
+        scale[c] = gamma[c] / np.sqrt(var[c] + eps)
+    for r in range(rows):
+        zr = z[r]
+        yr = y[r]
+        for c in range(f):
+            u = (zr[c] - mean[c]) * scale[c] + beta[c]
+            yr[c] = u if u > 0.0 else slope * u
+
+
+@njit(cache=True, nogil=True)
+def bn_leaky_backward(g_y: np.ndarray, z: np.ndarray, gamma: np.ndarray, beta: np.ndarray, mean: np.ndarray,
+                      var: np.ndarray, eps: float, slope: float, grad_z: np.ndarray, g_gamma: np.ndarray,
+                      g_beta: np.ndarray) -> None:
+    """Backward of `bn_leaky_forward`: with xhat = (z - mean) / sqrt(var + eps) and g_u the
+    gradient at the activation's input, ``g_beta = sum g_u``, ``g_gamma = sum g_u xhat``
+    (float64) and ``grad_z = gamma / sqrt(var + eps) (g_u - (g_beta + xhat g_gamma) / R)``."""
+    rows, f = z.shape
+    rstd = np.empty(f)
+    scale = np.empty(f)
+    for c in range(f):
+        rstd[c] = 1.0 / np.sqrt(var[c] + eps)
+        scale[c] = gamma[c] * rstd[c]
+    gb = np.zeros(f)
+    gg = np.zeros(f)
+    for r in range(rows):
+        zr = z[r]
+        gyr = g_y[r]
+        for c in range(f):
+            d = zr[c] - mean[c]
+            u = d * scale[c] + beta[c]  # as the forward computed it: the same side of 0
+            gu = gyr[c] if u > 0.0 else slope * gyr[c]
+            gb[c] += gu
+            gg[c] += gu * d * rstd[c]
+    for c in range(f):
+        g_beta[c] = gb[c]
+        g_gamma[c] = gg[c]
+        gb[c] /= rows
+        gg[c] /= rows
+    for r in range(rows):
+        zr = z[r]
+        gyr = g_y[r]
+        gzr = grad_z[r]
+        for c in range(f):
+            d = zr[c] - mean[c]
+            u = d * scale[c] + beta[c]
+            gu = gyr[c] if u > 0.0 else slope * gyr[c]
+            gzr[c] = scale[c] * (gu - gb[c] - d * rstd[c] * gg[c])

@@ -206,6 +206,9 @@ class EdgeConv(nn.Module):
         self.k = int(k)
         self.negative_slope = float(negative_slope)
         self.naive = bool(naive)
+        #: training-mode output by the compiled `edgeconv_bn` on CPU float tensors (False:
+        #: the torch composition of `neighbor_max_sum` and `_edge_stats`, its reference)
+        self.fused = True
         self.weight = nn.Parameter(torch.empty(self.out_channels, 2 * self.in_channels))
         self.bn = nn.BatchNorm1d(self.out_channels)
         # same initialisation as a 1x1 Conv2d / Linear layer
@@ -236,22 +239,33 @@ class EdgeConv(nn.Module):
         p = F.linear(x, w_a * sgn[:, None])  # (B, N, F)
         q = F.linear(x, (w_b - w_a) * sgn[:, None])  # (B, N, F)
         use_batch = self.training or bn.running_mean is None
+        if use_batch and self.fused and _compiled_ok(p):
+            # the compiled form of everything below: one pass for the max, the sums and the
+            # statistics, one for the output; its backward in two (`edgeconv_bn`)
+            y, mean, var = edgeconv_bn(p, q, idx, gamma, beta, bn.eps, self.negative_slope)
+            self._track(mean, var, sgn, b * n * k)
+            return y
         pmax, psum = neighbor_max_sum(p, idx)  # (B, N, F) each, one (B, N, k, F) gather
         ext = pmax + q
         if use_batch:
             mean, var = _edge_stats(p, q, psum, idx)
-            if self.training and bn.running_mean is not None and bn.track_running_stats:
-                count = b * n * k
-                with torch.no_grad():
-                    bn.num_batches_tracked.add_(1)
-                    mom = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
-                    bn.running_mean.mul_(1 - mom).add_(mom * sgn * mean.detach())
-                    bn.running_var.mul_(1 - mom).add_(mom * var.detach() * (count / max(1, count - 1)))
+            self._track(mean, var, sgn, b * n * k)
         else:
             mean = sgn * bn.running_mean
             var = bn.running_var
         scale = gamma.abs() * torch.rsqrt(var + bn.eps)
         return F.leaky_relu((ext - mean) * scale + beta, self.negative_slope)
+
+    def _track(self, mean: torch.Tensor, var: torch.Tensor, sgn: torch.Tensor, count: int) -> None:
+        """Update the running statistics (training mode) from the batch's edge mean and
+        biased variance of the sign-folded edges, as ``BatchNorm`` does."""
+        bn = self.bn
+        if self.training and bn.running_mean is not None and bn.track_running_stats:
+            with torch.no_grad():
+                bn.num_batches_tracked.add_(1)
+                mom = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
+                bn.running_mean.mul_(1 - mom).add_(mom * sgn * mean.detach())
+                bn.running_var.mul_(1 - mom).add_(mom * var.detach() * (count / max(1, count - 1)))
 
     def _forward_naive(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         # public DGCNN/DCP form: edge features (B, 2C, N, k) -> Conv2d 1x1 -> BN2d -> act -> max
@@ -382,6 +396,120 @@ def max_mean_pool(f: torch.Tensor, impl: str = "auto") -> torch.Tensor:
     return torch.cat([f.amax(dim=1), f.mean(dim=1)], dim=1)
 
 
+class _EdgeConvBNCPU(torch.autograd.Function):
+    """`edgeconv_bn` with the compiled loops of `autosynth.nn._kernels`
+    (`edgeconv_bn_forward` / `edgeconv_bn_backward`)."""
+
+    @staticmethod
+    def forward(ctx, p, q, idx, gamma, beta, eps: float, slope: float):
+        from . import _kernels  # lazy: loads numba
+
+        b, n, f = p.shape
+        k = idx.shape[2]
+        nbr = flat_neighbors(idx, n).reshape(b * n, k).numpy()
+        pn = p.detach().reshape(b * n, f).contiguous().numpy()
+        qn = q.detach().reshape(b * n, f).contiguous().numpy()
+        gabs = gamma.detach().abs().double().numpy()
+        bt = beta.detach().double().numpy()
+        y = np.empty_like(pn)
+        pmax = np.empty_like(pn)
+        arg = np.empty((b * n, f), dtype=np.int32)
+        psum = np.empty_like(pn)
+        deg = np.empty(b * n)
+        mean = np.empty(f)
+        var = np.empty(f)
+        _kernels.edgeconv_bn_forward(pn, qn, nbr, gabs, bt, float(eps), float(slope), y, pmax, arg, psum, deg,
+                                     mean, var)
+        ctx.saved = (pn, qn, nbr, pmax, arg, psum, deg, mean, var, gabs, bt)
+        ctx.eps, ctx.slope, ctx.shape = float(eps), float(slope), (b, n, f)
+        ctx.gamma_sign = torch.sign(gamma.detach()).double()
+        mean_t = torch.from_numpy(mean).to(p.dtype)
+        var_t = torch.from_numpy(var).to(p.dtype)
+        ctx.mark_non_differentiable(mean_t, var_t)
+        return torch.from_numpy(y).view(b, n, f), mean_t, var_t
+
+    @staticmethod
+    def backward(ctx, g_y, _g_mean, _g_var):
+        from . import _kernels  # lazy: loads numba
+
+        pn, qn, nbr, pmax, arg, psum, deg, mean, var, gabs, bt = ctx.saved
+        b, n, f = ctx.shape
+        if g_y is None:
+            return None, None, None, None, None, None, None
+        gy = g_y.detach().reshape(b * n, f).contiguous().numpy()
+        grad_p = np.empty_like(pn)
+        grad_q = np.empty_like(qn)
+        g_scale = np.empty(f)
+        g_beta = np.empty(f)
+        _kernels.edgeconv_bn_backward(gy, pn, qn, nbr, pmax, arg, psum, deg, mean, var, gabs, bt, ctx.eps,
+                                      ctx.slope, grad_p, grad_q, g_scale, g_beta)
+        dtype = g_y.dtype
+        grad_gamma = (torch.from_numpy(g_scale) * ctx.gamma_sign).to(dtype)
+        return (torch.from_numpy(grad_p).view(b, n, f), torch.from_numpy(grad_q).view(b, n, f), None,
+                grad_gamma, torch.from_numpy(g_beta).to(dtype), None, None)
+
+
+def edgeconv_bn(p: torch.Tensor, q: torch.Tensor, idx: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
+                eps: float, slope: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """An EdgeConv layer's training-mode output from its per-point maps p, q (B, N, F)
+    (sign-folded, see `EdgeConv`): ``LeakyReLU((max_j e_ij - mean) |gamma| / sqrt(var +
+    eps) + beta)`` over the edges e_ij = p_j + q_i of idx (B, N, k), with the batch's
+    edge mean and biased variance (F,), which it also returns (no gradient), for the
+    running statistics. CPU float32/float64 tensors, compiled loops; the reference is the
+    torch composition of `neighbor_max_sum` and `_edge_stats` (``EdgeConv.fused =
+    False``): the same function, its sums in float64 and in another order, so the values
+    agree to rounding, not bitwise (tests/test_dgcnn.py)."""
+    return _EdgeConvBNCPU.apply(p, q, idx, gamma, beta, float(eps), float(slope))
+
+
+class _BNLeakyCPU(torch.autograd.Function):
+    """`bn_leaky` with the compiled loops `bn_leaky_forward` / `bn_leaky_backward`."""
+
+    @staticmethod
+    def forward(ctx, z, gamma, beta, eps: float, slope: float):
+        from . import _kernels  # lazy: loads numba
+
+        zn = z.detach().contiguous().numpy()
+        g = gamma.detach().double().numpy()
+        bt = beta.detach().double().numpy()
+        f = zn.shape[1]
+        y = np.empty_like(zn)
+        mean = np.empty(f)
+        var = np.empty(f)
+        _kernels.bn_leaky_forward(zn, g, bt, float(eps), float(slope), y, mean, var)
+        ctx.saved = (zn, g, bt, mean, var)
+        ctx.eps, ctx.slope = float(eps), float(slope)
+        mean_t = torch.from_numpy(mean).to(z.dtype)
+        var_t = torch.from_numpy(var).to(z.dtype)
+        ctx.mark_non_differentiable(mean_t, var_t)
+        return torch.from_numpy(y), mean_t, var_t
+
+    @staticmethod
+    def backward(ctx, g_y, _g_mean, _g_var):
+        from . import _kernels  # lazy: loads numba
+
+        if g_y is None:
+            return None, None, None, None, None
+        zn, g, bt, mean, var = ctx.saved
+        grad_z = np.empty_like(zn)
+        g_gamma = np.empty(zn.shape[1])
+        g_beta = np.empty(zn.shape[1])
+        _kernels.bn_leaky_backward(g_y.detach().contiguous().numpy(), zn, g, bt, mean, var, ctx.eps, ctx.slope,
+                                   grad_z, g_gamma, g_beta)
+        dtype = g_y.dtype
+        return torch.from_numpy(grad_z), torch.from_numpy(g_gamma).to(dtype), torch.from_numpy(g_beta).to(dtype), None, None
+
+
+def bn_leaky(z: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor, eps: float,
+             slope: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Training-mode batch norm of the rows of z (R, F) then LeakyReLU, and the batch's mean
+    and biased variance (F,) (no gradient) for the running statistics; CPU float32/float64,
+    two compiled passes forward and two backward instead of torch's batch norm and
+    activation (their reference: ``PointLinear.fused = False``; the same function to
+    rounding, tests/test_dgcnn.py)."""
+    return _BNLeakyCPU.apply(z, gamma, beta, float(eps), float(slope))
+
+
 def _edge_stats(p: torch.Tensor, q: torch.Tensor, psum: torch.Tensor, idx: torch.Tensor):
     """Per-channel mean and (biased) variance over all edges of e_ij = p_j + q_i.
 
@@ -423,14 +551,28 @@ class PointLinear(nn.Module):
         self.bn = nn.BatchNorm1d(int(out_channels))
         self.negative_slope = float(negative_slope)
         self.naive = bool(naive)
+        #: training-mode batch norm + LeakyReLU by the compiled `bn_leaky` on CPU float
+        #: tensors (False: ``nn.BatchNorm1d`` and ``F.leaky_relu``, its reference)
+        self.fused = True
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.naive:
             y = F.conv1d(x.transpose(1, 2).contiguous(), self.weight[:, :, None])
             return F.leaky_relu(self.bn(y), self.negative_slope).transpose(1, 2)
         b, n, _ = x.shape
-        y = self.bn(F.linear(x, self.weight).reshape(b * n, -1)).view(b, n, -1)
-        return F.leaky_relu(y, self.negative_slope)
+        z = F.linear(x, self.weight).reshape(b * n, -1)
+        bn = self.bn
+        if self.fused and (self.training or bn.running_mean is None) and _compiled_ok(z):
+            y, mean, var = bn_leaky(z, bn.weight, bn.bias, bn.eps, self.negative_slope)
+            if self.training and bn.running_mean is not None and bn.track_running_stats:
+                with torch.no_grad():
+                    bn.num_batches_tracked.add_(1)
+                    mom = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
+                    count = z.shape[0]
+                    bn.running_mean.mul_(1 - mom).add_(mom * mean)
+                    bn.running_var.mul_(1 - mom).add_(mom * var * (count / max(1, count - 1)))
+            return y.view(b, n, -1)
+        return F.leaky_relu(bn(z).view(b, n, -1), self.negative_slope)
 
 
 class DGCNN(nn.Module):
