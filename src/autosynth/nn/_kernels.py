@@ -242,23 +242,29 @@ def nearest_brute(x: np.ndarray, y: np.ndarray, x_to_y: np.ndarray, y_to_x: np.n
     m = y.shape[1]
     d = np.empty(m, dtype=np.float64)
     best = np.empty(m, dtype=np.float64)
+    arg = np.empty(m, dtype=np.int64)
     for bi in range(b):
         xb, yb = x[bi], y[bi]
         best[:] = np.inf
-        y_to_x[bi, :] = 0
+        arg[:] = 0
         for i in range(n):
             _distance_row(xb, i, yb, d)  # branch-free distance row (vectorises)
+            # minima by selects, not branches (strict <: the first index wins, as before)
             bx = d[0]
             ax = 0
             for j in range(1, m):
-                if d[j] < bx:
-                    bx = d[j]
-                    ax = j
+                v = d[j]
+                up = v < bx
+                bx = v if up else bx
+                ax = j if up else ax
             x_to_y[bi, i] = ax
-            for j in range(m):
-                if d[j] < best[j]:
-                    best[j] = d[j]
-                    y_to_x[bi, j] = i
+            for j in range(m):  # the column minima: independent lanes, vectorises
+                v = d[j]
+                up = v < best[j]
+                best[j] = v if up else best[j]
+                arg[j] = i if up else arg[j]
+        for j in range(m):
+            y_to_x[bi, j] = arg[j]
 
 
 @njit(cache=True, nogil=True)

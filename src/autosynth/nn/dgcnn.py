@@ -120,18 +120,27 @@ def _knn_matmul(x: torch.Tensor, k: int, chunk_elems: int) -> torch.Tensor:
 
 #: bound on one (rows, N) distance block on the CPU: small enough to stay in cache
 CPU_BLOCK_ELEMS = 1 << 18
+#: batches whose whole (B, N, N) distance tensor has at most this many entries get it from
+#: one ``baddbmm`` and one selection call (the quick surrogate's 8 x 256 x 256): the same
+#: work as item by item, without 2 B calls' overhead (-0.3 ms of a 2.5 ms graph)
+CPU_BATCH_ELEMS = 1 << 21
 
 
 def _knn_matmul_cpu(x, xx, xt, k: int, chunk_elems: int) -> torch.Tensor:
     """CPU kNN: per-item row blocks of the distance matrix (BLAS), then the compiled
     k-smallest selection of `autosynth.nn._kernels` (two compare-only passes per row;
     see the kNN rows of benchmarks/bench_surrogate.py for ``torch.topk`` next to it).
-    Blocks of at most ``CPU_BLOCK_ELEMS`` keep each distance block in cache.
+    Blocks of at most ``CPU_BLOCK_ELEMS`` keep each distance block in cache; a batch of
+    at most ``CPU_BATCH_ELEMS`` distances is one block (one ``baddbmm``, one selection).
     """
     from ._kernels import select_k_smallest  # numba: imported on first use
 
     b, n, _ = x.shape
     out = np.empty((b, n, k), dtype=np.int64)
+    if b * n * n <= min(int(chunk_elems), CPU_BATCH_ELEMS):
+        d = torch.baddbmm(xx[:, None, :], x, xt, alpha=-2.0).numpy()
+        select_k_smallest(d.reshape(b * n, n), k, out.reshape(b * n, k))
+        return torch.from_numpy(out)
     rows = max(1, min(n, min(int(chunk_elems), CPU_BLOCK_ELEMS) // max(1, n)))
     for i in range(b):
         for s in range(0, n, rows):
