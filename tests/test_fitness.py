@@ -630,6 +630,19 @@ def test_new_fitness_options_at_their_defaults_keep_the_checkpoint_key_of_earlie
     assert len({_checkpoint_key(pol, 1, c) for c in (cfg, cos, cos99)}) == 3
 
 
+def test_a_checkpoint_of_another_training_arithmetic_is_not_continued(monkeypatch):
+    """The key holds `ARITHMETIC`: checkpoints written before the fused kernels (other
+    roundings) no longer match, so such a trial trains again rather than continuing."""
+    from autosynth import fitness
+    from autosynth.policy import Policy
+
+    pol = Policy.from_labels(POLICY)
+    cfg = load_preset("smoke")
+    now = fitness._checkpoint_key(pol, 1, cfg)
+    monkeypatch.setattr(fitness, "ARITHMETIC", fitness.ARITHMETIC - 1)
+    assert fitness._checkpoint_key(pol, 1, cfg) != now
+
+
 def test_held_out_shapes_leave_the_trial_unchanged_and_the_relative_score_is_their_ratio(data_dir, tmp_path):
     """fitness.holdout draws shapes training never sees from their own stream: the D_tgt
     scores stay those of the trial without them to the last bit; fitness.score: relative

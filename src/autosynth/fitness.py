@@ -298,6 +298,12 @@ def fit_tail(config: Mapping[str, Any]) -> int:
         return 0
 
 
+#: the surrogate training's arithmetic: raised when a change of kernels changes its roundings
+#: (2: the fused EdgeConv / batch-norm passes of 2026-12-24), so that a checkpoint written
+#: under another one is trained again instead of continued with different sums
+ARITHMETIC = 2
+
+
 def _checkpoint_key(pol: Policy, seed: int, config: Mapping[str, Any]) -> str:
     """What a checkpoint must match to be continued: everything but fitness.iterations
     (with a decaying ``lr_schedule`` the iterations too: the rate of every step depends on them)."""
@@ -312,6 +318,7 @@ def _checkpoint_key(pol: Policy, seed: int, config: Mapping[str, Any]) -> str:
            and not (k == "score" and (v or "target") == "target")
            and not (k == "tail" and v == 1) and not (k == "tail_every" and fit_tail(config) == 1)}
     sections = {k: config.get(k) for k in ("synth", "target", "surrogate", "device")}
+    sections["arithmetic"] = ARITHMETIC
     if fit.get("crn"):  # the search's seed drives the trial's streams
         sections["seed"] = int(config.get("seed", 0) or 0)
     return f"{pol}|{int(seed)}|" + config_hash({**sections, "fitness": fit})

@@ -25,6 +25,15 @@ Two loops that PyTorch only offers as several full passes over a (rows, k, F) te
   affine map) and its max over the neighbours in one pass, and the backward of both in
   one pass (`autosynth.registration.learned.bpnet.affine_relu_max`); the torch
   composition (addcmul, relu, max) is the reference.
+* `edgeconv_bn_forward` / `edgeconv_bn_backward`: a surrogate EdgeConv layer in training
+  mode after its per-point linear maps: the neighbour max, the batch statistics of all
+  edges (float64, closed form) and the normalised, activated output in three passes, and
+  its backward (through the max and the statistics) in three; reference: the torch
+  composition of `neighbor_max_sum` and `autosynth.nn.dgcnn._edge_stats`
+  (``EdgeConv.fused = False``), equal to rounding.
+* `bn_leaky_forward` / `bn_leaky_backward`: training-mode batch norm + LeakyReLU of the
+  surrogate's per-point embedding in two passes each way; reference: ``nn.BatchNorm1d``
+  and ``F.leaky_relu`` (``PointLinear.fused = False``).
 * `max_mean_pool_backward`: the gradient of the surrogate's global max + mean pooling in
   one pass, with torch's arithmetic (`autosynth.nn.dgcnn.max_mean_pool`; reference:
   autograd through ``amax`` and ``mean``, compared bitwise).

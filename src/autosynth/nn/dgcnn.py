@@ -16,7 +16,10 @@ batch norm is a per-channel affine map whose sign is the sign of its scale, so
 ``max_j LeakyReLU(BN(e_j)) = LeakyReLU(BN'(max_j s e_j))`` with ``s = sign(gamma)``: the
 normalised, activated (B, N, k, F) tensor is never formed. On the CPU the neighbour
 max/sum and the kNN selection run as compiled loops (`autosynth.nn._kernels`, Numba), so
-no (B, N, k, F) tensor is formed at all; elsewhere they are torch ops. ``naive=True`` runs the public
+no (B, N, k, F) tensor is formed at all, and in training mode the max, the batch
+statistics and the output of a layer are one compiled function with its own backward
+(`edgeconv_bn`; ``EdgeConv.fused = False`` gives the torch composition it replaces, the
+same function to rounding); elsewhere they are torch ops. ``naive=True`` runs the public
 code's form (concatenated edge features through a 1x1 Conv2d, BatchNorm2d, LeakyReLU, max)
 on the same parameters; the tests check both forms agree.
 """
