@@ -95,6 +95,8 @@ def main(argv=None) -> int:
         from autosynth.io import provenance, write_json
 
         r["inputs"] = [Path(args.old).name, Path(args.new).name]
+        # the machines the two runs measured (each report's own matmul reference)
+        r["machine_limit_old"], r["machine_limit"] = old.get("machine_limit"), new.get("machine_limit")
         r["provenance"] = provenance(kind="benchmark", name="compare_reliability")
         write_json(args.out, r)
         print(f"wrote {args.out}")

@@ -36,7 +36,8 @@ def test_differences_spread_and_rank_agreement_worked_by_hand(tmp_path):
     b.write_text(json.dumps(new))
     out = tmp_path / "out.json"
     assert cr.main([str(a), str(b), "--out", str(out)]) == 0
-    assert json.loads(out.read_text())["abs_diff_max"] == pytest.approx(0.4)
+    written = json.loads(out.read_text())
+    assert written["abs_diff_max"] == pytest.approx(0.4) and "machine_limit" in written
 
 
 def test_reports_of_other_trials_or_estimators_are_refused():
