@@ -48,6 +48,7 @@ from autosynth.fitness import peak_rss_mb, run_trial
 from autosynth.io import provenance, relative_paths, write_json
 from autosynth.nn.chamfer import chamfer, chamfer_cdist, chamfer_naive
 from autosynth.nn.dgcnn import EdgeConv, knn, knn_naive, knn_public
+from autosynth.nn.flat_adam import FlatAdam
 from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec, init_parameters
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -196,7 +197,7 @@ def bench_step(arch: dict, repeat: int, matmul_gflops: float) -> dict:
             m = copy.deepcopy(model)
             m.set_naive(naive, public_knn=public_knn)
             m.train()
-            opt = torch.optim.Adam(m.parameters(), lr=1e-3, foreach=True)  # as fitness.train_surrogate, every form
+            opt = FlatAdam(m.parameters(), lr=1e-3)  # as fitness.train_surrogate, every form
 
             def step():
                 loss = loss_fn(m(x), x).mean()

@@ -172,6 +172,7 @@ def profile_surrogate(preset: str, steps: int, top: int, lim: dict, threads: int
     from autosynth.config import load_preset
     from autosynth.fitness import evaluate_chamfer
     from autosynth.nn.chamfer import chamfer
+    from autosynth.nn.flat_adam import FlatAdam
     from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec, init_parameters
     from autosynth.policy import as_policy
     from autosynth.synth import generate_points
@@ -189,7 +190,7 @@ def profile_surrogate(preset: str, steps: int, top: int, lim: dict, threads: int
     d_tgt = make_target(tg["path"], int(tg["rotations"]), int(tg["points"]), int(tg.get("seed", 0) or 0))
     target_s = time.perf_counter() - t0
     model = init_parameters(SurrogateAE(spec), seeding.torch_generator(0, "init"))
-    opt = torch.optim.Adam(model.parameters(), lr=float(fit["lr"]), foreach=True)
+    opt = FlatAdam(model.parameters(), lr=float(fit["lr"]))  # as fitness.train_surrogate
     x_all = torch.from_numpy(np.asarray(d_syn, dtype=np.float32))
     rng = np.random.default_rng(0)
     for i, conv in enumerate(model.encoder.convs):

@@ -88,6 +88,13 @@ def test_flat_adam_refuses_what_it_cannot_do():
         FlatAdam([torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(3, dtype=torch.float64))], 1e-3)
     with pytest.raises(ValueError, match="at least one"):
         FlatAdam([], 1e-3)
+    moved = _odd_params()
+    opt2 = FlatAdam(moved, lr=1e-3)
+    moved[2].data = moved[2].data.clone()  # what Module.to() does to a parameter
+    for p in moved:
+        p.grad = torch.ones_like(p)
+    with pytest.raises(RuntimeError, match="no longer views"):
+        opt2.step()
     other = torch.optim.Adam(_odd_params()[:2], lr=1e-3)
     with pytest.raises(ValueError, match="this model has 6"):
         opt.load_state_dict(other.state_dict())

@@ -27,7 +27,7 @@ Two loops that PyTorch only offers as several full passes over a (rows, k, F) te
   composition (addcmul, relu, max) is the reference.
 * `edgeconv_bn_forward` / `edgeconv_bn_backward`: a surrogate EdgeConv layer in training
   mode after its per-point linear maps: the neighbour max, the batch statistics of all
-  edges (float64, closed form) and the normalised, activated output in three passes, and
+  edges (float64, closed form) and the normalised, activated output in four passes, and
   its backward (through the max and the statistics) in three; reference: the torch
   composition of `neighbor_max_sum` and `autosynth.nn.dgcnn._edge_stats`
   (``EdgeConv.fused = False``), equal to rounding.
@@ -392,13 +392,13 @@ def max_mean_pool_backward(f: np.ndarray, fmax: np.ndarray, g_max: np.ndarray, g
                 o[ch] = gm[ch] + gx[ch] if fr[ch] == mx[ch] else gm[ch]
 
 
-
 @njit(cache=True, nogil=True)
 def edgeconv_bn_forward(p: np.ndarray, q: np.ndarray, nbr: np.ndarray, gabs: np.ndarray, beta: np.ndarray,
                         eps: float, slope: float, y: np.ndarray, pmax: np.ndarray, arg: np.ndarray,
                         psum: np.ndarray, deg: np.ndarray, mean: np.ndarray, var: np.ndarray) -> None:
-    """An EdgeConv layer's training-mode output after its per-point linear maps, in three
-    passes: ``y = LeakyReLU((max_j e_ij - mean) * |gamma| / sqrt(var + eps) + beta)`` with
+    """An EdgeConv layer's training-mode output after its per-point linear maps, in four
+    passes (the channel means; the neighbours with their max, slot and sum; the in-degree
+    weighted sums; the output): ``y = LeakyReLU((max_j e_ij - mean) * |gamma| / sqrt(var + eps) + beta)`` with
     e_ij = p[nbr[i, t]] + q[i] over the neighbour slots t, mean and biased variance over
     all edges (batch norm).
 
@@ -494,7 +494,8 @@ def edgeconv_bn_backward(g_y: np.ndarray, p: np.ndarray, q: np.ndarray, nbr: np.
     ``dL/dmean = -scale sum g_u``, ``dL/dvar = -scale / (2 (var + eps)) sum g_u (ext - mean)``;
     each edge e_ij then gets ``a + b e_ij`` (a = dL/dmean / M - 2 mean b, b = 2 dL/dvar / M,
     M = R k), which sums to ``k a + b (k q_i + s_i)`` at q_i and to ``deg_j (a + b p_j) +
-    b sum_{i: j in N(i)} q_i`` at p_j: one scatter over the edges. Sums in float64.
+    b sum_{i: j in N(i)} q_i`` at p_j: one scatter over the edges. The per-channel sums are
+    float64; a, b and the scatters are in the gradients' dtype (as the torch composition's).
     """
     rows, k = nbr.shape
     f = p.shape[1]

@@ -252,8 +252,8 @@ class EdgeConv(nn.Module):
         q = F.linear(x, (w_b - w_a) * sgn[:, None])  # (B, N, F)
         use_batch = self.training or bn.running_mean is None
         if use_batch and self.fused and _compiled_ok(p):
-            # the compiled form of everything below: one pass for the max, the sums and the
-            # statistics, one for the output; its backward in two (`edgeconv_bn`)
+            # the compiled form of everything below (`edgeconv_bn`): four passes over the
+            # per-point maps forward (the neighbour max and sums among them), three backward
             y, mean, var = edgeconv_bn(p, q, idx, gamma, beta, bn.eps, self.negative_slope)
             self._track(mean, var, sgn, b * n * k)
             return y
@@ -269,15 +269,10 @@ class EdgeConv(nn.Module):
         return F.leaky_relu((ext - mean) * scale + beta, self.negative_slope)
 
     def _track(self, mean: torch.Tensor, var: torch.Tensor, sgn: torch.Tensor, count: int) -> None:
-        """Update the running statistics (training mode) from the batch's edge mean and
-        biased variance of the sign-folded edges, as ``BatchNorm`` does."""
-        bn = self.bn
-        if self.training and bn.running_mean is not None and bn.track_running_stats:
-            with torch.no_grad():
-                bn.num_batches_tracked.add_(1)
-                mom = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
-                bn.running_mean.mul_(1 - mom).add_(mom * sgn * mean.detach())
-                bn.running_var.mul_(1 - mom).add_(mom * var.detach() * (count / max(1, count - 1)))
+        """Update the running statistics from the batch's mean and biased variance of the
+        sign-folded edges (the mean of the unfolded ones is ``sgn * mean``)."""
+        if self.training:
+            _update_running(self.bn, sgn * mean, var, count)
 
     def _forward_naive(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         # public DGCNN/DCP form: edge features (B, 2C, N, k) -> Conv2d 1x1 -> BN2d -> act -> max
@@ -406,6 +401,19 @@ def max_mean_pool(f: torch.Tensor, impl: str = "auto") -> torch.Tensor:
     if _use_compiled(f, impl, "max_mean_pool"):
         return _MaxMeanPoolCPU.apply(f)
     return torch.cat([f.amax(dim=1), f.mean(dim=1)], dim=1)
+
+
+def _update_running(bn: nn.modules.batchnorm._BatchNorm, mean: torch.Tensor, var: torch.Tensor,
+                    count: int) -> None:
+    """``BatchNorm``'s running-statistics update from a batch's mean and biased variance
+    over ``count`` values (the variance made unbiased), when ``bn`` tracks them."""
+    if bn.running_mean is None or not bn.track_running_stats:
+        return
+    with torch.no_grad():
+        bn.num_batches_tracked.add_(1)
+        mom = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
+        bn.running_mean.mul_(1 - mom).add_(mom * mean.detach())
+        bn.running_var.mul_(1 - mom).add_(mom * var.detach() * (count / max(1, count - 1)))
 
 
 class _EdgeConvBNCPU(torch.autograd.Function):
@@ -574,15 +582,10 @@ class PointLinear(nn.Module):
         b, n, _ = x.shape
         z = F.linear(x, self.weight).reshape(b * n, -1)
         bn = self.bn
-        if self.fused and (self.training or bn.running_mean is None) and _compiled_ok(z):
+        if self.fused and bn.affine and (self.training or bn.running_mean is None) and _compiled_ok(z):
             y, mean, var = bn_leaky(z, bn.weight, bn.bias, bn.eps, self.negative_slope)
-            if self.training and bn.running_mean is not None and bn.track_running_stats:
-                with torch.no_grad():
-                    bn.num_batches_tracked.add_(1)
-                    mom = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
-                    count = z.shape[0]
-                    bn.running_mean.mul_(1 - mom).add_(mom * mean)
-                    bn.running_var.mul_(1 - mom).add_(mom * var * (count / max(1, count - 1)))
+            if self.training:
+                _update_running(bn, mean, var, z.shape[0])
             return y.view(b, n, -1)
         return F.leaky_relu(bn(z).view(b, n, -1), self.negative_slope)
 

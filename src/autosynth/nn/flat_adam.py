@@ -87,6 +87,11 @@ class FlatAdam:
     def step(self) -> None:
         """One Adam step: the ops of torch's ``_multi_tensor_adam`` (no weight decay, no
         amsgrad, not capturable) on the flat tensor, with the state torch's Adam keeps."""
+        base, size = self.flat.data_ptr(), self.flat.element_size()
+        if any(p.data_ptr() != base + off * size for p, (off, _) in zip(self.params, self.offsets)):
+            # e.g. model.to(...) after the optimiser was built: the update would miss the model
+            raise RuntimeError("FlatAdam.step: the parameters are no longer views into the flat tensor "
+                               "(moved or replaced after FlatAdam was built); build it after moving the model")
         grads = [p.grad for p in self.params]
         if any(g is None for g in grads):
             raise RuntimeError("FlatAdam.step: every parameter needs a gradient (one has none)")
