@@ -90,7 +90,9 @@ def profile_bpnet(preset: str, steps: int, top: int, lim: dict, threads: int) ->
     pcfg = PairConfig.from_config(reg["pairs"])
     tcfg = train_config(reg.get("train"))
     spec = models.get_net("bpnet")
-    ncfg = models.net_config("bpnet", {**reg["bpnet"], "learned": "dgcnn"})  # the DGCNN step is what this benchmark times (`cpu`/`quick` train `learned: fpfh_metric`)
+    # the DGCNN step is what this benchmark times (`cpu`/`quick` train `learned: fpfh_metric`,
+    # on two FPFH scales, which the DGCNN path does not read): one scale, as bench_speed times it
+    ncfg = models.net_config("bpnet", {**reg["bpnet"], "learned": "dgcnn", "fpfh_scales": [1.0]})
     B = int(tcfg["batch_size"])
     model = models.init_weights(spec.build(ncfg), 0)
     _label(model, "bpnet.forward")
