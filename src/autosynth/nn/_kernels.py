@@ -122,6 +122,27 @@ def select_k_smallest(d: np.ndarray, k: int, out: np.ndarray) -> None:
             out[r, t] = idx[t]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _neighbor_row(p: np.ndarray, nb: np.ndarray, mx: np.ndarray, sm: np.ndarray, ar: np.ndarray) -> None:
+    """Max (mx), its slot (ar; ties: the first) and sum (sm) of p over the rows nb of one
+    point's neighbours, by selects so that the channel loop vectorises."""
+    f = p.shape[1]
+    p0 = p[nb[0]]
+    for c in range(f):
+        v = p0[c]
+        mx[c] = v
+        sm[c] = v
+        ar[c] = 0
+    for t in range(1, nb.shape[0]):
+        pj = p[nb[t]]
+        for c in range(f):
+            v = pj[c]
+            sm[c] += v
+            up = v > mx[c]
+            mx[c] = v if up else mx[c]
+            ar[c] = t if up else ar[c]
+
+
 @njit(cache=True, nogil=True)
 def neighbor_max_sum_forward(p: np.ndarray, nbr: np.ndarray, pmax: np.ndarray, psum: np.ndarray,
                              arg: np.ndarray) -> None:
@@ -130,26 +151,8 @@ def neighbor_max_sum_forward(p: np.ndarray, nbr: np.ndarray, pmax: np.ndarray, p
 
     The max and the slot are updated by selects, not a branch, so the channel loop
     vectorises (2x a branch that also wrote the int64 row); the sums run in slot order."""
-    rows, k = nbr.shape
-    f = p.shape[1]
-    for i in range(rows):
-        mx = pmax[i]
-        sm = psum[i]
-        ar = arg[i]
-        p0 = p[nbr[i, 0]]
-        for c in range(f):
-            v = p0[c]
-            mx[c] = v
-            sm[c] = v
-            ar[c] = 0
-        for t in range(1, k):
-            pj = p[nbr[i, t]]
-            for c in range(f):
-                v = pj[c]
-                sm[c] += v
-                up = v > mx[c]
-                mx[c] = v if up else mx[c]
-                ar[c] = t if up else ar[c]
+    for i in range(nbr.shape[0]):
+        _neighbor_row(p, nbr[i], pmax[i], psum[i], arg[i])
 
 
 @njit(cache=True, nogil=True)
@@ -428,27 +431,10 @@ def edgeconv_bn_forward(p: np.ndarray, q: np.ndarray, nbr: np.ndarray, gabs: np.
     s2q = np.zeros(f)
     sqs = np.zeros(f)
     for i in range(rows):
-        mx = pmax[i]
         sm = psum[i]
-        ar = arg[i]
-        j0 = nbr[i, 0]
-        deg[j0] += 1.0
-        p0 = p[j0]
-        for c in range(f):
-            v = p0[c]
-            mx[c] = v
-            sm[c] = v
-            ar[c] = 0
-        for t in range(1, k):
-            j = nbr[i, t]
-            deg[j] += 1.0
-            pj = p[j]
-            for c in range(f):
-                v = pj[c]
-                sm[c] += v
-                up = v > mx[c]
-                mx[c] = v if up else mx[c]
-                ar[c] = t if up else ar[c]
+        _neighbor_row(p, nbr[i], pmax[i], sm, arg[i])
+        for t in range(k):
+            deg[nbr[i, t]] += 1.0
         qi = q[i]
         for c in range(f):
             qc = qi[c] - cq[c]
