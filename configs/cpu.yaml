@@ -53,6 +53,11 @@ fitness:              # one trial
                       # relative ranks ordinary policies alike from seed to seed (Spearman 0.94 against 0.70 for target)
                       # and like a 4x budget on fresh policies (0.93), at the cost of the old 1000-iteration trial
                       # (docs/results.md "Fitness reliability", 2026-12-24: "a relative fitness")
+  registration:       # fitness.score: registration (eq. 1): fitness.iterations steps of registration.<net> on D_syn(P)
+    net: bpnet        # the network trained (its registration.<net> section, registration.train's batch / lr)
+    views: 64         # partial views of the target object scored (target.seed: the same for every trial)
+    max_error_deg: 30.0  # score: mean of min(rotation error, this) / this over the views (lower is better)
+    workers: 0        # pair-making processes per trial (0: in the trial's process)
 
 search:               # Algorithm 1
   strategy: evolution # evolution | random | full-range

@@ -46,6 +46,11 @@ fitness:              # one trial
   repeats: 1          # independent trainings (own D_syn, weights, batches) per trial; the fitness is their mean
   holdout: 0          # shapes of the policy held out of training, scored beside D_tgt (target_at / holdout_at)
   score: target       # target (D_tgt Chamfer, the paper's) | relative (D_tgt / held-out Chamfer; needs holdout)
+  registration:       # fitness.score: registration (eq. 1): fitness.iterations steps of registration.<net> on D_syn(P)
+    net: bpnet        # the network trained (its registration.<net> section, registration.train's batch / lr)
+    views: 64         # partial views of the target object scored (target.seed: the same for every trial)
+    max_error_deg: 30.0  # score: mean of min(rotation error, this) / this over the views (lower is better)
+    workers: 0        # pair-making processes per trial (0: in the trial's process)
 
 search:               # Algorithm 1
   strategy: evolution # evolution | random | full-range

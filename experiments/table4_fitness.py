@@ -51,6 +51,14 @@ VARIANTS = {
     "relative": ["fitness.iterations=500", "fitness.tail=3", "fitness.tail_every=100", "fitness.repeats=2",
                  "fitness.holdout=128", "fitness.score=relative"],
 }
+#: the fitness definitions read from another definition's trials: the held-out shapes' Chamfer alone (the
+#: target-free control) is measured by every ``relative`` trial at the same scores (``fitness_holdout``)
+DERIVED = {"holdout": ("relative", "fitness_holdout")}
+#: eq. 1 (``fitness.score: registration``): the preset's learned metric trained on D_syn(P), scored on 128 views of
+#: the target; the trial also reports its value after 100 and 200 steps (``fitness_at``)
+VARIANTS["registration"] = ["fitness.score=registration", "fitness.iterations=300", "fitness.num_shapes=256",
+                            "fitness.tail=1", "fitness.repeats=1", "fitness.registration.views=128"]
+REGISTRATION_AT = (100, 200)
 METRICS = ("R@10deg", "AR")
 
 
@@ -62,9 +70,12 @@ def _trial(job: tuple[str, str, list[str], int, str]) -> dict:
     from autosynth.fitness import run_trial
 
     cfg = load_preset(preset, ["threads=1", "device=cpu", *sets])
-    r = run_trial(labels, None, cfg, seed)
+    score_at = REGISTRATION_AT if "fitness.score=registration" in sets else ()
+    r = run_trial(labels, None, cfg, seed, score_at=score_at)
     rec = {"labels": labels, "seed": seed, "sets": sets, "fitness": r["fitness"],
-           "fitness_target": r.get("fitness_target"), "seconds": r["seconds"]}
+           "fitness_target": r.get("fitness_target"), "fitness_holdout": r.get("fitness_holdout"),
+           "fitness_at": r.get("fitness_at"), "seconds_at": r.get("seconds_at"),
+           "registration": r.get("registration"), "seconds": r["seconds"]}
     tmp = Path(path).with_suffix(".tmp")
     tmp.write_text(json.dumps(rec, indent=1))
     os.replace(tmp, path)

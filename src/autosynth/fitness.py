@@ -315,7 +315,7 @@ def _checkpoint_key(pol: Policy, seed: int, config: Mapping[str, Any]) -> str:
            if (k != "iterations" or decaying) and not (k in ("crn", "ema") and not v)
            and not (k == "lr_schedule" and not decaying) and not (k == "lr_final" and not decaying)
            and not (k == "repeats" and v == 1) and not (k == "holdout" and not v)
-           and not (k == "score" and (v or "target") == "target")
+           and not (k == "score" and (v or "target") == "target") and k != "registration"
            and not (k == "tail" and v == 1) and not (k == "tail_every" and fit_tail(config) == 1)}
     sections = {k: config.get(k) for k in ("synth", "target", "surrogate", "device")}
     sections["arithmetic"] = ARITHMETIC
@@ -456,19 +456,29 @@ def _schedule_options(fit: Mapping[str, Any]) -> tuple[str, float]:
     return str(schedule), final
 
 
-SCORES = ("target", "relative")
+#: fitness.score: target (the paper's surrogate value, D_tgt's Chamfer x1e3), relative (D_tgt's Chamfer over the
+#: held-out shapes'), holdout (the held-out shapes' Chamfer alone: a control that never sees the target, for
+#: measuring what the others are worth; never a preset's default), registration (eq. 1 of the paper: the
+#: registration network trained on D_syn(P), scored on views of the target; `autosynth.fitness_registration`)
+SCORES = ("target", "relative", "holdout", "registration")
+
+
+def fitness_score(config: Mapping[str, Any]) -> str:
+    """``fitness.score`` of a config, checked (target when absent)."""
+    score = (config.get("fitness") or {}).get("score", "target") or "target"
+    if score not in SCORES:
+        raise InputError(f"fitness.score must be one of {', '.join(SCORES)}, got {score!r}")
+    return str(score)
 
 
 def _score_options(fit: Mapping[str, Any]) -> tuple[int, str]:
     """(holdout, score) of a fitness section, checked (defaults: 0, target)."""
     holdout = _pos_int(fit, "holdout", "fitness", 0) if "holdout" in fit else 0
-    score = fit.get("score", "target") or "target"
-    if score not in SCORES:
-        raise InputError(f"fitness.score must be one of {', '.join(SCORES)}, got {score!r}")
-    if score == "relative" and holdout < 1:
-        raise InputError("fitness.score: relative divides by the Chamfer of held-out shapes: set fitness.holdout >= 1 "
+    score = fitness_score({"fitness": fit})
+    if score in ("relative", "holdout") and holdout < 1:
+        raise InputError(f"fitness.score: {score} needs the Chamfer of held-out shapes: set fitness.holdout >= 1 "
                          "(e.g. 128)")
-    return holdout, str(score)
+    return holdout, score
 
 
 def _stream_seed(config: Mapping[str, Any], seed: int, crn: bool) -> int:
@@ -621,12 +631,14 @@ class _Scorer:
     def __init__(self, d_tgt: np.ndarray, tc: TrialConfig, device: str, averaged, scores: dict[int, float],
                  reported: set[int], t_start: float, holdout: np.ndarray | None = None):
         self.d_tgt, self.eval_batch, self.device, self.averaged = d_tgt, tc.eval_batch, device, averaged
-        self.holdout, self.relative = holdout, tc.score == "relative"
+        self.holdout, self.mode = holdout, tc.score
+        self.relative = tc.score != "target"  # the score needs the held-out Chamfer
         self.scores, self.reported, self.t_start = scores, reported, t_start
         self.last_at: dict[str, float] = {}
         self.target_at: dict[str, float] = {}
         self.holdout_at: dict[str, float] = {}
         self.target_scores: dict[int, float] = {}  # D_tgt's Chamfer at every score point (the scored model)
+        self.holdout_scores: dict[int, float] = {}  # the held-out shapes' Chamfer where it was measured
         self.seconds_at: dict[str, float] = {}
         self.scoring = 0.0  # seconds spent scoring on the way (not part of a shorter trial)
 
@@ -644,9 +656,11 @@ class _Scorer:
         return target, self.chamfer(model, self.holdout)
 
     def score(self, target: float, held: float | None) -> float:
-        """A score from `measure`: D_tgt's Chamfer, or under ``fitness.score: relative`` its
-        ratio to the held-out shapes' Chamfer."""
-        return target / held if self.relative else target
+        """A score from `measure`: D_tgt's Chamfer, under ``fitness.score: relative`` its
+        ratio to the held-out shapes' Chamfer, under ``holdout`` the held-out Chamfer alone."""
+        if self.mode == "relative":
+            return target / held
+        return held if self.mode == "holdout" else target
 
     def __call__(self, it: int, m) -> None:
         s0 = time.perf_counter()
@@ -657,6 +671,8 @@ class _Scorer:
         t_s, h_s = (t_last, h_last) if self.averaged is None else self.measure(self.averaged, reported)
         self.scores[it] = self.score(t_s, h_s)
         self.target_scores[it] = t_s
+        if h_s is not None:
+            self.holdout_scores[it] = h_s
         if reported and h_s is not None:
             self.target_at[str(it)], self.holdout_at[str(it)] = t_s, h_s
         s1 = time.perf_counter()
@@ -680,6 +696,15 @@ class _Scorer:
         if any(p not in self.target_scores for p in pts):
             return None
         return float(sum(self.target_scores[p] for p in pts) / len(pts))
+
+    def fitness_holdout(self, t: int, tc: TrialConfig) -> float | None:
+        """The fitness at t under ``fitness.score: holdout`` (the tail mean of the held-out
+        shapes' Chamfer: the target-free control), from the same training; None where a
+        tail point's held-out Chamfer was not measured (no holdout, or a ``target`` score)."""
+        pts = tc.tail_points(t)
+        if any(p not in self.holdout_scores for p in pts):
+            return None
+        return float(sum(self.holdout_scores[p] for p in pts) / len(pts))
 
 
 @dataclass
@@ -708,6 +733,8 @@ def _final_scores(model, averaged, d_syn: np.ndarray, tc: TrialConfig, scorer: _
     held = scorer.chamfer(scored, scorer.holdout) if scorer.holdout is not None else None
     scorer.scores[it] = scorer.score(target, held)
     scorer.target_scores[it] = target
+    if held is not None:
+        scorer.holdout_scores[it] = held
     if held is not None:
         scorer.target_at[str(it)], scorer.holdout_at[str(it)] = target, held
     scorer.last_at[str(it)] = scorer.score(*scorer.measure(model, False)) if averaged is not None else scorer.scores[it]
@@ -828,6 +855,11 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
             raise InputError("fitness.repeats > 1 averages independent trainings, which cannot be checkpointed or "
                              "resumed (search.rungs needs fitness.repeats: 1)")
         return _repeated_trial(pol, target, config, seed, repeats, progress, score_at, t_start)
+    if fitness_score(config) == "registration":
+        from .fitness_registration import run_registration_trial  # lazy: loads the registration networks
+
+        return run_registration_trial(pol, target, config, seed, progress, score_at=score_at, checkpoint=checkpoint,
+                                      resume=resume, t_start=t_start)
     tc = trial_config(config, seed, target)
     device = pick_device(config.get("device", "auto"))
     threads = trial_threads(config)
@@ -839,8 +871,9 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
 def fitness_unit(config: Mapping[str, Any]) -> str:
     """What a fitness value under ``config`` measures (``fitness.score``), for tables and
     messages: D_tgt's Chamfer x 10^3, or its ratio to the held-out shapes' Chamfer."""
-    score = (config.get("fitness") or {}).get("score") or "target"
-    return "D_tgt / held-out Chamfer" if score == "relative" else "Chamfer x10^3"
+    return {"relative": "D_tgt / held-out Chamfer", "holdout": "held-out Chamfer x10^3 (target-free control)",
+            "registration": "target views' mean rotation error / max_error_deg (eq. 1)"}.get(
+        fitness_score(config), "Chamfer x10^3")
 
 
 def fit_repeats(config: Mapping[str, Any]) -> int:
@@ -881,8 +914,10 @@ def _repeated_trial(pol: Policy, target, config: Mapping[str, Any], seed: int, r
         return {t: float(np.mean([r[key][t] for r in recs])) for t in recs[0][key]}
 
     targets = [r.get("fitness_target") for r in recs]
+    helds = [r.get("fitness_holdout") for r in recs]
     out.update(fitness=float(np.mean([r["fitness"] for r in recs])), fitness_at=mean("fitness_at"),
                fitness_target=None if None in targets else float(np.mean(targets)),
+               fitness_holdout=None if None in helds else float(np.mean(helds)),
                fitness_last_at=mean("fitness_last_at"),
                **({k: mean(k) for k in ("target_at", "holdout_at") if k in recs[0]}),
                seconds_at={t: float(sum(r["seconds_at"][t] for r in recs)) for t in recs[0]["seconds_at"]},
@@ -918,6 +953,7 @@ def _trial_record(pol: Policy, tc: TrialConfig, config: Mapping[str, Any], seed:
         "fitness_last_at": run.scorer.last_at,
         "fitness_score": tc.score,
         "fitness_target": run.scorer.fitness_target(tc.iterations, tc),
+        "fitness_holdout": run.scorer.fitness_holdout(tc.iterations, tc),
         **({"target_at": run.scorer.target_at, "holdout_at": run.scorer.holdout_at} if tc.holdout else {}),
         "seconds_at": seconds_at,
         "crn": tc.crn,

@@ -1,0 +1,184 @@
+"""Table 4 for new fitness definitions, on training sets whose accuracy is already measured.
+
+`table4_fitness.py` trains and evaluates every set; this script instead reads each set's
+policy and registration accuracy (mean over its training seeds) from a results JSON that
+`table4_fitness.py` wrote (``--accuracy experiments/results/table4_fitness.json``), runs
+the fitness trials of each ``--variant`` on those policies (cached in OUT/fitness, the
+same cache files and trial function as `table4_fitness.py`), and reports per definition,
+dataset and metric the Spearman correlation of fitness with accuracy over the sets. With
+only the per-set means at hand, its 95% interval resamples the *sets* (with replacement;
+draws with a tie-only resample are dropped) and p(order) is the exact permutation test:
+instance- and seed-level resampling needs the evaluation reports (`table4_fitness.py`).
+
+Definitions: every `table4_fitness.VARIANTS` entry, ``holdout`` (the target-free control,
+read from the ``relative`` trials' ``fitness_holdout``), and ``registration@100`` /
+``registration@200`` (the registration trials' value after 100 / 200 of their 300 steps).
+
+    python experiments/table4_known.py --accuracy experiments/results/table4_fitness.json \\
+        --out runs/t4known --fitness-seeds 2 --workers 2 [--key table4_known]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from _common import machine, machine_line, md_table, save_json, spearman, spearman_permutation_p, write_section  # noqa: E402
+from machine_limit import describe, matmul_reference  # noqa: E402
+from table4_fitness import DERIVED, REGISTRATION_AT, VARIANTS, _trial  # noqa: E402
+
+METRICS = ("R@10deg", "AR")
+
+
+def set_bootstrap(x, y, n: int, seed: int) -> tuple[float, list[float], int]:
+    """(rho, 95% interval over resampled sets, draws kept): Spearman of x and y with the sets
+    resampled with replacement; a draw whose x or y is constant has no rank order and is dropped."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    rng = np.random.default_rng(seed)
+    rhos = []
+    for _ in range(n):
+        idx = rng.integers(0, len(x), len(x))
+        if np.ptp(x[idx]) == 0 or np.ptp(y[idx]) == 0:
+            continue
+        rhos.append(spearman(x[idx], y[idx]))
+    rhos = np.asarray(rhos)
+    rhos = rhos[np.isfinite(rhos)]
+    ci = [float(np.quantile(rhos, 0.025)), float(np.quantile(rhos, 0.975))] if len(rhos) else [float("nan")] * 2
+    return float(spearman(x, y)), ci, int(len(rhos))
+
+
+def values(recs: dict, variant: str, names: list[str], seeds: int) -> dict[str, float] | None:
+    """Each set's fitness under ``variant`` (mean over the fitness seeds), None if not measured."""
+    base, field, at = variant, "fitness", None
+    if variant in DERIVED:
+        base, field = DERIVED[variant]
+    if "@" in variant:
+        base, at = variant.split("@")
+    out = {}
+    for n in names:
+        vals = []
+        for s in range(seeds):
+            r = recs.get((base, n, s))
+            if r is None:
+                return None
+            v = r["fitness_at"][at] if at else r.get(field)
+            if v is None:
+                return None
+            vals.append(float(v))
+        out[n] = float(np.mean(vals))
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--accuracy", required=True, type=Path, help="a results JSON written by table4_fitness.py")
+    ap.add_argument("--variant", action="append", choices=sorted(VARIANTS), help="trials to run (default: all)")
+    ap.add_argument("--fitness-seeds", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", required=True, type=Path, help="folder of the cached fitness trials")
+    ap.add_argument("--draws", type=int, default=4000)
+    ap.add_argument("--key", default="table4_known")
+    args = ap.parse_args(argv)
+    acc_doc = json.loads(args.accuracy.read_text())
+    pols, preset = acc_doc["policies"], acc_doc["preset"]
+    names = list(pols)
+    variants = args.variant or list(VARIANTS)
+    m = machine()
+    limit_start = matmul_reference()
+    t0 = time.perf_counter()
+    fit_dir = args.out / "fitness"
+    fit_dir.mkdir(parents=True, exist_ok=True)
+    jobs, recs = [], {}
+    for v in variants:
+        for name, labels in pols.items():
+            for s in range(args.fitness_seeds):
+                path = fit_dir / f"{preset}-{v}-{labels.replace(',', '')}-s{s}.json"
+                if path.is_file():
+                    recs[(v, name, s)] = json.loads(path.read_text())
+                else:
+                    jobs.append(((v, name, s), (preset, labels, VARIANTS[v], s, str(path))))
+    if jobs:
+        with ProcessPoolExecutor(max(1, args.workers)) as ex:
+            for (key, _), rec in zip(jobs, ex.map(_trial, [j for _, j in jobs])):
+                recs[key] = rec
+                print(f"fitness {key[0]} {key[1]} seed {key[2]}: {rec['fitness']:.4f} ({rec['seconds']:.0f} s)", flush=True)
+    defs = [*variants, *[d for d, (b, _) in DERIVED.items() if b in variants],
+            *[f"registration@{t}" for t in REGISTRATION_AT if "registration" in variants]]
+    fitness = {d: values(recs, d, names, args.fitness_seeds) for d in defs}
+    fitness = {d: f for d, f in fitness.items() if f is not None}
+    for v, f in (acc_doc.get("fitness") or {}).items():  # definitions measured with the accuracy, not rerun here
+        if v not in fitness:
+            fitness[v] = {n: float(f[n]) for n in names}
+    defs = list(fitness)
+    seconds = {v: float(np.mean([recs[(v, n, s)]["seconds"] for n in names for s in range(args.fitness_seeds)]))
+               for v in variants}
+    # seed-to-seed agreement of each definition over the sets (2 fitness seeds: Spearman of seed 0 with seed 1)
+    agreement = {}
+    if args.fitness_seeds >= 2:
+        for d in defs:
+            per = [values({(k[0], k[1], 0): r for k, r in recs.items() if k[2] == s}, d, names, 1) for s in (0, 1)]
+            agreement[d] = float(spearman([per[0][n] for n in names], [per[1][n] for n in names]))
+    res = {"machine": m, "preset": preset, "accuracy_from": str(args.accuracy), "policies": pols,
+           "variants": {v: VARIANTS[v] for v in variants}, "derived": {k: list(v) for k, v in DERIVED.items()},
+           "fitness_seeds": args.fitness_seeds, "fitness": fitness, "seconds_per_trial": seconds,
+           "seed_agreement": agreement,
+           "fitness_per_seed": {f"{k[0]}|{k[1]}|{k[2]}": {"fitness": r["fitness"], "fitness_at": r.get("fitness_at"),
+                                                          "fitness_target": r.get("fitness_target"),
+                                                          "fitness_holdout": r.get("fitness_holdout"),
+                                                          "registration": r.get("registration"),
+                                                          "seconds": r["seconds"]} for k, r in sorted(recs.items())},
+           "datasets": {}}
+    rho_rows = []
+    table = {n: [n, pols[n], *[fitness[d][n] for d in defs]] for n in names}
+    for ds, dsv in acc_doc["datasets"].items():
+        res["datasets"][ds] = {}
+        for metric in METRICS:
+            acc = dsv["metrics"][metric]["accuracy"]
+            for n in names:
+                table[n].append(acc[n])
+            res["datasets"][ds][metric] = {}
+            for d in defs:
+                x, y = [fitness[d][n] for n in names], [acc[n] for n in names]
+                rho, ci, kept = set_bootstrap(x, y, args.draws, seed=0)
+                p = spearman_permutation_p(x, y)
+                res["datasets"][ds][metric][d] = {"rho": rho, "ci": ci, "draws": kept, "p_permutation": p}
+                rho_rows.append([d, ds, metric, f"{rho:+.2f} [{ci[0]:+.2f}, {ci[1]:+.2f}]", f"{p:.3f}"])
+    res["seconds"] = time.perf_counter() - t0
+    res["machine_limit"] = {"start": limit_start, "end": matmul_reference()}
+    cmd = "python experiments/table4_known.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    head = ["training set", "policy", *[f"fitness: {d}" for d in defs],
+            *[f"{ds} {mt}" for ds in acc_doc["datasets"] for mt in METRICS]]
+    lines = [f"## Table 4 for every fitness definition, on the {len(names)} sets with measured accuracy", "",
+             f"Measured on {machine_line(m)}; {describe(limit_start)} at the start, "
+             f"{describe(res['machine_limit']['end'])} at the end (trials cached from earlier runs keep their own "
+             "seconds). Command:", "", "```", cmd, "```", "",
+             f"Accuracy: `{args.accuracy}` (`cpu` preset networks, mean over their training seeds). Fitness: mean "
+             f"of {args.fitness_seeds} trials (seeds 0-{args.fitness_seeds - 1}); "
+             + "; ".join(f"`{v}`: " + " ".join(VARIANTS[v]) for v in variants)
+             + "; `holdout` = the held-out Chamfer alone from the `relative` trials (target-free control); "
+             + "`registration@T` = the registration trial after T steps; a definition not run here is read from the "
+             "accuracy file (its trials of that day).", "",
+             md_table(head, [table[n] for n in names]), "",
+             "Spearman correlation over the sets (lower fitness should mean better registration: rho < 0); interval: "
+             "the sets resampled with replacement; p(order): the exact permutation test, one-sided (rho <= observed).",
+             "", md_table(["fitness", "dataset", "metric", "Spearman rho [95% interval over sets]", "p (order)"], rho_rows),
+             "", "Seed-to-seed agreement over the sets (Spearman of fitness seed 0 with seed 1) and seconds per trial "
+             "(one thread, two trials side by side):", "",
+             md_table(["fitness", "seed 0 vs 1", "s / trial"],
+                      [[d, agreement.get(d), seconds.get(d.split("@")[0], seconds.get(DERIVED.get(d, (d,))[0]))]
+                       for d in defs])]
+    save_json(args.key, res)
+    write_section(args.key, "\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
