@@ -56,8 +56,10 @@ VARIANTS = {
 DERIVED = {"holdout": ("relative", "fitness_holdout")}
 #: eq. 1 (``fitness.score: registration``): the preset's learned metric trained on D_syn(P), scored on 128 views of
 #: the target; the trial also reports its value after 100 and 200 steps (``fitness_at``)
-VARIANTS["registration"] = ["fitness.score=registration", "fitness.iterations=300", "fitness.num_shapes=256",
-                            "fitness.tail=1", "fitness.repeats=1", "fitness.registration.views=128"]
+#: (run only when asked for with --variant: each trial trains a registration network)
+EXTRA_VARIANTS = {"registration": ["fitness.score=registration", "fitness.iterations=300", "fitness.num_shapes=256",
+                                   "fitness.tail=1", "fitness.repeats=1", "fitness.registration.views=128"]}
+ALL_VARIANTS = {**VARIANTS, **EXTRA_VARIANTS}
 REGISTRATION_AT = (100, 200)
 METRICS = ("R@10deg", "AR")
 
@@ -96,7 +98,8 @@ def main(argv=None) -> None:
     ap.add_argument("--datasets", nargs="+", default=["lmo", "tudl"])
     ap.add_argument("--row", action="append", required=True, help="NAME=LABELS: a training set's policy")
     ap.add_argument("--run", action="append", required=True, help="NAME=RUN_FOLDER (repeat a name for seeds)")
-    ap.add_argument("--variant", action="append", choices=sorted(VARIANTS), help="fitness definitions (default: all)")
+    ap.add_argument("--variant", action="append", choices=sorted(ALL_VARIANTS),
+                    help=f"fitness definitions (default: {', '.join(VARIANTS)})")
     ap.add_argument("--fitness-seeds", type=int, default=2)
     ap.add_argument("--workers", type=int, default=2, help="fitness trials side by side")
     ap.add_argument("--out", required=True, type=Path, help="folder of the evaluation reports and fitness trials")
@@ -134,7 +137,7 @@ def main(argv=None) -> None:
                 if path.is_file():
                     recs[(v, name, s)] = json.loads(path.read_text())
                 else:
-                    jobs.append(((v, name, s), (args.preset, labels, VARIANTS[v], s, str(path))))
+                    jobs.append(((v, name, s), (args.preset, labels, ALL_VARIANTS[v], s, str(path))))
     if jobs:
         with ProcessPoolExecutor(max(1, args.workers)) as ex:
             for (key, _), rec in zip(jobs, ex.map(_trial, [j for _, j in jobs])):
@@ -143,7 +146,7 @@ def main(argv=None) -> None:
     fitness = {v: {n: float(np.mean([recs[(v, n, s)]["fitness"] for s in range(args.fitness_seeds)])) for n in pols}
                for v in variants}
     labels_of = {str(p): method_label(f"bpnet:{p}") for ps in runs.values() for p in ps}
-    res: dict = {"machine": m, "preset": args.preset, "policies": pols, "variants": {v: VARIANTS[v] for v in variants},
+    res: dict = {"machine": m, "preset": args.preset, "policies": pols, "variants": {v: ALL_VARIANTS[v] for v in variants},
                  "fitness_seeds": args.fitness_seeds, "runs": {k: [str(p) for p in v] for k, v in runs.items()},
                  "fitness": fitness,
                  "fitness_per_seed": {v: {n: [recs[(v, n, s)]["fitness"] for s in range(args.fitness_seeds)] for n in pols}
@@ -188,7 +191,7 @@ def main(argv=None) -> None:
              f"Measured on {machine_line(m)}. Command:", "", "```", cmd, "```", "",
              f"{len(names)} training sets (policies) at the `{args.preset}` preset; fitness: the mean of "
              f"{args.fitness_seeds} trials (seeds 0-{args.fitness_seeds - 1}) of each definition "
-             f"({', '.join(f'`{v}`: ' + ' '.join(VARIANTS[v]) for v in variants)}); accuracy: mean over the training "
+             f"({', '.join(f'`{v}`: ' + ' '.join(ALL_VARIANTS[v]) for v in variants)}); accuracy: mean over the training "
              "seeds (in brackets) and the same rendered instances.", "",
              md_table(head, [table[n] for n in names]), "",
              "Spearman correlation of each fitness with the accuracy over the sets (lower fitness, better registration: "

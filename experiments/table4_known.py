@@ -10,7 +10,7 @@ only the per-set means at hand, its 95% interval resamples the *sets* (with repl
 draws with a tie-only resample are dropped) and p(order) is the exact permutation test:
 instance- and seed-level resampling needs the evaluation reports (`table4_fitness.py`).
 
-Definitions: every `table4_fitness.VARIANTS` entry, ``holdout`` (the target-free control,
+Definitions: every `table4_fitness.ALL_VARIANTS` entry, ``holdout`` (the target-free control,
 read from the ``relative`` trials' ``fitness_holdout``), and ``registration@100`` /
 ``registration@200`` (the registration trials' value after 100 / 200 of their 300 steps).
 
@@ -33,7 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from _common import machine, machine_line, md_table, save_json, spearman, spearman_permutation_p, write_section  # noqa: E402
 from machine_limit import describe, matmul_reference  # noqa: E402
-from table4_fitness import DERIVED, REGISTRATION_AT, VARIANTS, _trial  # noqa: E402
+from table4_fitness import ALL_VARIANTS as VARIANTS
+from table4_fitness import DERIVED, REGISTRATION_AT, _trial  # noqa: E402
 
 METRICS = ("R@10deg", "AR")
 
@@ -125,7 +126,8 @@ def main(argv=None) -> None:
     if args.fitness_seeds >= 2:
         for d in defs:
             per = [values({(k[0], k[1], 0): r for k, r in recs.items() if k[2] == s}, d, names, 1) for s in (0, 1)]
-            agreement[d] = float(spearman([per[0][n] for n in names], [per[1][n] for n in names]))
+            if None not in per:  # a definition read from the accuracy file has no trials here
+                agreement[d] = float(spearman([per[0][n] for n in names], [per[1][n] for n in names]))
     res = {"machine": m, "preset": preset, "accuracy_from": str(args.accuracy), "policies": pols,
            "variants": {v: VARIANTS[v] for v in variants}, "derived": {k: list(v) for k, v in DERIVED.items()},
            "fitness_seeds": args.fitness_seeds, "fitness": fitness, "seconds_per_trial": seconds,
