@@ -93,8 +93,8 @@ def test_checkpoint_with_objects_is_refused_without_torchs_advice(tmp_path):
     with pytest.raises(InputError) as e:
         read_checkpoint(bad)
     msg = str(e.value)
-    assert "objects.pt" in msg and "refused: the file contains objects other than tensors (unsafe to load)" in msg
-    assert "weights_only" not in msg and "Re-running" not in msg
+    assert "objects.pt" in msg and "refused: the file holds code (pickled globals, here fractions.Fraction)" in msg
+    assert "weights_only" not in msg and "Re-running" not in msg and "corrupt" not in msg
 
 
 @pytest.fixture

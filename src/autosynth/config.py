@@ -42,10 +42,61 @@ def available_presets() -> list[str]:
     return found or list(PRESETS)
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` without anchors, aliases and merge keys (``&a``, ``*a``, ``<<``:
+    a few nested aliases expand to gigabytes, the "billion laughs"), and without a key
+    given twice in one mapping (the last value would silently win)."""
+
+    def compose_node(self, parent, index):
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None):
+            raise yaml.composer.ComposerError(
+                None, None, f"YAML anchors and aliases (&{event.anchor} / *{event.anchor}) are not allowed in "
+                "autosynth files: write the value out", event.start_mark)
+        return super().compose_node(parent, index)
+
+    def construct_mapping(self, node, deep=False):
+        seen: set = set()
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                raise yaml.constructor.ConstructorError(None, None, "YAML merge keys (<<) are not allowed",
+                                                        key_node.start_mark)
+            if isinstance(key_node, yaml.ScalarNode):
+                key = (key_node.tag, key_node.value)
+                if key in seen:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"key {key_node.value!r} is given twice in one mapping (which value is meant?)",
+                        key_node.start_mark)
+                seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+def strict_yaml(text: str) -> Any:
+    """``yaml.safe_load`` that refuses anchors, aliases, merge keys and repeated keys
+    (`_StrictLoader`); every YAML a command reads (presets, search spaces, ``--set``
+    values, a run folder's ``config.yaml``) goes through here."""
+    loader = _StrictLoader(text)
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
+
+
+class _NoAliasDumper(yaml.SafeDumper):
+    def ignore_aliases(self, data):  # an object met twice is written out twice: `strict_yaml` reads it back
+        return True
+
+
+def dump_yaml(obj: Any) -> str:
+    """``yaml.safe_dump(obj, sort_keys=False)`` without anchors and aliases (a config that
+    holds one list twice is written out twice), so `strict_yaml` reads every file we write."""
+    return yaml.dump(obj, Dumper=_NoAliasDumper, sort_keys=False)
+
+
 def load_yaml(path: str | Path, what: str = "config file") -> dict[str, Any]:
-    """The mapping in the YAML file ``path``; `InputError` naming the file (``what``) when it
-    is missing, a folder, unreadable, malformed or not a mapping."""
-    data = parse_file(path, what, yaml.safe_load, (yaml.YAMLError,))
+    """The mapping in the YAML file ``path``, read by `strict_yaml`; `InputError` naming the
+    file (``what``) when it is missing, a folder, unreadable, malformed or not a mapping."""
+    data = parse_file(path, what, strict_yaml, (yaml.YAMLError,))
     if not isinstance(data, dict):
         raise InputError(f"{what} must hold a mapping at top level, found {type(data).__name__}", Path(path))
     return data
@@ -63,11 +114,28 @@ def load_preset(preset: str = "quick", overrides: Iterable[str] = ()) -> dict[st
                 f"unknown preset {preset!r}; valid presets: {', '.join(available_presets())}"
             )
         cfg = load_yaml(path, "preset file")
+    check_keys(cfg, path)
     problems = check_types(cfg)
     if problems:
         raise InputError("wrong value types (the shipped presets' types):\n  " + "\n  ".join(problems[:20]), path)
     cfg.setdefault("preset", preset)
-    return apply_overrides(cfg, overrides)
+    cfg = apply_overrides(cfg, overrides)
+    check_threads(cfg, path)
+    return cfg
+
+
+def check_threads(cfg: dict[str, Any], path: str | Path | None = None) -> None:
+    """Refuse ``threads`` above the cores this process may use (`device.available_cores`):
+    torch given 100000 threads crashes (a segfault, "failed to map segment") or hangs.
+    0 means all of them; every command reads ``threads`` from a config loaded here."""
+    from .device import available_cores
+
+    t = cfg.get("threads", 0)
+    if t is None or isinstance(t, bool) or not isinstance(t, int):
+        return  # check_types / set_dotted name a wrong type
+    cores = available_cores()
+    if t < 0 or t > cores:
+        raise InputError(f"threads={t}: expected 0 (all cores) to {cores}, the cores available to this process")
 
 
 # ---- types: the shipped presets are the schema ---------------------------------------------
@@ -127,6 +195,77 @@ def schema() -> dict[str, set[str]]:
     return _schema_cached(tuple((str(f), f.stat().st_mtime_ns) for f in files))
 
 
+#: sections whose keys are the user's names, not the schema's (``pipeline.render``: dataset -> models)
+FREE_FORM = ("pipeline.render",)
+
+
+@functools.lru_cache(maxsize=4)
+def _required_cached(stamp: tuple) -> frozenset[str]:
+    found: list[set[str]] = []
+    for path, _mtime in stamp:
+        try:
+            data = strict_yaml(Path(path).read_text())
+        except (OSError, yaml.YAMLError):
+            continue
+        if isinstance(data, dict):
+            keys: dict[str, set[str]] = {}
+            _collect(data, "", keys)
+            found.append({k for k in keys if k and not k.endswith("[]")})
+    return frozenset(set.intersection(*found)) if found else frozenset()
+
+
+def required_keys() -> frozenset[str]:
+    """The dotted keys every shipped preset has: a preset file must have them too."""
+    d = config_dir()
+    files = sorted(d.glob("*.yaml")) if d.is_dir() else []
+    return _required_cached(tuple((str(f), f.stat().st_mtime_ns) for f in files))
+
+
+def _free_form(key: str, sch: dict[str, set[str]]) -> bool:
+    """Whether ``key``'s children are the user's names: a `FREE_FORM` section, a section that
+    is an empty mapping in the presets (``search.ray_resources.resources: {}``), or a key that
+    is null in every preset (its reader checks it)."""
+    if key in FREE_FORM:
+        return True
+    kinds = sch.get(key, set())
+    if kinds and kinds <= {"null"}:
+        return True
+    return "map" in kinds and not any(k.startswith(key + ".") for k in sch)
+
+
+def check_keys(cfg: dict[str, Any], path: str | Path) -> None:
+    """Refuse a preset (file) whose keys are not the shipped presets' keys, as ``--set``
+    refuses them: an unknown section or key (a misspelling would be silently ignored), or
+    a missing required one (a later ``KeyError``). `InputError` naming the file and key."""
+    sch = schema()
+    unknown: list[tuple[str, str, list[str]]] = []
+
+    def walk(node: dict, prefix: str) -> None:
+        for k, v in node.items():
+            key = f"{prefix}.{k}" if prefix else str(k)
+            if key not in sch:
+                valid = sorted(x.rsplit(".", 1)[-1] for x in sch
+                               if x and not x.endswith("[]") and x.rpartition(".")[0] == prefix)
+                unknown.append((key, prefix or "top level", valid))
+            elif isinstance(v, dict) and not _free_form(key, sch):
+                walk(v, key)
+
+    walk(cfg, "")
+    if unknown:
+        key, where, valid = unknown[0]
+        more = f" (and {len(unknown) - 1} more: {', '.join(u[0] for u in unknown[1:4])})" if len(unknown) > 1 else ""
+        raise InputError(f"unknown key {key!r} at {where}{more}; valid keys there: {', '.join(valid) or '(none)'}",
+                         Path(path))
+    present: dict[str, set[str]] = {}
+    _collect(cfg, "", present)
+    absent = required_keys() - set(present) - {"preset"}  # "preset" defaults to the file's name
+    missing = sorted(k for k in absent if k.rpartition(".")[0] not in absent)  # a missing section, not its keys
+    if missing:
+        shown = ", ".join(missing[:8]) + (", ..." if len(missing) > 8 else "")
+        raise InputError(f"preset file lacks required key{'s' if len(missing) > 1 else ''} {shown} (every preset "
+                         "has them; start from a shipped preset, e.g. configs/quick.yaml)", Path(path))
+
+
 def _accepts(kinds: set[str], value: Any) -> bool:
     k = _kind(value)
     if not kinds or kinds <= {"null"}:  # untyped (null in every preset): its reader checks it
@@ -178,7 +317,7 @@ def apply_overrides(cfg: dict[str, Any], overrides: Iterable[str]) -> dict[str, 
         key, _, raw = item.partition("=")
         key = key.strip()
         try:
-            value = yaml.safe_load(raw) if raw.strip() != "" else ""
+            value = strict_yaml(raw) if raw.strip() != "" else ""
         except yaml.YAMLError:
             value = raw
         if isinstance(value, str) and _FLOAT.fullmatch(value.strip()):  # YAML 1.1 reads "1e-3" as a string

@@ -67,7 +67,8 @@ def keep_freed_memory() -> bool:
 
 
 def set_threads(threads: int | None = 0) -> int:
-    """Set torch's intra-op thread count. 0/None = all cores of this process's CPU set.
+    """Set torch's intra-op thread count. 0/None = all cores of this process's CPU set;
+    more than those is clamped to them (the configs refuse it: `config.check_threads`).
 
     Returns the count in force. Called once per process (trial workers set 1 each when
     several run side by side, so they do not oversubscribe the cores). Also keeps freed
@@ -77,7 +78,8 @@ def set_threads(threads: int | None = 0) -> int:
 
     keep_freed_memory()
 
-    threads = max(1, int(threads or available_cores()))
+    cores = available_cores()
+    threads = min(max(1, int(threads or cores)), cores)  # more threads than cores only slow down (or crash torch)
     if torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
     return threads

@@ -20,7 +20,6 @@ import copy
 import math
 import multiprocessing
 import os
-import pickle
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -29,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from . import seeding
-from .checkpoint_io import write_checkpoint
+from .checkpoint_io import read_checkpoint_file, write_checkpoint
 from .config import config_hash
 from .device import available_cores, peak_rss_mb, pick_device, set_threads  # peak_rss_mb: also this module's API
 from .errors import InputError
@@ -358,25 +357,10 @@ def load_checkpoint(path, key: str) -> dict[str, Any]:
     Loaded with ``weights_only=True`` (tensors and plain containers only): a checkpoint
     may come from someone else's run folder, and a pickle that names any other callable
     is refused before anything in it runs."""
-    import torch
-
     path = os.fspath(path)
-    try:
-        # checkpoints of earlier versions hold D_syn as a NumPy float array: its reconstruction
-        # (no code of the file's choosing) is allowed; anything else that is not a tensor is not
-        with torch.serialization.safe_globals(_legacy_array_globals()):
-            ck = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise InputError(f"{path}: checkpoint not found") from None
-    except Exception as e:  # noqa: BLE001 - any unreadable file is bad input
-        text = str(e)
-        if isinstance(e, pickle.UnpicklingError) and "unsupported global" in text.lower():
-            # torch's text advises weights_only=False, i.e. running the file's code: not our advice
-            raise InputError(f"{path}: refused: the file contains objects other than tensors (unsafe to load)") from None
-        if "WeightsUnpickler error:" in text:
-            text = text.split("WeightsUnpickler error:", 1)[1].strip()
-        msg = text.splitlines()[0].strip()[:200] if text.strip() else ""
-        raise InputError(f"{path}: not a readable fitness checkpoint ({type(e).__name__}: {msg})") from None
+    # checkpoints of earlier versions hold D_syn as a NumPy float array: its reconstruction
+    # (no code of the file's choosing) is allowed; anything else that is not a tensor is not
+    ck = read_checkpoint_file(path, "fitness checkpoint", allow=_legacy_array_globals())
     if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"{path}: not a fitness checkpoint")
     if ck.get("key") != key:

@@ -23,8 +23,12 @@ from .errors import InputError
 from .paths import REPO_ROOT
 
 
-def check_writable(path: str | os.PathLike) -> Path:
-    """Raise `InputError` early if ``path`` cannot be created (before any long work)."""
+def check_writable(path: str | os.PathLike, probe: bool = True) -> Path:
+    """Raise `InputError` early if ``path`` cannot be created (before any long work).
+
+    ``probe``: also create (and remove) a hidden file in the folder, as the atomic writers'
+    temporary file will be: permission bits say nothing for root, nor for ``/proc``, a
+    read-only mount or a full quota."""
     p = Path(path)
     parent = p.parent if str(p.parent) else Path(".")
     try:
@@ -35,7 +39,38 @@ def check_writable(path: str | os.PathLike) -> Path:
         raise InputError(f"output folder {parent} is not writable", p)
     if p.is_dir():
         raise InputError("output path is a folder, expected a file", p)
+    if probe:
+        remove_stale_temps(p)
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.probe-", dir=parent)
+        except OSError as e:
+            raise InputError(f"cannot write in output folder {parent}: {e.strerror}", p) from None
+        os.close(fd)
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
     return p
+
+
+def check_folder_writable(folder: str | os.PathLike, option: str = "--out") -> Path:
+    """Raise `InputError` early if the output folder ``folder`` could not be created or
+    written, creating nothing: its nearest existing ancestor must be a folder in which a
+    file can be created (probed: permission bits say nothing for root or ``/proc``)."""
+    f = Path(folder)
+    if f.exists() and not f.is_dir():
+        raise InputError(f"{option} must be a folder, found a file", f)
+    base = Path(os.path.abspath(f))
+    while not base.exists():
+        base = base.parent
+    if not base.is_dir():
+        raise InputError(f"cannot create {option} folder: {base} is a file", f)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".autosynth-probe-", dir=base)
+    except OSError as e:
+        raise InputError(f"cannot write in {base}: {e.strerror}", f) from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(tmp)
+    return f
 
 
 def check_new_output(path: str | os.PathLike, force: bool = False, option: str = "--out") -> Path:
@@ -46,15 +81,95 @@ def check_new_output(path: str | os.PathLike, force: bool = False, option: str =
     return p
 
 
+def same_path(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether ``a`` and ``b`` name one file: the same inode when both exist (a hard or
+    symbolic link, ``./x`` and ``x``), else the same real path (symbolic links resolved)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_not_input(out: str | os.PathLike | None, inputs: dict[str, str | os.PathLike | None],
+                    option: str = "--out") -> None:
+    """Refuse (`InputError`, before any work) an output ``out`` that is also one of the
+    ``inputs`` (option -> path; None entries skipped), compared as real files (`same_path`):
+    writing it would destroy the input the command reads."""
+    if out is None:
+        return
+    for what, path in inputs.items():
+        if path is not None and same_path(out, path):
+            raise InputError(f"{option} is the same file as {what}: writing it would overwrite that input; "
+                             f"choose another {option}", Path(out))
+
+
+def check_png_output(path: str | os.PathLike, option: str = "--out") -> Path:
+    """Refuse an image output whose name does not end in ``.png`` (any case): the figures
+    are written as PNG only, and PNG bytes under ``x.jpg`` or ``x.txt`` mislead."""
+    p = Path(path)
+    if p.suffix.lower() != ".png":
+        raise InputError(f"{option} must end in .png (figures are written as PNG), got {p.name!r}", p)
+    return p
+
+
+def _host_tag() -> str:
+    import hashlib
+    import socket
+
+    return hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
+
+
+def temp_prefix(dest: str | os.PathLike) -> str:
+    """The name an atomic writer's temporary file of ``dest`` starts with:
+    ``.NAME.tmp-PID-HOST-`` (HOST: 8 hex digits of the host name), so a file left by a
+    killed writer (``kill -9``, a power cut) can be told from one being written."""
+    return f".{Path(dest).name}.tmp-{os.getpid()}-{_host_tag()}-"
+
+
+def remove_stale_temps(dest: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files of ``dest`` (`temp_prefix`) whose writer, on this host,
+    is dead (killed before it could remove them); a live writer's are kept. Called by
+    the up-front output checks (`check_writable`), so the next run cleans up."""
+    d = Path(dest)
+    parent = d.parent if str(d.parent) else Path(".")
+    head, host = f".{d.name}.tmp-", _host_tag()
+    removed = []
+    try:
+        entries = [e for e in os.scandir(parent) if e.name.startswith(head)]
+    except OSError:
+        return removed
+    for e in entries:
+        m = re.match(r"(\d+)-([0-9a-f]{8})-", e.name[len(head):])
+        if not m or m.group(2) != host or not e.is_file(follow_symlinks=False):
+            continue
+        pid = int(m.group(1))
+        if pid == os.getpid() or _pid_alive(pid):
+            continue
+        with contextlib.suppress(OSError):
+            os.unlink(e.path)
+            removed.append(Path(e.path))
+    return removed
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process (PermissionError), or cannot tell: keep its file
+        return True
+    return True
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success fsync and rename it into place.
 
     On an exception the temporary file is removed and ``path`` is left untouched.
     """
-    dest = check_writable(path)
+    dest = check_writable(path, probe=False)  # the temporary file below is the probe
     fd, tmp = tempfile.mkstemp(
-        prefix=f".{dest.name}.", suffix=suffix if suffix is not None else ".tmp", dir=dest.parent
+        prefix=temp_prefix(dest), suffix=suffix if suffix is not None else ".tmp", dir=dest.parent
     )
     os.close(fd)
     tmp_path = Path(tmp)
@@ -211,11 +326,38 @@ def parse_file(path: str | os.PathLike, what: str, parse: Callable[[str], Any],
         raise InputError(f"malformed {what}: nested too deeply to read", p) from None
 
 
+class DuplicateKeyError(ValueError):
+    """A JSON object or YAML mapping that gives one key twice (the strict loaders refuse it:
+    the last value would silently win)."""
+
+
+def _unique_pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in pairs:
+        if k in out:
+            raise DuplicateKeyError(f"key {k!r} is given twice in one object (which value is meant?)")
+        out[k] = v
+    return out
+
+
+def loads_json(text: str) -> Any:
+    """``json.loads`` that refuses an object giving one key twice (`DuplicateKeyError`)."""
+    return json.loads(text, object_pairs_hook=_unique_pairs)
+
+
+def _json_problem(e: Exception) -> str:
+    if isinstance(e, json.JSONDecodeError):
+        return f" (line {e.lineno}, column {e.colno}: {e.msg})"
+    return f": {e}"
+
+
 def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
-    """Read a JSON file, raising `InputError` naming the file when missing or malformed."""
+    """Read a JSON file strictly (`loads_json`: a key given twice is refused), raising
+    `InputError` naming the file when missing or malformed. Every JSON file a command reads
+    from the user (policies, BOP annotations, run files) goes through here."""
     # a byte-order mark (Windows editors write one) is not JSON: utf-8-sig drops it
-    return parse_file(path, what, json.loads, (json.JSONDecodeError,),
-                      lambda e: f" (line {e.lineno}, column {e.colno}: {e.msg})", encoding="utf-8-sig")
+    return parse_file(path, what, loads_json, (json.JSONDecodeError, DuplicateKeyError), _json_problem,
+                      encoding="utf-8-sig")
 
 
 def provenance(**extra: Any) -> dict[str, Any]:

@@ -6,7 +6,8 @@ killed run resumed with ``--resume`` continues where it stopped: the search resu
 from its journal, training from its last checkpoint, everything else is redone only
 if its marker is missing. A run folder remembers the configuration it was made with
 (``pipeline.json``); reusing it with another configuration is refused unless
-``--force`` (which clears it).
+``--force`` (which removes what a pipeline wrote there, `PIPELINE_ENTRIES`, and refuses a
+folder no pipeline made).
 
 Run folder layout::
 
@@ -111,15 +112,21 @@ def prepare_run_folder(cfg: dict[str, Any], opts: PipelineOptions) -> dict[str, 
 
     if out.is_dir() and any(out.iterdir()):
         kind = folder_kind(out)
+        if opts.force and kind is None:  # --force clears what autosynth wrote, never a folder it did not make
+            rest = sorted(p.name for p in out.iterdir())
+            shown = ", ".join(rest[:5]) + (", ..." if len(rest) > 5 else "")
+            raise InputError(f"--out folder was not made by autosynth pipeline (it holds {shown}); --force clears "
+                             "only a pipeline run folder and never deletes other files: choose another --out", out)
         if kind not in (None, "pipeline"):  # --force clears pipeline runs only, never a search or a training
             raise InputError(f"output folder is a {KINDS.get(kind, kind)} written by `autosynth {kind}`, not a "
                              "pipeline run; choose another --out", out)
         if opts.force:
-            shutil.rmtree(out)
+            clear_pipeline_folder(out)
         elif not meta_path.exists():
             raise InputError(
-                "output folder is not empty and holds no autosynth pipeline run; "
-                "choose another --out or pass --force to clear it",
+                "output folder is not empty and holds no autosynth pipeline run; choose another --out"
+                + (" or pass --force to clear it" if kind == "pipeline" else " (--force clears only a folder "
+                   "autosynth pipeline made)"),
                 out,
             )
         else:
@@ -147,6 +154,28 @@ def prepare_run_folder(cfg: dict[str, Any], opts: PipelineOptions) -> dict[str, 
         write_marker(out, "pipeline")
     aio.write_json(meta_path, {"identity": ident, "config_hash": config_hash(ident), "provenance": aio.provenance()})
     return ident
+
+
+#: what a pipeline writes at the top of its run folder (the layout above): all `--force` removes
+PIPELINE_ENTRIES = ("pipeline.json", "search", "best_policy.json", "policies", "data", "models", "bop", "eval",
+                    "figures", "report.md", "stages", MARKER)
+
+
+def clear_pipeline_folder(out: Path) -> list[str]:
+    """Remove what a pipeline wrote in ``out`` (`PIPELINE_ENTRIES`, and the hidden temporary
+    files and folders of its atomic writers, ``.NAME.*``), nothing else: a file the user put
+    in the folder stays. Returns the names removed."""
+    removed = []
+    for p in sorted(out.iterdir()):
+        ours = p.name in PIPELINE_ENTRIES or any(p.name.startswith(f".{e}.") for e in PIPELINE_ENTRIES)
+        if not ours:
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+        removed.append(p.name)
+    return removed
 
 
 class Stages:

@@ -55,9 +55,16 @@ KINDS = {"search": "search run", "train": "training run", "evaluate": "evaluatio
 _HELD: list[Path] = []
 
 
+def real_folder(folder: str | os.PathLike) -> Path:
+    """The folder's real path: symbolic links resolved (in every component, the last one
+    too), so ``s5`` and a link ``link_s5 -> s5`` are one folder, with one lock."""
+    return Path(os.path.realpath(folder))
+
+
 def lock_path(folder: str | os.PathLike) -> Path:
-    """``PARENT/.NAME.lock`` of the folder ``PARENT/NAME``."""
-    f = Path(os.path.abspath(folder))
+    """``PARENT/.NAME.lock`` of the folder ``PARENT/NAME``, on its real path (`real_folder`):
+    every name of one folder (a symbolic link to it, ``a/../b``) gives the same lock."""
+    f = real_folder(folder)
     return f.parent / f".{f.name}{LOCK_SUFFIX}"
 
 
@@ -113,12 +120,13 @@ class RunLock:
     def __init__(self, folder: str | os.PathLike, command: str, takeover: bool = False, option: str = "--out"):
         self.folder = Path(folder)
         self.command, self.takeover, self.option = command, bool(takeover), option
+        self.real = real_folder(folder)  # resolved once: the lock and `_HELD` use this name
         self.path = lock_path(folder)
         self._fd: int | None = None
         self.took_over: dict | None = None
 
     def _under_held(self) -> bool:
-        me = Path(os.path.abspath(self.folder))
+        me = self.real
         return any(h == me or h in me.parents for h in _HELD)
 
     def acquire(self) -> RunLock:
@@ -172,14 +180,14 @@ class RunLock:
         os.pwrite(fd, (json.dumps(rec) + "\n").encode(), 0)
         os.fsync(fd)
         self._fd = fd
-        _HELD.append(Path(os.path.abspath(self.folder)))
+        _HELD.append(self.real)
         return self
 
     def release(self) -> None:
         if self._fd is None:
             return
         with contextlib.suppress(ValueError):
-            _HELD.remove(Path(os.path.abspath(self.folder)))
+            _HELD.remove(self.real)
         with contextlib.suppress(OSError):
             self.path.unlink()  # still locked: a waiting process re-checks the inode and retries
         os.close(self._fd)

@@ -12,13 +12,11 @@ from __future__ import annotations
 
 import importlib
 import os
-import signal
 import sys
-import threading
 
 import typer
 
-from .. import __version__
+from .. import __version__, _signals
 from ..errors import InputError
 
 app = typer.Typer(
@@ -91,51 +89,18 @@ _EXITS = _exception_classes("Exit")
 _ABORTS = _exception_classes("Abort")
 _CLICK_ERRORS = _exception_classes("ClickException")
 
-_terminated = False
-
-
-def _on_sigterm(signum, frame) -> None:
-    """SIGTERM unwinds like Ctrl-C (cleanup and outputs run); later ones are only noted."""
-    global _terminated
-    if _terminated:
-        return  # already unwinding: let the cleanup finish (a group kill may send several)
-    _terminated = True
-    raise KeyboardInterrupt("terminated (SIGTERM)")
-
-
-_interrupted = False
-
-
-def _on_sigint(signum, frame) -> None:
-    """SIGINT: `KeyboardInterrupt`, as Python's default handler, noted (see `_main`)."""
-    global _interrupted
-    _interrupted = True
-    raise KeyboardInterrupt
-
-
 def install_signal_handlers() -> dict:
-    """SIGTERM -> `KeyboardInterrupt` (exit 143), and SIGINT -> `KeyboardInterrupt` (exit
-    130) even when this process was started with SIGINT ignored (``cmd &`` in a shell
-    script does that), so ``kill -INT`` stops a search at any moment, not only after
-    a library happens to install a handler. Returns the previous handlers."""
-    global _terminated, _interrupted
-    _terminated = _interrupted = False
-    if sys.platform == "win32" or threading.current_thread() is not threading.main_thread():  # pragma: no cover
-        return {}
-    old = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
-    signal.signal(signal.SIGTERM, _on_sigterm)
-    signal.signal(signal.SIGINT, _on_sigint)
-    return old
+    """`autosynth._signals.install` (SIGTERM -> exit 143, SIGINT -> exit 130, also when started
+    with SIGINT ignored; heavy imports defer them). Returns what was there before."""
+    return _signals.install()
 
 
 def _restore_signal_handlers(old: dict) -> None:
-    for sig, handler in old.items():
-        if handler is not None:
-            signal.signal(sig, handler)
+    _signals.restore(old)
 
 
 def _interrupted_exit() -> None:
-    if _terminated:
+    if _signals.terminated:
         typer.echo("terminated", err=True)
         sys.exit(143)
     typer.echo("interrupted", err=True)
@@ -152,17 +117,19 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    _load_commands()
     debug = os.environ.get("AUTOSYNTH_DEBUG", "") not in ("", "0")
     try:
+        _load_commands()  # inside the handling: a signal while the command modules import exits 130 / 143 too
         rv = app(args=argv, prog_name="autosynth", standalone_mode=False)
+        if _signals.signalled():  # a library swallowed the signal's KeyboardInterrupt: still the signal
+            _interrupted_exit()
         # typer (non-standalone) *returns* the code of typer.Exit and of Ctrl-C (130)
         if isinstance(rv, int) and not isinstance(rv, bool) and rv != 0:
             if rv == 130:
                 _interrupted_exit()
             sys.exit(rv)
     except InputError as e:
-        if _terminated or _interrupted:  # see below: an error made of a signal's unwinding is still the signal
+        if _signals.signalled():  # see below: an error made of a signal's unwinding is still the signal
             _interrupted_exit()
         if debug:
             raise
@@ -179,7 +146,7 @@ def _main(argv: list[str] | None) -> int:
         e.show()
         sys.exit(e.exit_code)
     except Exception as e:  # a bug or an environment failure
-        if _terminated or _interrupted:
+        if _signals.signalled():
             # the signal's KeyboardInterrupt was turned into another error on its way out: a C
             # extension's module init (pybind11, e.g. Open3D's) reports any exception raised
             # while it imports as "ImportError: initialization failed". Still exit 143 (130).

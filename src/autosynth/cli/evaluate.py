@@ -8,7 +8,8 @@ import typer
 
 from ..errors import InputError
 from ..eval.evaluate import evaluate
-from ..eval.render_bop import render_from_config
+from ..eval.render_bop import check_dataset_name, render_from_config
+from ..io import check_folder_writable
 from ..runfolder import KINDS, folder_kind
 from . import app
 from .common import PresetOpt, SetOpt, load_config
@@ -83,6 +84,9 @@ def render_bop_cmd(
     if kind is not None:  # a BOP root is no command's run folder: never write scenes into one
         raise InputError(f"--out is a {KINDS.get(kind, kind)} written by `autosynth {kind}`, not a BOP root; "
                          "choose another --out", out)
+    if dataset is not None:
+        check_dataset_name(dataset)  # before anything is created under --out
+    check_folder_writable(out)
     cfg = load_config(preset, sets)
     paths = render_from_config(cfg, out, models=models, dataset=dataset, scenes=scenes,
                                images_per_scene=images_per_scene, seed=seed, overwrite=overwrite, split=split)

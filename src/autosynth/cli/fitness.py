@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from ..errors import InputError
-from ..io import check_new_output, write_json
+from ..io import check_new_output, check_not_input, write_json
 from ..paths import require_data_path
 from . import app
 from .common import PresetOpt, SetOpt, load_config
@@ -50,11 +50,12 @@ def fitness_cmd(
     seed_v = int(cfg.get("seed", 0) if seed is None else seed)
     if seed_v < 0:
         raise InputError(f"--seed must be >= 0, got {seed_v}")
-    check_new_output(out, force)
     if target is None:
         tgt = str(require_data_path(cfg["target"]["path"], "target object", "--target MESH"))
     else:
         tgt = target
+    check_not_input(out, {"--policy": policy, "--target": tgt})
+    check_new_output(out, force)
     # validate the target before any long work (cached for the trial)
     make_target(tgt, int(cfg["target"]["rotations"]), int(cfg["target"]["points"]), int(cfg["target"].get("seed", 0) or 0))
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from ..errors import InputError
-from ..io import check_new_output
+from ..io import check_new_output, check_not_input, check_png_output
 from ..paths import resolve_data_path
 from ..viz import gallery as draw
 from . import app
@@ -62,9 +62,13 @@ def generate(
     w = int(workers if workers is not None else sc.get("workers", 1))
     nrm = bool(normals if normals is not None else sc.get("normals", False))
     un = str(union if union is not None else sc.get("union", "fast"))
+    inputs = {"--policy": policy, "--space": resolve_data_path(space) if space else None}
+    check_not_input(out, {**inputs, "--gallery": gallery})  # before anything is written
     check_new_output(out, force)
     if gallery is not None:
+        check_not_input(gallery, inputs, "--gallery")
         check_new_output(gallery, force, "--gallery")
+        check_png_output(gallery, "--gallery")
     if n < 1 or p < 1 or w < 1 or s < 0:
         raise InputError(f"need --num-shapes >= 1, --points >= 1, --workers >= 1 and --seed >= 0; "
                          f"got {n}, {p}, {w}, {s}")

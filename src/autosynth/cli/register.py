@@ -8,13 +8,17 @@ import numpy as np
 import typer
 
 from ..errors import InputError
-from ..io import check_writable, write_json
+from ..io import check_not_input, check_writable, write_json
 from ..registration.base import get_method
 from . import app
 
 #: fewest points a cloud given to `register` may have, whatever the method: the networks
 #: need 8 (their kNN graphs), and a pose from fewer says little with any method
 MIN_POINTS = 8
+#: largest ratio of the two clouds' extents (bounding-box diagonals) `register` accepts: a
+#: rigid pose needs both in the same units, and a factor of 500 or more is a unit mistake
+#: (millimetres against metres is 1000), not a partial view or a cloud around the object
+MAX_SCALE_RATIO = 500.0
 
 
 def read_cloud(path: Path, what: str) -> np.ndarray:
@@ -38,6 +42,19 @@ def read_cloud(path: Path, what: str) -> np.ndarray:
     return pts
 
 
+def check_same_scale(src: np.ndarray, tgt: np.ndarray, source: Path, target: Path) -> None:
+    """`InputError` naming both files when the clouds' extents differ by `MAX_SCALE_RATIO`
+    or more (every method would fail or return nonsense: FGR's voxel, a fraction of the
+    source's size, is then too small for Open3D on the target)."""
+    ds = float(np.linalg.norm(np.ptp(src, axis=0)))
+    dt = float(np.linalg.norm(np.ptp(tgt, axis=0)))
+    ratio = max(ds, dt) / max(min(ds, dt), np.finfo(float).tiny)
+    if ratio >= MAX_SCALE_RATIO:
+        raise InputError(f"scale mismatch: --source {source} spans {ds:.4g} and --target {target} spans {dt:.4g} "
+                         f"(a factor of {ratio:.3g}); registration finds a rigid pose, so both clouds must be in "
+                         "the same units (metres)", source)
+
+
 @app.command("register")
 def register_cmd(
     source: Path = typer.Option(..., "--source", help="Source cloud (the model), metres: PLY/OBJ/OFF/STL mesh "
@@ -54,10 +71,12 @@ def register_cmd(
 
     if (model is None) == (method is None):
         raise InputError("give exactly one of --model CKPT and --method NAME")
+    if json_out is not None:  # before the clouds are read: nothing is worth doing if the result cannot be kept
+        check_not_input(json_out, {"--source": source, "--target": target, "--model": model}, "--json")
+        check_writable(json_out)
     src = read_cloud(source, "source")
     tgt = read_cloud(target, "target")
-    if json_out is not None:
-        check_writable(json_out)
+    check_same_scale(src, tgt, source, target)
     if model is not None:
         from ..registration.learned.models import load_model  # lazy: loads numba, torch
 

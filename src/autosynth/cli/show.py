@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from ..errors import InputError
-from ..io import check_writable
+from ..io import check_new_output, check_not_input, check_png_output
 from ..viz import gallery
 from . import app
 from .common import PresetOpt, SetOpt, load_config
@@ -18,7 +18,9 @@ from .generate import resolve_space
 def show(
     source: Path = typer.Argument(..., help="A dataset D.h5 (from `autosynth generate`), a policy JSON, or a real "
                                   "object (mesh PLY/OBJ/OFF/STL or cloud PLY/PCD/XYZ/NPY), shown normalised."),
-    out: Path = typer.Option(..., "--out", help="Output PNG."),
+    out: Path = typer.Option(..., "--out", help="Output PNG (the name must end in .png); an existing file is "
+                             "refused unless --force."),
+    force: bool = typer.Option(False, "--force", help="Replace --out if it exists."),
     num: int | None = typer.Option(None, "--num", help="Shapes to draw [default: synth.gallery_shapes]."),
     seed: int | None = typer.Option(None, "--seed", help="Seed for a policy's shapes [default: preset seed]."),
     meshes: bool = typer.Option(False, "--meshes/--points", help="Draw meshes (rebuilt from the stored specs) or points."),
@@ -39,7 +41,9 @@ def show(
         raise InputError(f"--num must be >= 1, got {k}")
     if not source.exists():
         raise InputError("file not found", source)
-    check_writable(out)
+    check_not_input(out, {"the shown file": source})
+    check_new_output(out, force)
+    check_png_output(out)
     if source.suffix.lower() == ".json":
         from ..policy import Policy  # lazy: loads trimesh
         from ..synth import generate_meshes, generate_points  # lazy: loads trimesh

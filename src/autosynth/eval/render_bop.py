@@ -284,6 +284,19 @@ def check_split_name(split: str) -> str:
     return split
 
 
+#: a dataset folder name: one path component (lm, lmo, tudl, ycbv, my-set.v2), never ".." or "a/b"
+_DATASET_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+
+def check_dataset_name(name: str) -> str:
+    """``name`` if it can name one dataset folder under the BOP root, else `InputError`:
+    ``../esc``, an absolute path or ``a/b`` would write outside ``OUT/DATASET``."""
+    if not isinstance(name, str) or not _DATASET_RE.fullmatch(name) or ".." in name:
+        raise InputError(f"bad dataset name {name!r}: expected one folder name such as lm, lmo or tudl "
+                         "(letters, digits, _ - .; no '/' or '..')")
+    return name
+
+
 def _check_same_models(dest: Path, models_dir: Path, available: list[int]) -> None:
     """A split may only be added to a dataset whose ``models/`` holds the same object files."""
     have = dest / "models"
@@ -477,6 +490,8 @@ def render_from_config(cfg: dict, out_root, models=None, dataset=None, scenes=No
     ``edge_dropout``, ``dropout``.
     """
     check_split_name(split)
+    if dataset is not None:
+        check_dataset_name(dataset)
     rc = dict(cfg.get("eval", {}).get("render", {}) or {})
     folders = [Path(models)] if models is not None else [resolve_data_path(p) for p in rc.get("objects", [])]
     if not folders:

@@ -40,7 +40,7 @@ from typing import Any
 import yaml
 
 from .. import seeding
-from ..config import diff_configs
+from ..config import diff_configs, dump_yaml, strict_yaml
 from ..errors import InputError
 from ..io import provenance, write_json, write_text
 from ..paths import require_data_path, resolve_data_path
@@ -164,7 +164,7 @@ def _check_out(out: Path, cfg: dict[str, Any], resume: bool) -> None:
     saved_path = out / "config.yaml"
     if resume and saved_path.exists():
         try:
-            saved = yaml.safe_load(saved_path.read_text())
+            saved = strict_yaml(saved_path.read_text())
         except yaml.YAMLError as e:
             raise InputError(f"malformed run config: {e}", saved_path) from None
         if not isinstance(saved, dict):
@@ -294,7 +294,7 @@ def _run_search(cfg: dict[str, Any], out: Path, resume: bool, ex_obj: Executor |
         out.mkdir(parents=True, exist_ok=True)
         write_marker(out, "search")
         if not (out / "config.yaml").exists() or not resume:
-            write_text(out / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))
+            write_text(out / "config.yaml", dump_yaml(cfg))
         write_json(out / "run.json", provenance(pid=os.getpid(), executor=ex.name, workers=ex.capacity,
                                                resumed_from=len(records), strategy=s["strategy"],
                                                trials=int(s["trials"]), seed=run_seed,

@@ -9,6 +9,7 @@ from typing import Any
 
 import yaml
 
+from ..config import strict_yaml
 from ..errors import InputError
 from ..io import read_json
 from ..runfolder import KINDS, folder_kind
@@ -42,6 +43,10 @@ def summarize(run: str | os.PathLike, top: int = 5) -> dict[str, Any]:
     mean trial time / workers; None if unknown), ``strategy``, ``executor``, ``workers``, ``seed``, ``warnings``.
     """
     folder = Path(run)
+    if isinstance(top, bool) or not isinstance(top, int) or top < 0:
+        raise InputError(f"--top must be an integer >= 0 (how many of the best policies to list), got {top!r}")
+    if folder.exists() and not folder.is_dir():
+        raise InputError("not a run folder: it is a file (give the folder a search wrote, its --out)", folder)
     if not folder.is_dir():
         raise InputError("run folder not found", folder)
 
@@ -57,7 +62,7 @@ def summarize(run: str | os.PathLike, top: int = 5) -> dict[str, Any]:
     cfg: dict[str, Any] = {}
     if cfg_path.exists():
         try:
-            cfg = yaml.safe_load(cfg_path.read_text()) or {}
+            cfg = strict_yaml(cfg_path.read_text()) or {}
         except yaml.YAMLError as e:
             raise InputError(f"malformed run config: {e}", cfg_path) from None
     info = read_json(folder / "run.json", "run info") if (folder / "run.json").exists() else {}

@@ -87,19 +87,27 @@ def write_dataset(path: str | os.PathLike, points: np.ndarray, normals: np.ndarr
     if specs is not None and len(specs) != len(pts):
         raise InputError(f"{len(specs)} specs for {len(pts)} shapes", path)
     attrs = dict(attrs or {})
-    with atomic_path(path, suffix=".h5.tmp") as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.create_dataset("points", data=pts)
-            if normals is not None:
-                f.create_dataset("normals", data=nrm)
-            if specs is not None:
-                f.create_dataset("specs", data=np.array(specs, dtype=object), dtype=h5py.string_dtype("utf-8"))
-            f.attrs["format"] = DATASET_FORMAT
-            f.attrs["autosynth_version"] = __version__
-            f.attrs["provenance"] = dumps_json(provenance(**{k: attrs[k] for k in ("policy", "seed", "union") if k in attrs}), None)
-            for k, v in attrs.items():
-                f.attrs[k] = dumps_json(v, None)
+    try:
+        with atomic_path(path, suffix=".h5.tmp") as tmp:
+            with h5py.File(tmp, "w") as f:
+                f.create_dataset("points", data=pts)
+                if normals is not None:
+                    f.create_dataset("normals", data=nrm)
+                if specs is not None:
+                    f.create_dataset("specs", data=np.array(specs, dtype=object), dtype=h5py.string_dtype("utf-8"))
+                f.attrs["format"] = DATASET_FORMAT
+                f.attrs["autosynth_version"] = __version__
+                f.attrs["provenance"] = dumps_json(provenance(**{k: attrs[k] for k in ("policy", "seed", "union") if k in attrs}), None)
+                for k, v in attrs.items():
+                    f.attrs[k] = dumps_json(v, None)
+    except (OSError, RuntimeError) as e:  # a full disk, a quota: HDF5's own text names only its temporary file
+        raise OSError(f"cannot write the dataset file {path} ({_first_line(e)}); is the disk full?") from e
     return Path(path)
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip() or type(e).__name__
+    return text.splitlines()[0][:200]
 
 
 def read_dataset(path: str | os.PathLike) -> Dataset:

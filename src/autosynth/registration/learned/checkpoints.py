@@ -13,10 +13,9 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 from pathlib import Path
 
-from ...checkpoint_io import write_checkpoint
+from ...checkpoint_io import read_checkpoint_file, write_checkpoint
 from ...errors import InputError
 from ...io import dumps_json, provenance
 from .registry import get_net, net_config
@@ -70,21 +69,10 @@ def resolve_checkpoint(path: str | os.PathLike) -> Path:
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict:
-    """Load and validate a checkpoint with ``weights_only=True``; `InputError` if bad."""
-    import torch
-
+    """Load (`autosynth.checkpoint_io.read_checkpoint_file`: ``weights_only=True``, a file
+    holding code refused) and validate a checkpoint; `InputError` if bad."""
     p = resolve_checkpoint(path)
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - untrusted bytes make the unpickler raise anything (IndexError...)
-        text = str(e)
-        if isinstance(e, pickle.UnpicklingError) and "Unsupported global" in text:
-            # torch's own text suggests weights_only=False, i.e. running the file's code: not our advice
-            raise InputError("refused: the file contains objects other than tensors (unsafe to load)", p) from None
-        if "WeightsUnpickler error:" in text:  # keep only the cause, not torch's advice around it
-            text = text.split("WeightsUnpickler error:", 1)[1].strip()
-        msg = text.splitlines()[0].strip() if text.strip() else type(e).__name__
-        raise InputError(f"not a readable checkpoint (corrupt, truncated or not a torch file): {msg[:200]}", p) from None
+    ckpt = read_checkpoint_file(p, "checkpoint")
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"not an autosynth registration checkpoint (missing format tag {CHECKPOINT_FORMAT!r})", p)
     if int(ckpt.get("version", -1)) > CHECKPOINT_VERSION:

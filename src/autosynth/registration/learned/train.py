@@ -277,7 +277,7 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     prefixed ``scenes_`` in the history and log), else on the held-out D_syn pairs. Both
     curves are logged and drawn in ``learning_curve.png``.
     """
-    import yaml
+    from ...config import dump_yaml
 
     spec = models.get_net(net)
     reg = dict(config.get("registration") or {})
@@ -306,7 +306,7 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
         run.resume()
     prov = provenance(kind="registration_training", net=net, data=str(data), seed=int(seed),
                       **({"init": run.init_info} if run.init_info else {}))
-    write_text(out / "config.yaml", "# " + dumps_json(prov, indent=None) + "\n" + yaml.safe_dump(dict(config), sort_keys=False))
+    write_text(out / "config.yaml", "# " + dumps_json(prov, indent=None) + "\n" + dump_yaml(dict(config)))
     if tcfg.get("val_data"):
         run.scene_pairs = _scene_val_pairs(out, tcfg, pcfg, seed, dense, progress, val_scenes)
         sizes["scenes_val_instances"] = len(run.scene_pairs)
@@ -339,11 +339,39 @@ def _check_run_folder(out: Path, resume: bool, init) -> bool:
         raise InputError("output run folder is a file", out)
     if resume and not last_path.is_file():
         if out.is_dir() and any(out.iterdir()):
-            raise InputError(f"--resume: this run folder has files but no {models.LAST} to resume from", out)
+            # killed before its first checkpoint: nothing to continue, so the run starts over in
+            # its folder (what a training writes is removed first; anything else is refused)
+            left = _clear_unstarted_run(out)
+            if left:
+                raise InputError(f"--resume: this run folder has no {models.LAST} to resume from and holds files "
+                                 f"a training does not write ({', '.join(left[:5])}); choose another --out", out)
         resume = False  # nothing to resume yet: start the run
     if not resume and out.is_dir() and any(out.iterdir()):
         raise InputError("output run folder is not empty (use --resume to continue it, or another --out)", out)
     return resume
+
+
+#: what a training writes in its run folder before and after its first checkpoint (`train`)
+RUN_FILES = ("config.yaml", "val_pairs.h5", "scenes_val_pairs.h5", "val_scenes", "log.csv", "metrics.json",
+             "learning_curve.png", models.BEST, ".autosynth-run.json")
+
+
+def _clear_unstarted_run(out: Path) -> list[str]:
+    """Remove from ``out`` (a run killed before its first ``last.pt``) what a training writes
+    (`RUN_FILES`, and its atomic writers' hidden temporary files ``.NAME.*``); returns the
+    names of the other entries, which are kept (the caller refuses the folder then)."""
+    import shutil
+
+    other = []
+    for p in sorted(out.iterdir()):
+        if p.name in RUN_FILES or any(p.name.startswith(f".{n}.") for n in (*RUN_FILES, models.LAST)):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+        else:
+            other.append(p.name)
+    return other
 
 
 def _bop_datasets(bop, pcfg: PairConfig, tcfg: dict, seed: int, dense, progress: bool):
