@@ -18,10 +18,8 @@ def run() -> int:
     """The console script (``autosynth``) and ``python -m autosynth``."""
     _signals.install()
     try:
-        from .cli import main
-
-        if _signals.signalled():  # noted while a heavy import deferred it, the import now done
-            return _stopped()
+        with _signals.deferred():  # a signal while the CLI imports is raised here, once it has
+            from .cli import main
         return main()
     except KeyboardInterrupt:  # before the CLI's own handling exists, or after it ended
         return _stopped()

@@ -5,9 +5,10 @@ the command modules load. Both signals unwind the command as a `KeyboardInterrup
 command does on Ctrl-C it also does on SIGTERM); the CLI exits 130 (SIGINT) or 143
 (SIGTERM) with one line, no traceback (`autosynth.cli`).
 
-Heavy imports defer the signal (`DeferredImports`): while trimesh, torch, Open3D, numba,
-h5py or matplotlib is first imported, a signal is only noted, and raised as soon as that
-import returns. A `KeyboardInterrupt` raised inside such an import was lost: trimesh
+Imports defer the signal: the CLI's own start-up (typer, the command modules) runs in a
+`deferred` section, and so does every later import of a heavy package's module
+(`DeferredImports`: trimesh, torch, Open3D, numba, h5py, SciPy, ...): a signal meanwhile is
+only noted, and raised as soon as that import returns, in plain Python code. A `KeyboardInterrupt` raised inside such an import was lost: trimesh
 imports its optional parts under ``except BaseException`` (the interrupt became a
 placeholder and the command ran to its end, exit 0), and a C extension's module init
 (pybind11, Open3D's) turns it into ``ImportError``. `signalled` also stays set, so the CLI
@@ -24,8 +25,10 @@ import sys
 import threading
 from collections.abc import Iterator
 
-#: top-level packages whose first import defers a signal until it returns
-HEAVY = frozenset({"trimesh", "torch", "open3d", "numba", "h5py", "matplotlib", "scipy", "manifold3d", "rich"})
+#: packages whose modules defer a signal while they import (the top-level package and each
+#: submodule: ``scipy.spatial`` may first load long after ``scipy``)
+HEAVY = frozenset({"trimesh", "torch", "open3d", "numba", "h5py", "matplotlib", "scipy", "numpy", "manifold3d",
+                   "rich", "sklearn", "cv2", "PIL", "llvmlite", "ray", "typer", "click"})
 
 terminated = False  #: a SIGTERM arrived
 interrupted = False  #: a SIGINT arrived
@@ -116,14 +119,14 @@ def deferred() -> Iterator[None]:
 
 
 class DeferredImports(importlib.abc.MetaPathFinder):
-    """First in ``sys.meta_path`` while the CLI runs: the first import of a `HEAVY` package
-    runs in a `deferred` section (the spec comes from the other finders, unchanged; only its
+    """First in ``sys.meta_path`` while the CLI runs: the import of a `HEAVY` package or of
+    one of its modules runs in a `deferred` section (the spec comes from the other finders, unchanged; only its
     loader's ``exec_module`` is wrapped)."""
 
     _finding = False
 
     def find_spec(self, fullname, path, target=None):
-        if fullname not in HEAVY or self._finding or not installed():
+        if fullname.partition(".")[0] not in HEAVY or self._finding or not installed():
             return None
         self._finding = True
         try:

@@ -261,7 +261,7 @@ def check_keys(cfg: dict[str, Any], path: str | Path) -> None:
     absent = required_keys() - set(present) - {"preset"}  # "preset" defaults to the file's name
     missing = sorted(k for k in absent if k.rpartition(".")[0] not in absent)  # a missing section, not its keys
     if missing:
-        shown = ", ".join(missing[:8]) + (", ..." if len(missing) > 8 else "")
+        shown = ", ".join(missing[:16]) + (", ..." if len(missing) > 16 else "")
         raise InputError(f"preset file lacks required key{'s' if len(missing) > 1 else ''} {shown} (every preset "
                          "has them; start from a shipped preset, e.g. configs/quick.yaml)", Path(path))
 

@@ -59,8 +59,9 @@ _loaded = False
 def _load_commands() -> None:
     global _loaded
     if not _loaded:
-        for name in COMMAND_MODULES:
-            importlib.import_module(f"{__name__}.{name}")
+        with _signals.deferred():  # a signal meanwhile is raised once they are loaded (not inside a C module's init)
+            for name in COMMAND_MODULES:
+                importlib.import_module(f"{__name__}.{name}")
         _loaded = True
 
 
