@@ -21,7 +21,6 @@ import yaml
 from conftest import BUNNY_SMALL, run_cli
 from test_bad_input import LABELS, cli
 
-from autosynth import _signals
 from autosynth import config as C
 from autosynth import io as aio
 from autosynth.errors import InputError
@@ -176,11 +175,12 @@ def test_fitness_out_onto_its_policy_is_refused(tmp_path, capsys):
 def test_register_json_onto_its_source_is_refused(tmp_path, capsys):
     """Old code overwrote the source cloud with the result JSON."""
     src = _cloud(tmp_path / "src.xyz")
+    other = _cloud(tmp_path / "other.xyz")
     before = src.read_bytes()
-    for opt in ("--source", "--target"):
-        code, _, err = cli(capsys, "register", "--method", "icp", "--source", str(src), "--target", str(src),
+    for opt, pair in (("--source", (src, other)), ("--target", (other, src))):
+        code, _, err = cli(capsys, "register", "--method", "icp", "--source", str(pair[0]), "--target", str(pair[1]),
                            "--json", str(src))
-        assert code == 2 and "same file as" in err and "src.xyz" in err, err
+        assert code == 2 and f"same file as {opt}" in err and "src.xyz" in err, err
     assert src.read_bytes() == before
 
 
@@ -221,6 +221,8 @@ def test_sigterm_during_start_up_exits_143(tmp_path):
 def test_a_heavy_import_that_swallows_the_interrupt_still_delivers_it(tmp_path, monkeypatch):
     """What trimesh does (optional imports under ``except BaseException``), in miniature: a
     signal inside the import is deferred to its end, and raised there."""
+    from autosynth import _signals
+
     pkg = tmp_path / "swallower"
     pkg.mkdir()
     (pkg / "__init__.py").write_text(
