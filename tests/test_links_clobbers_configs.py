@@ -184,6 +184,19 @@ def test_register_json_onto_its_source_is_refused(tmp_path, capsys):
     assert src.read_bytes() == before
 
 
+def test_evaluate_out_holding_its_results_csv_is_refused(tmp_path, capsys, bop_scenes):
+    """Sibling: `evaluate` replaces its report folder whole, so a `file:` results CSV (or a
+    checkpoint) inside it would be deleted by the evaluation reading it."""
+    rep = tmp_path / "report"
+    (rep / "results").mkdir(parents=True)
+    csv = rep / "results" / "mine_lmo-test.csv"
+    csv.write_text("scene_id,im_id,obj_id,score,R,t,time\n")
+    code, _, err = cli(capsys, "evaluate", "--method", f"file:{csv}", "--bop-root", str(bop_scenes), "--dataset",
+                       "lmo", "--preset", "smoke", "--out", str(rep), "--no-progress")
+    assert code == 2 and "mine_lmo-test.csv" in err and "replaced whole" in err, err
+    assert csv.exists()
+
+
 # ---- 4. signals during start-up ----------------------------------------------------------------
 
 def _stop_during_start_up(tmp_path, sig, code, delays):

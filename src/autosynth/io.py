@@ -103,6 +103,20 @@ def check_not_input(out: str | os.PathLike | None, inputs: dict[str, str | os.Pa
                              f"choose another {option}", Path(out))
 
 
+def check_not_inside(folder: str | os.PathLike, inputs: dict[str, str | os.PathLike | None],
+                     option: str = "--out") -> None:
+    """Refuse (`InputError`) an output folder that is, or holds, one of the ``inputs`` (real
+    paths): a command that replaces its folder whole would delete them."""
+    root = os.path.realpath(folder)
+    for what, path in inputs.items():
+        if path is None:
+            continue
+        real = os.path.realpath(path)
+        if real == root or real.startswith(root.rstrip(os.sep) + os.sep):
+            raise InputError(f"{option} folder holds {what} ({path}): the folder is replaced whole, which would "
+                             f"delete that input; choose another {option}", Path(folder))
+
+
 def check_png_output(path: str | os.PathLike, option: str = "--out") -> Path:
     """Refuse an image output whose name does not end in ``.png`` (any case): the figures
     are written as PNG only, and PNG bytes under ``x.jpg`` or ``x.txt`` mislead."""

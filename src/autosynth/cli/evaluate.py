@@ -9,7 +9,7 @@ import typer
 from ..errors import InputError
 from ..eval.evaluate import evaluate
 from ..eval.render_bop import check_dataset_name, render_from_config
-from ..io import check_folder_writable
+from ..io import check_folder_writable, check_not_inside
 from ..runfolder import KINDS, folder_kind
 from . import app
 from .common import PresetOpt, SetOpt, load_config
@@ -41,6 +41,9 @@ def evaluate_cmd(
     15 mm). results/METHOD_DATASET-SPLIT.csv is the file the BOP server accepts.
     """
 
+    # the report folder is replaced whole: it may hold none of the inputs (a results CSV, a checkpoint, the BOP root)
+    inputs = {f"--method {m}": m.split(":", 1)[1] for m in method if ":" in m and m.split(":", 1)[1]}
+    check_not_inside(out, {"--bop-root": bop_root, **inputs})
     cfg = load_config(preset, sets)
     n = cfg.get("eval", {}).get("max_instances", 0) if max_instances is None else max_instances
     res = evaluate(method, bop_root, dataset, split, out=out, max_instances=n, config=cfg, seed=seed,
