@@ -121,6 +121,19 @@ def test_pipeline_force_keeps_files_the_user_added_to_a_run(tmp_path):
     assert names == sorted([MARKER, "notes.txt", "pipeline.json"]), names
 
 
+def test_pipeline_force_refuses_an_out_holding_its_target(tmp_path, capsys):
+    import shutil
+
+    out = tmp_path / "run"
+    (out / "data").mkdir(parents=True)
+    (out / MARKER).write_text(json.dumps({"command": "pipeline"}))
+    tgt = out / "data" / "bunny.ply"
+    shutil.copy(BUNNY_SMALL, tgt)
+    code, _, err = cli(capsys, "pipeline", "--preset", "smoke", "--target", str(tgt), "--out", str(out), "--force")
+    assert code == 2 and "--target" in err and "bunny.ply" in err, err
+    assert tgt.exists()
+
+
 # ---- 3. an output is never an input ------------------------------------------------------------
 
 def test_show_onto_its_own_policy_is_refused(tmp_path, capsys):
@@ -193,20 +206,20 @@ def test_evaluate_out_holding_its_results_csv_is_refused(tmp_path, capsys, bop_s
     csv.write_text("scene_id,im_id,obj_id,score,R,t,time\n")
     code, _, err = cli(capsys, "evaluate", "--method", f"file:{csv}", "--bop-root", str(bop_scenes), "--dataset",
                        "lmo", "--preset", "smoke", "--out", str(rep), "--no-progress")
-    assert code == 2 and "mine_lmo-test.csv" in err and "replaced whole" in err, err
+    assert code == 2 and "mine_lmo-test.csv" in err and "replaced or cleared" in err, err
     assert csv.exists()
 
 
 # ---- 4. signals during start-up ----------------------------------------------------------------
 
 def _stop_during_start_up(tmp_path, sig, code, delays):
-    """Start `generate` (1200 shapes: seconds of work) and send ``sig`` after each delay.
+    """Start `generate` (4000 shapes: many seconds of work) and send ``sig`` after each delay.
     Old code: a signal while trimesh imported was swallowed (exit 0, full file written);
     earlier, a traceback and exit 130 for SIGTERM."""
     hit = 0
     for i, d in enumerate(delays):
         out = tmp_path / f"g{i}.h5"
-        p = popen(["generate", "--labels", LABELS, "--num-shapes", "1200", "--preset", "smoke", "--out", str(out)])
+        p = popen(["generate", "--labels", LABELS, "--num-shapes", "4000", "--preset", "smoke", "--out", str(out)])
         time.sleep(d)
         if p.poll() is not None:  # finished before the signal: nothing to test at this delay
             p.communicate()

@@ -113,7 +113,7 @@ def check_not_inside(folder: str | os.PathLike, inputs: dict[str, str | os.PathL
             continue
         real = os.path.realpath(path)
         if real == root or real.startswith(root.rstrip(os.sep) + os.sep):
-            raise InputError(f"{option} folder holds {what} ({path}): the folder is replaced whole, which would "
+            raise InputError(f"{option} folder holds {what} ({path}): the folder is replaced or cleared, which would "
                              f"delete that input; choose another {option}", Path(folder))
 
 

@@ -55,7 +55,8 @@ def generate(
     cfg = load_config(preset, sets)
     sc = cfg["synth"]
     pol = resolve_policy(policy, labels)
-    sp = resolve_space(space if space is not None else sc.get("space"))
+    space = space if space is not None else sc.get("space")
+    sp = resolve_space(space)
     n = int(num_shapes if num_shapes is not None else sc["num_shapes"])
     p = int(points if points is not None else sc["points"])
     s = int(seed if seed is not None else cfg.get("seed", 0))

@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from ..errors import InputError
+from ..io import check_not_inside
 from ..paths import require_data_path
 from . import app
 from .common import PresetOpt, SetOpt, load_config
@@ -57,6 +58,8 @@ def pipeline_cmd(
                               "--bop-root ROOT --dataset NAME (a BOP dataset to evaluate on)")
     if cfg["pipeline"]["ablations"] and designed is None:
         require_data_path(cfg["pipeline"]["designed"], "designed mesh folder", "--designed MESH_DIR")
+    if force:  # --force clears what a pipeline wrote in --out: none of the inputs may be there
+        check_not_inside(out, {"--target": tgt, "--bop-root": bop_root, "--designed": designed})
     cfg["target"]["path"] = str(Path(tgt).resolve())
     opts = PipelineOptions(
         target=Path(tgt),
