@@ -352,6 +352,10 @@ def test_a_key_given_twice_is_refused_in_json_and_yaml(tmp_path, capsys):
     assert code == 2 and "pol.json" in err and "'rotation' is given twice" in err, err
     with pytest.raises(yaml.YAMLError, match="given twice"):
         C.strict_yaml("seed: 0\nseed: 1\n")
+    from autosynth.synth.spec import check_spec
+
+    with pytest.raises(InputError, match="'version' is given twice"):  # a shape spec stored in a dataset
+        check_spec('{"version": 1, "version": 2, "primitives": []}')
 
 
 # ---- 7. outputs checked before work ------------------------------------------------------------

@@ -15,7 +15,7 @@ import trimesh
 from .. import __version__
 from ..array_checks import ShapeError, check_shape
 from ..errors import InputError
-from ..io import atomic_path, dumps_json, provenance
+from ..io import DuplicateKeyError, atomic_path, dumps_json, loads_json, provenance
 from ..policy import Policy, SearchSpace
 from .mesh import build_mesh
 
@@ -41,7 +41,10 @@ class Dataset:
     def spec(self, i: int) -> dict[str, Any]:
         if self.specs is None:
             raise InputError("dataset stores no shape specs", self.path)
-        return json.loads(self.specs[i])
+        try:
+            return loads_json(self.specs[i])
+        except (json.JSONDecodeError, DuplicateKeyError) as e:
+            raise InputError(f"malformed shape spec {i}: {e}", self.path) from None
 
     def mesh(self, i: int, union: str = "fast") -> trimesh.Trimesh:
         """Rebuild shape ``i``'s mesh from its stored spec."""
@@ -141,7 +144,9 @@ def read_dataset(path: str | os.PathLike) -> Dataset:
                 v = v.decode("utf-8") if isinstance(v, bytes) else v
                 if isinstance(v, str):
                     try:
-                        v = json.loads(v)
+                        v = loads_json(v)
+                    except DuplicateKeyError as e:
+                        raise InputError(f"attribute {k!r}: {e}", p) from None
                     except json.JSONDecodeError:
                         pass
                 elif isinstance(v, np.generic):

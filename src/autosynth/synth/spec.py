@@ -34,6 +34,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.primitives import get_primitive
 from ..geometry.transforms import Transform
+from ..io import DuplicateKeyError, loads_json
 from ..policy import Policy, SearchSpace
 
 SPEC_VERSION = 1
@@ -113,8 +114,8 @@ def check_spec(spec: Mapping[str, Any] | str) -> ShapeSpec:
     """The spec (JSON text or a mapping) as a `ShapeSpec`; `InputError` saying what is malformed."""
     if isinstance(spec, str):
         try:
-            spec = json.loads(spec)
-        except json.JSONDecodeError as e:
+            spec = loads_json(spec)  # a key given twice is refused, as in every JSON read
+        except (json.JSONDecodeError, DuplicateKeyError) as e:
             raise InputError(f"malformed shape spec: {e}") from None
     if not isinstance(spec, Mapping) or not isinstance(spec.get("primitives"), list) or not spec["primitives"]:
         raise InputError("shape spec must be an object with a non-empty 'primitives' list")
