@@ -510,3 +510,18 @@ def test_a_failing_dataset_write_names_the_file(tmp_path):
     assert p.returncode == 1, err[-1500:]
     assert f"cannot write the dataset file {out}" in err and "Traceback" not in err, err[-1500:]
     assert sorted(p.name for p in tmp_path.iterdir()) == [], "no output and no temporary file left"
+
+
+def test_a_failing_atomic_write_names_its_file(tmp_path):
+    """Any atomic write (a trial JSON, a report) that fails on a full disk names its file."""
+    old = resource.getrlimit(resource.RLIMIT_FSIZE)
+    old_handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (1000, old[1]))
+    try:
+        with pytest.raises(OSError, match="cannot write .*trial.json: File too large"):
+            aio.write_text(tmp_path / "trial.json", "x" * 100_000)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, old)
+        signal.signal(signal.SIGXFSZ, old_handler)
+    assert list(tmp_path.iterdir()) == []
+

@@ -194,9 +194,13 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
             os.fsync(fh.fileno())
         os.replace(tmp_path, dest)
         _fsync_dir(dest.parent)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(OSError):
             tmp_path.unlink()
+        if isinstance(e, OSError) and e.errno is not None and str(dest) not in str(e):
+            # a full disk or a quota: Python's text names no file (or only the temporary one);
+            # OSError(errno, ...) is the same subclass again (ENOSPC: OSError, EACCES: PermissionError)
+            raise OSError(e.errno, f"cannot write {dest}: {e.strerror or e}") from e
         raise
 
 
