@@ -389,6 +389,12 @@ def test_render_bop_dataset_outside_the_root_is_refused(tmp_path, capsys):
                            "--models", str(BUNNY_SMALL.parent), "--scenes", "1", "--images-per-scene", "1")
         assert code == 2 and "dataset name" in err and "FileNotFoundError" not in err, (name, err)
         assert not out.exists() and not (tmp_path / "esc").exists()
+    # the library writer too: a preset file's pipeline.render keys name the rendered datasets
+    from autosynth.eval.render_bop import write_scenes
+
+    with pytest.raises(InputError, match="dataset name"):
+        write_scenes(tmp_path / "bop", "../esc", BUNNY_SMALL.parent, 1, 1, 0)
+    assert not (tmp_path / "bop").exists() and not (tmp_path / "esc").exists()
 
 
 # ---- 9. register: clouds in different units -----------------------------------------------------

@@ -186,6 +186,7 @@ def write_scenes(
     Returns:
         The dataset folder ``out_root/dataset_name``.
     """
+    check_dataset_name(dataset_name)  # also a pipeline.render key of a preset file: never outside out_root
     noise = NoiseModel() if noise is None else noise
     if noise_std_mm is not None:
         noise = dataclasses.replace(noise, depth_std_mm=float(noise_std_mm))
@@ -284,16 +285,15 @@ def check_split_name(split: str) -> str:
     return split
 
 
-#: a dataset folder name: one path component (lm, lmo, tudl, ycbv, my-set.v2), never ".." or "a/b"
-_DATASET_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
-
-
 def check_dataset_name(name: str) -> str:
-    """``name`` if it can name one dataset folder under the BOP root, else `InputError`:
-    ``../esc``, an absolute path or ``a/b`` would write outside ``OUT/DATASET``."""
-    if not isinstance(name, str) or not _DATASET_RE.fullmatch(name) or ".." in name:
+    """``name`` if it can name one dataset folder under the BOP root (lm, lmo, tudl, ycbv,
+    my set), else `InputError`: ``../esc``, an absolute path or ``a/b`` would write outside
+    ``OUT/DATASET``, and a hidden name (``.x``) beside the writers' temporary folders."""
+    ok = (isinstance(name, str) and name.strip() == name and name not in ("", ".", "..") and "/" not in name
+          and os.sep not in name and "\0" not in name and not name.startswith("."))
+    if not ok:
         raise InputError(f"bad dataset name {name!r}: expected one folder name such as lm, lmo or tudl "
-                         "(letters, digits, _ - .; no '/' or '..')")
+                         "(no '/', not '..', not hidden)")
     return name
 
 
