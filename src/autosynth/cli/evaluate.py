@@ -8,7 +8,8 @@ import typer
 
 from ..errors import InputError
 from ..eval.evaluate import evaluate
-from ..eval.render_bop import render_from_config
+from ..eval.render_bop import check_dataset_name, render_from_config
+from ..io import check_folder_writable, check_not_inside
 from ..runfolder import KINDS, folder_kind
 from . import app
 from .common import PresetOpt, SetOpt, load_config
@@ -40,6 +41,9 @@ def evaluate_cmd(
     15 mm). results/METHOD_DATASET-SPLIT.csv is the file the BOP server accepts.
     """
 
+    # the report folder is replaced whole: it may hold none of the inputs (a results CSV, a checkpoint, the BOP root)
+    inputs = {f"--method {m}": m.split(":", 1)[1] for m in method if ":" in m and m.split(":", 1)[1]}
+    check_not_inside(out, {"--bop-root": bop_root, **inputs})
     cfg = load_config(preset, sets)
     n = cfg.get("eval", {}).get("max_instances", 0) if max_instances is None else max_instances
     res = evaluate(method, bop_root, dataset, split, out=out, max_instances=n, config=cfg, seed=seed,
@@ -83,6 +87,9 @@ def render_bop_cmd(
     if kind is not None:  # a BOP root is no command's run folder: never write scenes into one
         raise InputError(f"--out is a {KINDS.get(kind, kind)} written by `autosynth {kind}`, not a BOP root; "
                          "choose another --out", out)
+    if dataset is not None:
+        check_dataset_name(dataset)  # before anything is created under --out
+    check_folder_writable(out)
     cfg = load_config(preset, sets)
     paths = render_from_config(cfg, out, models=models, dataset=dataset, scenes=scenes,
                                images_per_scene=images_per_scene, seed=seed, overwrite=overwrite, split=split)

@@ -186,6 +186,7 @@ def write_scenes(
     Returns:
         The dataset folder ``out_root/dataset_name``.
     """
+    check_dataset_name(dataset_name)  # also a pipeline.render key of a preset file: never outside out_root
     noise = NoiseModel() if noise is None else noise
     if noise_std_mm is not None:
         noise = dataclasses.replace(noise, depth_std_mm=float(noise_std_mm))
@@ -282,6 +283,18 @@ def check_split_name(split: str) -> str:
         raise InputError(f"bad split name {split!r}: expected a BOP split folder name such as test, train, "
                          "train_real, train_pbr or train_primesense (lower-case letters, digits, _)")
     return split
+
+
+def check_dataset_name(name: str) -> str:
+    """``name`` if it can name one dataset folder under the BOP root (lm, lmo, tudl, ycbv,
+    my set), else `InputError`: ``../esc``, an absolute path or ``a/b`` would write outside
+    ``OUT/DATASET``, and a hidden name (``.x``) beside the writers' temporary folders."""
+    ok = (isinstance(name, str) and name.strip() == name and name not in ("", ".", "..") and "/" not in name
+          and os.sep not in name and "\0" not in name and not name.startswith("."))
+    if not ok:
+        raise InputError(f"bad dataset name {name!r}: expected one folder name such as lm, lmo or tudl "
+                         "(no '/', not '..', not hidden)")
+    return name
 
 
 def _check_same_models(dest: Path, models_dir: Path, available: list[int]) -> None:
@@ -477,6 +490,8 @@ def render_from_config(cfg: dict, out_root, models=None, dataset=None, scenes=No
     ``edge_dropout``, ``dropout``.
     """
     check_split_name(split)
+    if dataset is not None:
+        check_dataset_name(dataset)
     rc = dict(cfg.get("eval", {}).get("render", {}) or {})
     folders = [Path(models)] if models is not None else [resolve_data_path(p) for p in rc.get("objects", [])]
     if not folders:

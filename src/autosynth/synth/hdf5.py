@@ -15,7 +15,7 @@ import trimesh
 from .. import __version__
 from ..array_checks import ShapeError, check_shape
 from ..errors import InputError
-from ..io import atomic_path, dumps_json, provenance
+from ..io import DuplicateKeyError, atomic_path, dumps_json, loads_json, provenance
 from ..policy import Policy, SearchSpace
 from .mesh import build_mesh
 
@@ -41,7 +41,10 @@ class Dataset:
     def spec(self, i: int) -> dict[str, Any]:
         if self.specs is None:
             raise InputError("dataset stores no shape specs", self.path)
-        return json.loads(self.specs[i])
+        try:
+            return loads_json(self.specs[i])
+        except (json.JSONDecodeError, DuplicateKeyError) as e:
+            raise InputError(f"malformed shape spec {i}: {e}", self.path) from None
 
     def mesh(self, i: int, union: str = "fast") -> trimesh.Trimesh:
         """Rebuild shape ``i``'s mesh from its stored spec."""
@@ -87,19 +90,27 @@ def write_dataset(path: str | os.PathLike, points: np.ndarray, normals: np.ndarr
     if specs is not None and len(specs) != len(pts):
         raise InputError(f"{len(specs)} specs for {len(pts)} shapes", path)
     attrs = dict(attrs or {})
-    with atomic_path(path, suffix=".h5.tmp") as tmp:
-        with h5py.File(tmp, "w") as f:
-            f.create_dataset("points", data=pts)
-            if normals is not None:
-                f.create_dataset("normals", data=nrm)
-            if specs is not None:
-                f.create_dataset("specs", data=np.array(specs, dtype=object), dtype=h5py.string_dtype("utf-8"))
-            f.attrs["format"] = DATASET_FORMAT
-            f.attrs["autosynth_version"] = __version__
-            f.attrs["provenance"] = dumps_json(provenance(**{k: attrs[k] for k in ("policy", "seed", "union") if k in attrs}), None)
-            for k, v in attrs.items():
-                f.attrs[k] = dumps_json(v, None)
+    try:
+        with atomic_path(path, suffix=".h5.tmp") as tmp:
+            with h5py.File(tmp, "w") as f:
+                f.create_dataset("points", data=pts)
+                if normals is not None:
+                    f.create_dataset("normals", data=nrm)
+                if specs is not None:
+                    f.create_dataset("specs", data=np.array(specs, dtype=object), dtype=h5py.string_dtype("utf-8"))
+                f.attrs["format"] = DATASET_FORMAT
+                f.attrs["autosynth_version"] = __version__
+                f.attrs["provenance"] = dumps_json(provenance(**{k: attrs[k] for k in ("policy", "seed", "union") if k in attrs}), None)
+                for k, v in attrs.items():
+                    f.attrs[k] = dumps_json(v, None)
+    except (OSError, RuntimeError) as e:  # a full disk, a quota: HDF5's own text names only its temporary file
+        raise OSError(f"cannot write the dataset file {path} ({_first_line(e)}); is the disk full?") from e
     return Path(path)
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip() or type(e).__name__
+    return text.splitlines()[0][:200]
 
 
 def read_dataset(path: str | os.PathLike) -> Dataset:
@@ -133,7 +144,9 @@ def read_dataset(path: str | os.PathLike) -> Dataset:
                 v = v.decode("utf-8") if isinstance(v, bytes) else v
                 if isinstance(v, str):
                     try:
-                        v = json.loads(v)
+                        v = loads_json(v)
+                    except DuplicateKeyError as e:
+                        raise InputError(f"attribute {k!r}: {e}", p) from None
                     except json.JSONDecodeError:
                         pass
                 elif isinstance(v, np.generic):
