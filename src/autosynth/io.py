@@ -9,6 +9,7 @@ umask 022), not the 0600 of the temporary file.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import os
@@ -218,13 +219,40 @@ def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
                       lambda e: f" (line {e.lineno}, column {e.colno}: {e.msg})", encoding="utf-8-sig")
 
 
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """A version of the code that changes with the code: ``git`` short commit of the checkout
+    this package runs from, with ``+dirty`` when tracked files differ from that commit (e.g.
+    ``1f05ff0+dirty``); the package version (``0.1.0``) when it does not run from a git
+    checkout (a wheel) or git is unavailable. Read once per process."""
+    import subprocess
+
+    pkg = Path(__file__).resolve().parent
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(pkg), *args], capture_output=True, text=True, timeout=5,
+                              check=True).stdout.strip()
+
+    try:
+        top = Path(git("rev-parse", "--show-toplevel")).resolve()
+        if not (top / "src" / "autosynth").resolve() == pkg:  # a git repository around an installed copy
+            return __version__
+        commit = git("rev-parse", "--short", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError, ValueError):
+        return __version__
+    return commit + ("+dirty" if dirty else "") if commit else __version__
+
+
 def provenance(**extra: Any) -> dict[str, Any]:
-    """Metadata every artefact carries: package version, time, host, plus ``extra``."""
+    """Metadata every artefact carries: package version, code version (`code_version`: the
+    git commit of a checkout), time, host, plus ``extra``."""
     import datetime
     import platform
 
     info = {
         "autosynth_version": __version__,
+        "code_version": code_version(),
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "host": platform.node(),
         "python": platform.python_version(),

@@ -40,6 +40,7 @@ from .errors import InputError
 from .eval.evaluate import evaluate
 from .eval.render_bop import scene_kwargs, validation_scene_renderer, write_scenes
 from .geometry.meshio import load_object
+from .labels import network_name
 from .paths import resolve_data_path
 from .pipeline_summary import write_report
 from .policy import Policy, space_from_config
@@ -349,13 +350,31 @@ def _stage_bop(cfg, opts, out, stages, sets, log) -> None:
     stages.mark("bop", root=str(out / "bop"), datasets=list(cfg["pipeline"]["render"]), seconds=time.perf_counter() - t0)
 
 
+#: the paper's names of the training sets in row labels (BPNet-AutoSynth, IDAM-MN40 there)
+SET_LABELS = {"searched": "AutoSynth", "random": "no-feedback", "full-range": "full-range", "designed": "designed"}
+
+
+def network_of(cfg, out: Path, net: str, set_name: str) -> str:
+    """The short name of the network in ``RUN/models/NET-SET`` (`autosynth.labels.network_name`):
+    read from its checkpoint (what ran), or, before it is trained, from ``cfg``'s section."""
+    from .registration.learned.describe import describe_spec
+
+    desc = describe_spec(f"{net}:{out / 'models' / f'{net}-{set_name}'}")
+    if desc is not None:
+        return desc["name"]
+    return network_name(net, (cfg.get("registration") or {}).get(net))
+
+
 def method_specs(cfg, out: Path, sets: list[str]) -> dict[str, str]:
-    """Display name -> method spec for every evaluated method, in the report's row order."""
+    """Display name -> method spec for every evaluated method, in the report's row order.
+
+    A network's row is ``NETWORK-SET`` (``BPNet-AutoSynth``, ``FPFH-metric-AutoSynth``,
+    ``IDAM(FPFH)-AutoSynth``): the network its run folder holds, the paper's name of its
+    training set."""
     specs = {m: m for m in cfg["pipeline"]["classical"]}
-    label = {"searched": "AutoSynth", "random": "no-feedback", "full-range": "full-range", "designed": "designed"}
     for net in ("idam", "bpnet"):
         for s in reversed(sets):
-            specs[f"{'IDAM' if net == 'idam' else 'BPNet'}-{label[s]}"] = f"{net}:{out / 'models' / f'{net}-{s}'}"
+            specs[f"{network_of(cfg, out, net, s)}-{SET_LABELS[s]}"] = f"{net}:{out / 'models' / f'{net}-{s}'}"
     return specs
 
 

@@ -18,6 +18,7 @@ from typing import Any
 
 from . import io as aio
 from .errors import InputError
+from .labels import fitness_label, fitness_score, idam_caveat
 
 METRIC_COLS = [
     ("R@5deg", "5°"), ("R@10deg", "10°"), ("R@20deg", "20°"),
@@ -111,6 +112,29 @@ def _train_note(log: dict | None) -> str:
     return f"{steps} steps" if isinstance(steps, int) else ""
 
 
+def _networks_section(out: Path, sets: list[str]) -> list[str]:
+    """The report's "Networks" table: one row per training run, read from its own checkpoint
+    (name, learned path, parameters, steps, the preset and fitness it was trained under)."""
+    from .registration.learned.describe import describe_spec  # lazy: loads torch
+
+    rows = []
+    for net in ("bpnet", "idam"):
+        for s in sets:
+            d = describe_spec(f"{net}:{out / 'models' / f'{net}-{s}'}")
+            if d is not None:
+                rows.append(f"| `models/{net}-{s}` | {d['name']} | {d['path']} | {d['parameters']:,} | {d['steps']} | "
+                            f"`{d.get('preset')}` | `{d.get('fitness')}` |")
+    if not rows:
+        return []
+    return ["## Networks", "",
+            "Each learned row names the network its run folder holds (read from its checkpoint): `BPNet` is BPNet's "
+            "own network (`learned: dgcnn`), `FPFH-metric` a residual MLP on the dense FPFH into BPNet's Sinkhorn head "
+            "(`learned: fpfh_metric`), `FPFH-metric+BPNet` BPNet's network refining that metric "
+            "(`learned: metric_dgcnn`); `IDAM` / `IDAM(FPFH)` IDAM with GNN / FPFH features.", "",
+            "| run | network | learned path | parameters | steps | trained under preset | its fitness.score |",
+            "|---|---|---|---:|---:|---|---|", *rows, ""]
+
+
 def write_report(cfg, opts, out: Path, sets: list[str], specs: dict[str, str], datasets) -> Path:
     out = Path(out)
     fig = out / "figures"
@@ -120,9 +144,17 @@ def write_report(cfg, opts, out: Path, sets: list[str], specs: dict[str, str], d
 
     best = aio.read_json(out / "best_policy.json", "best policy")
     pol = best.get("policy", {})
+    score = fitness_score(cfg)
     lines += [
-        f"Target object: `{opts.target}`. Preset: `{cfg.get('preset')}`, seed {cfg.get('seed')}.",
+        f"Target object: `{opts.target}`, seed {cfg.get('seed')}.",
         "",
+        f"- Preset: `{cfg.get('preset')}`",
+        f"- Fitness: {fitness_label(score)}",
+        f"- Code version: `{aio.code_version()}`",
+        "",
+    ]
+    lines += _networks_section(out, sets)
+    lines += [
         "## Searched policy P*",
         "",
         "| " + " | ".join(pol) + f" | fitness ({fitness_unit(cfg)}) |",
@@ -151,6 +183,9 @@ def write_report(cfg, opts, out: Path, sets: list[str], specs: dict[str, str], d
                 rows.append((DISPLAY.get(disp, disp), m))
         if rows:
             lines += [metrics_table(rows), ""]
+            idam = [DISPLAY.get(d, d) for d, spec in specs.items() if spec.startswith("idam:") and _lookup(summary, spec)]
+            if idam:
+                lines += [f"Note on {', '.join(idam)}: {idam_caveat(name)}", ""]
         else:
             lines += ["(no evaluation results)", ""]
         for png in sorted((out / "eval" / name).glob("*.png")):
@@ -161,11 +196,12 @@ def write_report(cfg, opts, out: Path, sets: list[str], specs: dict[str, str], d
         if len(sets) > 1 and summary:
             lines += [f"### Effectiveness of the feedback (paper Table 6) on `{name}`", ""]
             abl = []
-            for net, label in (("bpnet", "BPNet"), ("idam", "IDAM")):
+            for net in ("bpnet", "idam"):
                 for s, row in (("full-range", "full-range"), ("random", "no-feedback"),
                                ("designed", "designed meshes"), ("searched", "Surrogate net (AutoSynth)")):
                     m = _lookup(summary, f"{net}:{out / 'models' / f'{net}-{s}'}")
                     if m is not None:
+                        label = (m.get("network") or {}).get("name") or net
                         abl.append((f"{label} / {row}", m))
             lines += [metrics_table(abl), ""]
 

@@ -13,9 +13,13 @@ paper's rotation/translation mAP and ADD(-S) at 0.1 d per instance) and writing
 
 Report folder::
 
-    summary.json        {spec: {n, R@5deg, ..., AR, label, provenance, ...}} one entry per method
-    report.json         dataset, split, instance count, labels, skipped instances, timings, provenance
-    table.md, table.csv  the paper's Table-1 layout
+    summary.json        {spec: {n, R@5deg, ..., AR, label, network, provenance, ...}} one entry per method
+                        (``network``: learned methods only, what their checkpoint holds: name, learned
+                        path, parameters, training preset and fitness; `describe.describe_run`)
+    report.json         dataset, split, instance count, labels, networks, skipped instances, timings,
+                        provenance (with the code version, the preset and its fitness definition)
+    table.md, table.csv  the paper's Table-1 layout (learned rows named ``LABEL (NETWORK)``; CSV
+                        column ``network``); an IDAM row gets a caveat under table.md
     instances.csv        one row per (method, instance): errors and the estimated pose
     results/<label>_<dataset>-<split>.csv   BOP'19 results CSV per method (`results_file_name`)
     recall_rotation.png, recall_translation.png, recall_add.png, recall_bop.png
@@ -34,7 +38,9 @@ from ..bop import BopDataset, GroundTruth, Instance
 from ..device import available_cores, set_threads
 from ..errors import InputError
 from ..io import check_writable, provenance
+from ..labels import fitness_score
 from ..registration.base import available_methods
+from ..registration.learned.describe import describe_spec
 from ..runfolder import owned_folder
 from .estimates import eval_config, method_kwargs, method_label, run_registration
 from .report import write_report
@@ -86,6 +92,7 @@ def evaluate(
 def _evaluate(methods, bop_root, dataset, split, out, max_instances, config, seed, progress) -> dict:
     """`evaluate` once the report folder is locked and checked."""
     ecfg, seed, labels, csv_inputs = _check_methods(methods, max_instances, config, seed)
+    networks = {spec: describe_spec(spec) for spec in methods}  # what each learned method's checkpoint holds
     ds = BopDataset(bop_root, dataset, split, model_points=int(ecfg.get("model_points", 2048)),
                     max_observed=int(ecfg.get("observed_points", 2048)), seed=seed,
                     targets=str(ecfg.get("targets", "auto")), masks=str(ecfg.get("masks", "file")))
@@ -108,15 +115,17 @@ def _evaluate(methods, bop_root, dataset, split, out, max_instances, config, see
                                       on_image=lambda: bar.step("scoring"))
         t_score = time.perf_counter() - t0
     prov = provenance(methods=list(methods), labels=labels, seed=seed, eval_config=ecfg,
-                      bop_root=str(bop_root), dataset=dataset, split=split, max_instances=limit or None)
+                      bop_root=str(bop_root), dataset=dataset, split=split, max_instances=limit or None,
+                      preset=(config or {}).get("preset"), fitness=fitness_score(config) if config else None)
     result = {spec: {**summary[lab], "label": lab, "skipped": len(skipped[lab]), "dataset": dataset, "split": split,
-                     "provenance": prov}
+                     **({"network": networks[spec]} if networks.get(spec) else {}), "provenance": prov}
               for spec, lab in zip(methods, labels)}
     meta = {"dataset": dataset, "split": split, "bop_root": str(bop_root), "instances": count,
-            "labels": dict(zip(methods, labels)), "skipped": skipped,
-            "timing": {"registration_s": t_methods, "scoring_s": t_score}, "provenance": prov}
+            "labels": dict(zip(methods, labels)), "networks": {s: n for s, n in networks.items() if n},
+            "skipped": skipped, "timing": {"registration_s": t_methods, "scoring_s": t_score}, "provenance": prov}
     if out is not None:
-        write_report(out, dataset, split, estimates, summary, rows, curves, meta, result)
+        names = {lab: networks[spec]["name"] for spec, lab in zip(methods, labels) if networks.get(spec)}
+        write_report(out, dataset, split, estimates, summary, rows, curves, meta, result, names)
     return result
 
 

@@ -12,25 +12,39 @@ from pathlib import Path
 import numpy as np
 
 from ..io import current_umask, write_json, write_text
+from ..labels import idam_caveat
 from ..runfolder import replace_folder, staging_folder, write_marker
 from . import metrics as M
 from .results_csv import Estimate, results_file_name, write_results_csv
 from .score import SUMMARY_KEYS
 
 
-def table_text(summary: dict[str, dict], dataset: str) -> tuple[str, str]:
-    """The Table-1 layout as (Markdown, CSV) text."""
+def display_label(lab: str, names: dict[str, str] | None) -> str:
+    """A method's label in tables and plots: ``LABEL (NETWORK)`` for a learned method (the
+    network its checkpoint holds, `autosynth.labels.network_name`), else the label."""
+    name = (names or {}).get(lab)
+    return f"{lab} ({name})" if name else lab
+
+
+def table_text(summary: dict[str, dict], dataset: str, names: dict[str, str] | None = None) -> tuple[str, str]:
+    """The Table-1 layout as (Markdown, CSV) text; ``names``: label -> network name of the
+    learned methods (Markdown rows ``LABEL (NETWORK)``, CSV column ``network``, last)."""
+    names = names or {}
     head = ["Method", "R 5°", "R 10°", "R 20°", "t 1cm", "t 2cm", "t 5cm", "ADD 0.1d", "VSD", "MSSD", "MSPD", "AR", "n", "s/inst"]
     lines = [f"Results on {dataset} (rotation / translation mAP, ADD(-S), BOP'19 recalls)", "",
              "| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["method", *SUMMARY_KEYS, "n", "seconds_per_instance"])
+    w.writerow(["method", *SUMMARY_KEYS, "n", "seconds_per_instance", "network"])
     for lab, s in summary.items():
         vals = [f"{s[k]:.2f}" for k in SUMMARY_KEYS[:7]] + [f"{s[k]:.3f}" for k in SUMMARY_KEYS[7:]]
         spi = s["seconds_per_instance"]
-        lines.append("| " + " | ".join([lab, *vals, str(s["n"]), "-" if not math.isfinite(spi) else f"{spi:.3f}"]) + " |")
-        w.writerow([lab, *[f"{s[k]:.6f}" for k in SUMMARY_KEYS], s["n"], f"{spi:.6f}"])
+        lines.append("| " + " | ".join([display_label(lab, names), *vals, str(s["n"]),
+                                         "-" if not math.isfinite(spi) else f"{spi:.3f}"]) + " |")
+        w.writerow([lab, *[f"{s[k]:.6f}" for k in SUMMARY_KEYS], s["n"], f"{spi:.6f}", names.get(lab, "")])
+    idam = [lab for lab in summary if names.get(lab, "").startswith("IDAM")]
+    if idam:
+        lines += ["", f"Note on {', '.join(idam)}: {idam_caveat(dataset.split('/')[0])}"]
     return "\n".join(lines) + "\n", buf.getvalue()
 
 
@@ -52,10 +66,10 @@ def _legend_outside(ax) -> None:
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
 
 
-def recall_plots(out: Path, curves: dict[str, dict], dataset: str) -> list[Path]:
+def recall_plots(out: Path, curves: dict[str, dict], dataset: str, names: dict[str, str] | None = None) -> list[Path]:
     """Recall-vs-threshold plots of every method; returns the PNG paths.
 
-    The legend (one entry per method label) sits outside the axes, to their right (on
+    The legend (one entry per method: `display_label`, the network of a learned one) sits outside the axes, to their right (on
     the last panel of the BOP recall figure), so no curve is drawn under it."""
     import matplotlib
 
@@ -67,7 +81,7 @@ def recall_plots(out: Path, curves: dict[str, dict], dataset: str) -> list[Path]
     def cdf(ax, values, xs, scale, xlabel):
         for lab, c in curves.items():
             v = c[values]
-            ax.plot(xs * scale, [(v < x).mean() if len(v) else 0 for x in xs], label=lab)
+            ax.plot(xs * scale, [(v < x).mean() if len(v) else 0 for x in xs], label=display_label(lab, names))
         ax.set_xlabel(xlabel)
         ax.set_ylabel("recall")
         ax.set_ylim(-0.02, 1.02)
@@ -91,7 +105,7 @@ def recall_plots(out: Path, curves: dict[str, dict], dataset: str) -> list[Path]
                                  (axes[1], "mssd", M.MSSD_THRESHOLDS, "MSSD threshold (fraction of diameter)"),
                                  (axes[2], "mspd", M.MSPD_THRESHOLDS_PX, "MSPD threshold (px at 640 wide)")):
         for lab, c in curves.items():
-            ax.plot(ths, c[key], marker="o", ms=3, label=lab)
+            ax.plot(ths, c[key], marker="o", ms=3, label=display_label(lab, names))
         ax.set_xlabel(xlabel)
         ax.set_ylabel("recall")
         ax.set_ylim(-0.02, 1.02)
@@ -107,12 +121,14 @@ def recall_plots(out: Path, curves: dict[str, dict], dataset: str) -> list[Path]
 
 
 def write_report(out: Path, dataset: str, split: str, estimates: dict[str, list[Estimate]], summary: dict[str, dict],
-                 rows: list[dict], curves: dict[str, dict], meta: dict, result: dict) -> Path:
+                 rows: list[dict], curves: dict[str, dict], meta: dict, result: dict,
+                 names: dict[str, str] | None = None) -> Path:
     """Write the report folder ``out`` (layout: `autosynth.eval.evaluate`); ``summary.json`` last.
 
     Args:
         estimates, summary, curves: per method label; rows: per (method, instance) (`score`).
         meta: what ``report.json`` holds; result: what ``summary.json`` holds.
+        names: label -> network name of each learned method (tables and plot legends).
     """
     # assembled beside ``out`` and renamed into place: an interrupted, failed or repeated
     # evaluation leaves the previous report or the new one, never a mix or a part
@@ -120,11 +136,11 @@ def write_report(out: Path, dataset: str, split: str, estimates: dict[str, list[
     try:
         for lab in estimates:
             write_results_csv(staged / "results" / results_file_name(lab, dataset, split), estimates[lab])
-        md, tcsv = table_text(summary, f"{dataset}/{split}")
+        md, tcsv = table_text(summary, f"{dataset}/{split}", names)
         write_text(staged / "table.md", md)
         write_text(staged / "table.csv", tcsv)
         write_text(staged / "instances.csv", instances_csv(rows))
-        recall_plots(staged, curves, f"{dataset}/{split}")
+        recall_plots(staged, curves, f"{dataset}/{split}", names)
         write_json(staged / "report.json", meta)
         write_json(staged / "summary.json", result)  # last: its presence marks a complete report
         write_marker(staged, "evaluate")

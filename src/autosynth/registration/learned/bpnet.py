@@ -85,7 +85,10 @@ DEFAULTS: dict[str, Any] = {
     "fpfh_scales": [1.0],
 }
 FEATURES = ("xyz", "fpfh", "fpfh_dense")
-LEARNED = ("dgcnn", "fpfh_metric")
+LEARNED = ("dgcnn", "fpfh_metric", "metric_dgcnn")
+#: the learned paths that hold an `FPFHMetric` (``metric.*``, ``log_beta``): ``metric_dgcnn`` can start from a
+#: trained ``fpfh_metric`` (`metric_state`)
+METRIC_PATHS = ("fpfh_metric", "metric_dgcnn")
 POSES = ("svd", "ransac")
 
 
@@ -676,13 +679,13 @@ class BPNet(nn.Module):
         learned = cfg.get("learned", "dgcnn")
         if learned not in LEARNED:
             raise InputError(f"registration.bpnet.learned must be one of {', '.join(LEARNED)}, got {learned!r}")
-        if learned == "fpfh_metric" and cfg["features"] != "fpfh_dense":
-            raise InputError("registration.bpnet.learned: fpfh_metric learns a metric on the dense FPFH and needs "
+        if learned in METRIC_PATHS and cfg["features"] != "fpfh_dense":
+            raise InputError(f"registration.bpnet.learned: {learned} learns a metric on the dense FPFH and needs "
                              f"features: fpfh_dense, got features: {cfg['features']}")
         scales = models.check_scales(cfg.get("fpfh_scales", [1.0]))
-        if len(scales) > 1 and learned != "fpfh_metric":
-            raise InputError("registration.bpnet.fpfh_scales: more than one scale needs learned: fpfh_metric "
-                             f"(the dgcnn path reads the base histogram only), got learned: {learned}")
+        if len(scales) > 1 and learned not in METRIC_PATHS:
+            raise InputError("registration.bpnet.fpfh_scales: more than one scale needs learned: fpfh_metric or "
+                             f"metric_dgcnn (the dgcnn path reads the base histogram only), got learned: {learned}")
         self.cfg = dict(cfg)
         self.register_buffer("dustbin", torch.tensor(float(cfg["dustbin"])))
         self.naive = False
@@ -694,7 +697,9 @@ class BPNet(nn.Module):
             self.log_beta = nn.Parameter(torch.tensor(math.log(10.0)))
             self.constant_init = ("log_beta",)
             return
-        self.metric = None
+        # metric_dgcnn: the metric first (so its initial weights are those of fpfh_metric with the same
+        # seed), then BPNet's network on the metric's 33 output bins, as a residual on the metric's score
+        self.metric = FPFHMetric(33, int(cfg.get("metric_hidden", 64)), len(scales)) if learned == "metric_dgcnn" else None
         self.emb = MatchNormDGCNN(cfg["k"], cfg["widths"], emb, cfg["features"], cfg["fpfh_radius"])
         heads, ff = int(cfg["heads"]), int(cfg["ff"])
         if not isinstance(cfg.get("context", True), bool):
@@ -734,10 +739,12 @@ class BPNet(nn.Module):
         """
         dense = self.cfg["features"] == "fpfh_dense"
         sink = sinkhorn_log if self.naive else sinkhorn_scaled
-        if self.metric is not None:
+        if self.emb is None:  # fpfh_metric
             fa, fb = (self.metric(f.to(src.dtype)) for f in features)
             scores = self.log_beta.exp() * centred_cosine(fa, fb)
             return sink(scores / float(self.cfg["lam"]), self.dustbin, int(self.cfg["sinkhorn_iters"]))
+        if self.metric is not None:  # metric_dgcnn: BPNet's network reads, and refines, the metric's output
+            features = tuple(self.metric(f.to(src.dtype)) for f in features)
         fs, ft = self.emb(src, tgt, features if dense else None)
         if self.pointer is not None:
             ft_p = self.pointer(fs, ft)  # target queries attend to the source
@@ -758,6 +765,28 @@ def centred_cosine(fa, fb):
     b = nn.functional.normalize(fb, dim=-1)
     cos = a @ b.transpose(1, 2)
     return cos - cos.mean(dim=(1, 2), keepdim=True)
+
+
+#: config keys only BPNet's network (DGCNN, attention) reads: an ``fpfh_metric`` checkpoint may differ in them
+#: (and in ``learned``) from the ``metric_dgcnn`` run it starts
+DGCNN_KEYS = ("k", "widths", "embedding", "heads", "ff", "context")
+
+
+def metric_start(have: dict, want: dict) -> bool:
+    """Whether a checkpoint of config ``have`` can start a run of config ``want`` as its metric part:
+    ``have`` is ``learned: fpfh_metric``, ``want`` is ``learned: metric_dgcnn``, and every other key
+    but `DGCNN_KEYS` agrees (the metric's sizes and inputs, the Sinkhorn head, the pose head), so
+    the untrained residual (gain 0) gives exactly the checkpoint's matches."""
+    if have.get("learned") != "fpfh_metric" or want.get("learned") != "metric_dgcnn":
+        return False
+    skip = {"learned", *DGCNN_KEYS}
+    return all(have.get(k) == want.get(k) for k in set(have) | set(want) if k not in skip)
+
+
+def metric_state(state: dict) -> dict:
+    """The entries of a BPNet state dict that belong to its `FPFHMetric` and the metric's score
+    scale (``metric.*``, ``log_beta``, and the constant ``dustbin``)."""
+    return {k: v for k, v in state.items() if k.startswith("metric.") or k in ("log_beta", "dustbin")}
 
 
 def build(cfg: dict):

@@ -21,7 +21,10 @@ instances with other point subsets) and every usable instance is a training item
 Fine-tuning: ``init`` (a checkpoint or a run folder: its ``best.pt``) gives the initial
 weights instead of the seeded random ones; the optimizer is fresh and the step count
 starts at 0. The checkpoint must hold the same network with the same
-``registration.NET`` config; its path and SHA-256 go into the provenance
+``registration.NET`` config, with one exception: a BPNet ``learned: fpfh_metric``
+checkpoint starts a ``learned: metric_dgcnn`` run with its metric (`bpnet.metric_start`:
+the same config but for ``learned`` and the DGCNN's sizes), BPNet's network on top from
+the seed with its gain at 0, so the untrained run matches exactly as the metric did; its path and SHA-256 go into the provenance
 (``config.yaml``, ``metrics.json`` ``init``, the checkpoints' ``extra``). Training batch ``s`` holds pairs
 ``s*B ... s*B+B-1`` of the training stream (fresh poses every step), made by
 DataLoader workers; the stream is a pure function of ``(seed, index)``, so a resumed
@@ -49,6 +52,7 @@ from ...device import available_cores, peak_rss_mb, pick_device, set_threads
 from ...errors import InputError
 from ...geometry.rotations import rotation_error_deg  # one definition, shared with the evaluation
 from ...io import check_writable, dumps_json, provenance, sha256_file, write_json, write_text
+from ...labels import fitness_score, network_name
 from ...nn.averaging import WeightAverage
 from ...viz import learning_curve
 from ..pairs.bop_items import load_bop_items, parse_bop_split
@@ -236,7 +240,8 @@ def _read_init(init: str | os.PathLike, net: str, ncfg: dict) -> tuple[dict, dic
     want = json.loads(dumps_json(ncfg))
     # a checkpoint saved before a config key existed holds that key's default
     have = json.loads(dumps_json(models.net_config(net, ck["net_config"])))
-    if have != want:
+    partial = net == "bpnet" and _bpnet().metric_start(have, want)  # a trained metric starts metric_dgcnn
+    if have != want and not partial:
         diff = sorted(k for k in set(want) | set(have) if have.get(k) != want.get(k))
         raise InputError(f"--init: checkpoint's {net} architecture differs from this preset's registration.{net} ("
                          + ", ".join(f"{k}: {have.get(k)!r} there vs {want.get(k)!r} here" for k in diff)
@@ -244,7 +249,16 @@ def _read_init(init: str | os.PathLike, net: str, ncfg: dict) -> tuple[dict, dic
     info = {"checkpoint": str(path.resolve()), "sha256": sha256_file(path), "net": ck["net"],
             "step": int(ck.get("step", 0)), "data": (ck.get("extra") or {}).get("data"),
             "best": (ck.get("best") or {}).get("val")}
+    if partial:  # only the metric's weights are taken; BPNet's network starts from the seed, its gain at 0
+        info |= {"learned": have["learned"], "part": "metric"}
+        ck = dict(ck, init_part="metric")
     return ck, info
+
+
+def _bpnet():
+    from . import bpnet  # lazy: loads torch
+
+    return bpnet
 
 
 def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLike, seed: int = 0, resume: bool = False,
@@ -302,6 +316,9 @@ def train(net: str, data: str | os.PathLike, config: dict, out: str | os.PathLik
     check_writable(out / "metrics.json")
 
     run = _Run(net, spec, model, tcfg, pcfg, ncfg, out, seed, data, device, init_info)
+    # what reports name the run by (autosynth.registration.learned.describe): the preset and the
+    # search's fitness definition of the command that trained it
+    run.origin = {"preset": config.get("preset"), "fitness_score": fitness_score(config)}
     if resume:
         run.resume()
     prov = provenance(kind="registration_training", net=net, data=str(data), seed=int(seed),
@@ -377,7 +394,13 @@ def _mesh_datasets(data, meshes: list | None, pcfg: PairConfig, tcfg: dict, seed
 def _initial_model(spec, net: str, ncfg: dict, seed: int, init_ck: dict | None):
     """The network to train: seeded initial weights, or those of the ``--init`` checkpoint."""
     model = models.init_weights(spec.build(ncfg), seed)
-    if init_ck is not None:
+    if init_ck is not None and init_ck.get("init_part") == "metric":  # metric_dgcnn from an fpfh_metric run
+        part = _bpnet().metric_state(init_ck["model"])
+        missing, unexpected = model.load_state_dict(part, strict=False)
+        if unexpected or any(_bpnet().metric_state({k: None for k in missing})):
+            raise InputError(f"--init: the checkpoint's metric does not fit this preset's registration.{net} "
+                             f"(missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]})", init_ck["path"])
+    elif init_ck is not None:
         try:
             model.load_state_dict(init_ck["model"], strict=True)
         except RuntimeError as e:
@@ -443,6 +466,7 @@ class _Run:
         self.skipped = 0
         self.steps_run = 0
         self.t_start = self.loop_s = 0.0
+        self.origin: dict = {}
 
     @property
     def scored(self):
@@ -483,7 +507,7 @@ class _Run:
                                train_model=self.model if with_opt and self.averaged is not None else None,
                                best={"val": self.best} if self.best else {},
                                extra={"history": self.history, "seed": int(self.seed), "data": str(self.data)}
-                               | ({"init": self.init_info} if self.init_info else {}))
+                               | self.origin | ({"init": self.init_info} if self.init_info else {}))
 
     def validate(self) -> dict:
         """Validation metrics at the current step (appended to the history); a better
@@ -598,6 +622,9 @@ class _Run:
             "final": history[-1] if history else None,
             "best": self.best,
             "history": history,
+            "network_name": network_name(self.net, self.ncfg),
+            "parameters": int(sum(p.numel() for p in self.model.parameters())),
+            **self.origin,
             "net_config": self.ncfg,
             "pair_config": vars(self.pcfg),
             "train_config": self.tcfg,
