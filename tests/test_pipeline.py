@@ -140,6 +140,37 @@ def test_pipeline_smoke_then_cached(reference, capsys):
     assert _files(run) == after, "a refused run touched the folder"
 
 
+def test_pipeline_report_names_networks_fitness_preset_and_code_version(reference):
+    """report.md's header and the evaluation files say which network made each learned row (from
+    its checkpoint), the fitness definition, the preset and the code version; IDAM rows carry
+    their caveat with the paper's numbers (issue 41)."""
+    from autosynth.io import code_version
+    from autosynth.labels import fitness_label, idam_caveat
+    from autosynth.registration.learned.describe import describe_run
+
+    run, _, _ = reference
+    report = (run / "report.md").read_text()
+    head = report.split("## Searched policy")[0]
+    assert "- Preset: `smoke`" in head and f"- Fitness: {fitness_label('target')}" in head
+    assert f"- Code version: `{code_version()}`" in head
+    for net, name in (("bpnet", "BPNet"), ("idam", "IDAM")):  # smoke trains BPNet's own network, IDAM on GNN
+        d = describe_run(run / "models" / f"{net}-searched")
+        assert d["name"] == name and d["preset"] == "smoke" and d["fitness"] == "target"
+        assert f"| `models/{net}-searched` | {name} | {d['path']} | {d['parameters']:,} | {d['steps']} | `smoke` | `target` |" in head
+    for ds in ("lmo", "tudl"):
+        section = report.split(f"## Registration on `{ds}`")[1].split("## ")[0]
+        assert "| IDAM-AutoSynth |" in section and f"Note on IDAM-AutoSynth: {idam_caveat(ds)}" in section
+        summary = json.loads((run / "eval" / ds / "summary.json").read_text())
+        nets = {m["label"]: m["network"]["name"] for m in summary.values() if "network" in m}
+        assert nets == {"bpnet-searched": "BPNet", "idam-searched": "IDAM"}
+        meta = json.loads((run / "eval" / ds / "report.json").read_text())
+        assert meta["provenance"]["code_version"] == code_version() and meta["provenance"]["preset"] == "smoke"
+        assert sorted(n["name"] for n in meta["networks"].values()) == ["BPNet", "IDAM"]
+        table = (run / "eval" / ds / "table.md").read_text()
+        assert "| bpnet-searched (BPNet) |" in table and idam_caveat(ds) in table
+    assert "R@5deg 0.40, AR 0.474 on TUD-L, Table 1" in report and "R@5deg 0.14, AR 0.303 on LM-O, Table 3" in report
+
+
 def _kill_when(cmd, ready, what: str, timeout: float = 600):
     """Start the pipeline, SIGKILL its process group as soon as ``ready()`` holds (a
     marker of progress), and check the run was still going when the kill landed."""
