@@ -115,7 +115,7 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     ransac_distance: 0.1  # pose: ransac: inlier distance, normalised frame
     ransac_iterations: 20000  # pose: ransac: most hypotheses
     context: true         # cross-attention between the clouds (BPNet's); false = embeddings from kNN patches only
-    learned: dgcnn        # dgcnn (DGCNN [+ attention] residual on the FPFH) | fpfh_metric (a per-point metric on the dense FPFH only)
+    learned: dgcnn        # dgcnn (DGCNN [+ attention] residual on the FPFH) | fpfh_metric (a per-point metric on the dense FPFH only) | metric_dgcnn (BPNet's network refining the metric; needs fpfh_dense)
     metric_hidden: 64     # hidden width of the fpfh_metric residual MLP
     fpfh_scales: [1.0]   # fpfh_metric: histograms the metric reads, radii x each scale (base first; e.g. [1.0, 2.0] adds a wider one); the untrained metric returns the base
   idam:

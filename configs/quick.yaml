@@ -119,7 +119,7 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     ransac_distance: 0.1  # pose: ransac: inlier distance, normalised frame
     ransac_iterations: 20000  # pose: ransac: most hypotheses
     context: true         # cross-attention between the clouds (BPNet's); false = embeddings from kNN patches only
-    learned: fpfh_metric  # fpfh_metric (a per-point learned metric on the dense FPFH: what transfers from D_syn, docs/results.md learned_metric) | dgcnn (DGCNN [+ attention] residual on the FPFH, BPNet's)
+    learned: fpfh_metric  # fpfh_metric (a per-point learned metric on the dense FPFH: what transfers from D_syn, docs/results.md learned_metric) | dgcnn (DGCNN [+ attention] residual on the FPFH, BPNet's) | metric_dgcnn (BPNet's network refining the metric: exactly the metric untrained; train --init METRIC_RUN)
     metric_hidden: 64     # hidden width of the fpfh_metric residual MLP
     fpfh_scales: [1.0, 2.0]  # fpfh_metric: histograms the metric reads, both radii x each scale (base first; [1.0] = the base only); the untrained metric returns the base (docs/results.md fpfh_scales)
   idam:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -152,7 +153,8 @@ def test_pipeline_report_names_networks_fitness_preset_and_code_version(referenc
     report = (run / "report.md").read_text()
     head = report.split("## Searched policy")[0]
     assert "- Preset: `smoke`" in head and f"- Fitness: {fitness_label('target')}" in head
-    assert f"- Code version: `{code_version()}`" in head
+    commit = code_version().split("+")[0]  # "+dirty" may differ from the run's (a file edited since)
+    assert re.search(rf"- Code version: `{re.escape(commit)}(\+dirty)?`", head), head
     for net, name in (("bpnet", "BPNet"), ("idam", "IDAM")):  # smoke trains BPNet's own network, IDAM on GNN
         d = describe_run(run / "models" / f"{net}-searched")
         assert d["name"] == name and d["preset"] == "smoke" and d["fitness"] == "target"
@@ -164,7 +166,7 @@ def test_pipeline_report_names_networks_fitness_preset_and_code_version(referenc
         nets = {m["label"]: m["network"]["name"] for m in summary.values() if "network" in m}
         assert nets == {"bpnet-searched": "BPNet", "idam-searched": "IDAM"}
         meta = json.loads((run / "eval" / ds / "report.json").read_text())
-        assert meta["provenance"]["code_version"] == code_version() and meta["provenance"]["preset"] == "smoke"
+        assert meta["provenance"]["code_version"].split("+")[0] == commit and meta["provenance"]["preset"] == "smoke"
         assert sorted(n["name"] for n in meta["networks"].values()) == ["BPNet", "IDAM"]
         table = (run / "eval" / ds / "table.md").read_text()
         assert "| bpnet-searched (BPNet) |" in table and idam_caveat(ds) in table

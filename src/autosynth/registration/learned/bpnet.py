@@ -1,6 +1,22 @@
-"""BPNet with Match Normalization (Dang, Wang, Guo, Salzmann, ECCV 2022).
+"""BPNet with Match Normalization (Dang, Wang, Guo, Salzmann, ECCV 2022), and the learned paths
+that share its Sinkhorn head.
 
-Architecture (reference sizes in brackets; all come from the config):
+What ``train bpnet`` trains is ``registration.bpnet.learned`` (reports name it from the
+checkpoint: `autosynth.labels.network_name`):
+
+* ``dgcnn`` ("BPNet"): BPNet's own network, described below; the ``paper`` and ``smoke``
+  presets (coordinates in, SVD pose). With ``features: fpfh_dense`` its score is a residual
+  (gain starting at 0) on the dense-FPFH cosine.
+* ``fpfh_metric`` ("FPFH-metric"): **what ``quick`` and ``cpu`` train**. No DGCNN, no Match
+  Normalization, no attention: a residual MLP (`FPFHMetric`, about 6k parameters at their
+  sizes) on each point's dense FPFH (two scales), whose centred cosine times a learned scale
+  goes into BPNet's Sinkhorn head; the pose is RANSAC on the matches, then ICP.
+* ``metric_dgcnn`` ("FPFH-metric+BPNet"): BPNet's network refining the metric: the DGCNN (+
+  attention) reads the metric's 33 output bins and adds its score to the metric's with a gain
+  starting at 0, so the untrained network is exactly the metric; ``train --init`` of an
+  ``fpfh_metric`` run gives it that run's metric (`metric_start`, `metric_state`).
+
+Architecture of BPNet's network (reference sizes in brackets; all come from the config):
 
 * DGCNN embedding on a *static* kNN graph of the coordinates (k [20]): edge features
   ``(x_j, x_i)``, four shared edge MLPs of widths [64, 64, 128, 256], each followed by
