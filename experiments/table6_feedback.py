@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from autosynth.registration.learned.describe import describe_run
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, machine_line, md_table, run_cli, save_json, seeds_bootstrap, write_section  # noqa: E402
 
@@ -194,7 +196,7 @@ def report(args, out: Path, runs: dict, pols: dict, best: dict, m: dict, times: 
         train_s.append(float(mt["seconds"]) * int(mt["steps"]) / max(1, part))
     res["training_seconds"] = {"min": min(train_s), "max": max(train_s), "mean": float(np.mean(train_s)),
                                "resumed_runs_scaled": resumed}
-    net = "BPNet" if args.net == "bpnet" else "IDAM"
+    net = describe_run(next(iter(runs.values())))["name"]  # the network the runs hold (BPNet, FPFH-metric, ...)
     lines = [
         "## Table 6 analogue: effectiveness of the surrogate's feedback",
         "",

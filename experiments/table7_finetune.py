@@ -31,6 +31,8 @@ import sys
 import time
 from pathlib import Path
 
+from autosynth.registration.learned.describe import describe_run
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS_DIR, machine, machine_line, md_table, run_cli, save_json, summary_of, write_section  # noqa: E402
 
@@ -260,7 +262,7 @@ def main() -> None:
            "eval": {k: {c: ev[k][c] for c in ["n"] + COLS} for k, _ in stages},
            "icp": {c: summary["icp"][c] for c in ["n"] + COLS}, "instance_stats": stats, "paper": PAPER,
            "reading": reading}
-    label = {"bpnet": "BPNet", "idam": "IDAM"}[args.net]
+    label = describe_run(runs["searched"])["name"]  # the network the runs hold (BPNet, FPFH-metric, ...)
     rows = [[f"{label} / {name}", ev[k]["n"]] + [ev[k][c] for c in COLS] for k, name in stages]
     rows.append(["icp (reference, no training)", summary["icp"]["n"]] + [summary["icp"][c] for c in COLS])
     prow = [[f"paper: {k}"] + v for k, v in PAPER.items()]

@@ -158,7 +158,9 @@ def test_pipeline_report_names_networks_fitness_preset_and_code_version(referenc
     for net, name in (("bpnet", "BPNet"), ("idam", "IDAM")):  # smoke trains BPNet's own network, IDAM on GNN
         d = describe_run(run / "models" / f"{net}-searched")
         assert d["name"] == name and d["preset"] == "smoke" and d["fitness"] == "target"
-        assert f"| `models/{net}-searched` | {name} | {d['path']} | {d['parameters']:,} | {d['steps']} | `smoke` | `target` |" in head
+        assert d["code_version"].split("+")[0] == commit
+        assert (f"| `models/{net}-searched` | {name} | {d['path']} | {d['parameters']:,} | {d['steps']} | `smoke` | "
+                f"`target` | `{d['code_version']}` |") in head
     for ds in ("lmo", "tudl"):
         section = report.split(f"## Registration on `{ds}`")[1].split("## ")[0]
         assert "| IDAM-AutoSynth |" in section and f"Note on IDAM-AutoSynth: {idam_caveat(ds)}" in section

@@ -38,10 +38,10 @@ def fitness_label(score: str | None) -> str:
 #: BPNet's ``learned`` paths -> (short name for tables, what it is)
 BPNET_PATHS = {
     "dgcnn": ("BPNet", "BPNet's network: Match-Normalised DGCNN{attention} into the Sinkhorn head"),
-    "fpfh_metric": ("FPFH-metric", "a residual MLP on each point's dense FPFH into BPNet's Sinkhorn head "
-                                   "(no DGCNN, no attention)"),
-    "metric_dgcnn": ("FPFH-metric+BPNet", "BPNet's network{attention} as a residual (gain starting at 0) "
-                                          "on the FPFH metric's scores, into BPNet's Sinkhorn head"),
+    "fpfh_metric": ("FPFH-metric", "a residual MLP on each point's dense FPFH into BPNet's Sinkhorn head, "
+                                   "no DGCNN, no attention"),
+    "metric_dgcnn": ("FPFH-metric+BPNet", "BPNet's network{attention} on the FPFH metric's output, its score "
+                                          "added to the metric's with a gain starting at 0, into the Sinkhorn head"),
 }
 #: IDAM's ``features`` -> short name
 IDAM_FEATURES = {"gnn": "IDAM", "fpfh": "IDAM(FPFH)"}
@@ -79,7 +79,7 @@ def network_path(net: str, net_cfg: Mapping[str, Any] | None, pair_cfg: Mapping[
         return f"bpnet, learned: {learned} ({text}; inputs: {inputs}; pose: {pose}{icp})"
     if net == "idam":
         feats = str(cfg.get("features", "gnn"))
-        what = "GNN features" if feats == "gnn" else "FPFH features (no learned features)"
+        what = "GNN features" if feats == "gnn" else "FPFH features, not learned"
         return f"idam, features: {feats} ({what}, similarity-matrix convolution, {cfg.get('iterations', '?')} iterations; pose: SVD{icp})"
     return net
 

@@ -123,7 +123,7 @@ def _networks_section(out: Path, sets: list[str]) -> list[str]:
             d = describe_spec(f"{net}:{out / 'models' / f'{net}-{s}'}")
             if d is not None:
                 rows.append(f"| `models/{net}-{s}` | {d['name']} | {d['path']} | {d['parameters']:,} | {d['steps']} | "
-                            f"`{d.get('preset')}` | `{d.get('fitness')}` |")
+                            f"`{d.get('preset')}` | `{d.get('fitness')}` | `{d.get('code_version')}` |")
     if not rows:
         return []
     return ["## Networks", "",
@@ -131,8 +131,8 @@ def _networks_section(out: Path, sets: list[str]) -> list[str]:
             "own network (`learned: dgcnn`), `FPFH-metric` a residual MLP on the dense FPFH into BPNet's Sinkhorn head "
             "(`learned: fpfh_metric`), `FPFH-metric+BPNet` BPNet's network refining that metric "
             "(`learned: metric_dgcnn`); `IDAM` / `IDAM(FPFH)` IDAM with GNN / FPFH features.", "",
-            "| run | network | learned path | parameters | steps | trained under preset | its fitness.score |",
-            "|---|---|---|---:|---:|---|---|", *rows, ""]
+            "| run | network | learned path | parameters | steps | trained under preset | its fitness.score | code |",
+            "|---|---|---|---:|---:|---|---|---|", *rows, ""]
 
 
 def write_report(cfg, opts, out: Path, sets: list[str], specs: dict[str, str], datasets) -> Path:

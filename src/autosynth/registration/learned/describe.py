@@ -9,6 +9,7 @@ evaluating command uses.
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,11 @@ def describe_checkpoint(ckpt: dict) -> dict[str, Any]:
     score = extra.get("fitness_score")
     if score is None and run_cfg:
         score = (run_cfg.get("fitness") or {}).get("score") or "target"
+    try:
+        prov = json.loads(ckpt.get("provenance") or "{}")
+    except (TypeError, ValueError):
+        prov = {}
+    prov = prov if isinstance(prov, dict) else {}
     out = {
         "name": network_name(net, ncfg),
         "net": net,
@@ -63,6 +69,8 @@ def describe_checkpoint(ckpt: dict) -> dict[str, Any]:
         "fitness_label": fitness_label(score) if score is not None else None,
         "steps": int(ckpt.get("step", 0)),
         "max_rotation_deg": (ckpt.get("pair_config") or {}).get("max_rotation_deg"),
+        # the code that wrote the checkpoint (a checkpoint from before code_version: its package version)
+        "code_version": prov.get("code_version") or prov.get("autosynth_version"),
     }
     for key in ("learned", "features", "context", "fpfh_scales", "metric_hidden"):
         if key in ncfg:
@@ -80,7 +88,8 @@ def describe_run(path: str | os.PathLike) -> dict[str, Any]:
     ``fpfh_scales`` / ``metric_hidden`` (those of its config it has), ``parameters``
     (trainable), ``preset`` and ``fitness`` (``fitness.score``) of the command that trained it
     with ``fitness_label`` (None when the checkpoint does not say), ``steps``,
-    ``max_rotation_deg`` (training poses), ``init`` (the checkpoint it started from, if any).
+    ``max_rotation_deg`` (training poses), ``code_version`` (of the code that wrote the
+    checkpoint), ``init`` (the checkpoint it started from, if any).
     `InputError` when it is not a readable checkpoint.
     """
     return describe_checkpoint(read_checkpoint(resolve_checkpoint(path)))
