@@ -88,7 +88,7 @@ def test_training_steps_move_the_refinement_and_reports_name_it(tmp_path):
     run = train("bpnet", "shapes", _cfg("metric_dgcnn", **{"registration.train.lr": 0.05}), tmp_path / "run",
                 seed=0, progress=False, meshes=_meshes())
     _, model, ck = _val_output(run)
-    assert ck["net_config"]["learned"] == "metric_dgcnn" and float(model.gain) != 0.0
+    assert ck["net_config"]["learned"] == "metric_dgcnn" and float(model.gain.detach()) != 0.0
     untrained = models.init_weights(bpnet.build(ck["net_config"]), 0).eval()
     assert any(not torch.equal(v, untrained.state_dict()[k]) for k, v in model.state_dict().items()
                if not k.startswith("metric.") and "running" not in k and "num_batches" not in k)
