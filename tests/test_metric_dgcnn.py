@@ -92,6 +92,12 @@ def test_training_steps_move_the_refinement_and_reports_name_it(tmp_path):
     untrained = models.init_weights(bpnet.build(ck["net_config"]), 0).eval()
     assert any(not torch.equal(v, untrained.state_dict()[k]) for k, v in model.state_dict().items()
                if not k.startswith("metric.") and "running" not in k and "num_batches" not in k)
+    # the registrar behind `evaluate --method bpnet:RUN` takes the run (dense features, any point counts)
+    import numpy as np
+
+    pts = np.asarray(trimesh.sample.sample_surface(trimesh.creation.torus(1.0, 0.4), 400, seed=1)[0])
+    res = models.load_model(run, device="cpu").register(pts, pts[:250] + [0.0, 0.0, 0.3])
+    assert res.pose.shape == (4, 4) and np.isfinite(res.pose).all()
     d = describe_run(run)
     assert d["name"] == "FPFH-metric+BPNet" and d["learned"] == "metric_dgcnn" and d["preset"] == "smoke"
     m = json.loads((run / "metrics.json").read_text())

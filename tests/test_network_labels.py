@@ -100,6 +100,7 @@ def test_labels_come_from_the_checkpoint_not_the_evaluating_preset(metric_pipeli
     assert s[spec]["network"]["parameters"] == d["parameters"] and "network" not in s["icp"]
     assert s[spec]["provenance"]["code_version"] == aio.code_version()
     assert s[spec]["provenance"]["preset"] == "smoke" and s[spec]["provenance"]["fitness"] == "target"
+    assert s[spec]["provenance"]["fitness_label"] == fitness_label("target")
     meta = json.loads((rep / "report.json").read_text())
     assert meta["networks"][spec]["learned"] == "fpfh_metric" and list(meta["networks"]) == [spec]
     assert "| bpnet-searched (FPFH-metric) |" in (rep / "table.md").read_text()

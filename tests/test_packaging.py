@@ -89,6 +89,7 @@ def test_installed_wheel_runs_outside_the_checkout(installed):
           "--set", "fitness.iterations=2", "--out", "trial.json"], cwd=work, env=env)
     trial = json.loads((work / "trial.json").read_text())
     assert trial["fitness"] > 0 and trial["provenance"]["autosynth_version"] == version
+    assert trial["provenance"]["code_version"] == version  # no git checkout around an installed copy
     # outside a checkout the preset's default target (shared data) is missing: say what to pass
     r = subprocess.run([str(exe), "fitness", "--preset", "smoke", "--labels", LABELS, "--out", "t2.json"],
                        cwd=work, env=env, capture_output=True, text=True, timeout=300)

@@ -38,7 +38,7 @@ from ..bop import BopDataset, GroundTruth, Instance
 from ..device import available_cores, set_threads
 from ..errors import InputError
 from ..io import check_writable, provenance
-from ..labels import fitness_score
+from ..labels import fitness_label, fitness_score
 from ..registration.base import available_methods
 from ..registration.learned.describe import describe_spec
 from ..runfolder import owned_folder
@@ -116,7 +116,8 @@ def _evaluate(methods, bop_root, dataset, split, out, max_instances, config, see
         t_score = time.perf_counter() - t0
     prov = provenance(methods=list(methods), labels=labels, seed=seed, eval_config=ecfg,
                       bop_root=str(bop_root), dataset=dataset, split=split, max_instances=limit or None,
-                      preset=(config or {}).get("preset"), fitness=fitness_score(config) if config else None)
+                      preset=(config or {}).get("preset"), fitness=fitness_score(config) if config else None,
+                      fitness_label=fitness_label(fitness_score(config)) if config else None)
     result = {spec: {**summary[lab], "label": lab, "skipped": len(skipped[lab]), "dataset": dataset, "split": split,
                      **({"network": networks[spec]} if networks.get(spec) else {}), "provenance": prov}
               for spec, lab in zip(methods, labels)}
