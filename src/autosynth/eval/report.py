@@ -69,8 +69,9 @@ def _legend_outside(ax) -> None:
 def recall_plots(out: Path, curves: dict[str, dict], dataset: str, names: dict[str, str] | None = None) -> list[Path]:
     """Recall-vs-threshold plots of every method; returns the PNG paths.
 
-    The legend (one entry per method: `display_label`, the network of a learned one) sits outside the axes, to their right (on
-    the last panel of the BOP recall figure), so no curve is drawn under it."""
+    The legend (one entry per method: `display_label`, naming the network of a learned one)
+    sits outside the axes, to their right (on the last panel of the BOP recall figure), so no
+    curve is drawn under it."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -24,7 +24,8 @@ starts at 0. The checkpoint must hold the same network with the same
 ``registration.NET`` config, with one exception: a BPNet ``learned: fpfh_metric``
 checkpoint starts a ``learned: metric_dgcnn`` run with its metric (`bpnet.metric_start`:
 the same config but for ``learned`` and the DGCNN's sizes), BPNet's network on top from
-the seed with its gain at 0, so the untrained run matches exactly as the metric did; its path and SHA-256 go into the provenance
+the seed with its gain at 0, so the untrained run matches exactly as the metric did
+(``init`` records ``part: metric``). The checkpoint's path and SHA-256 go into the provenance
 (``config.yaml``, ``metrics.json`` ``init``, the checkpoints' ``extra``). Training batch ``s`` holds pairs
 ``s*B ... s*B+B-1`` of the training stream (fresh poses every step), made by
 DataLoader workers; the stream is a pure function of ``(seed, index)``, so a resumed
