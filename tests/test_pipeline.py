@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -138,6 +139,40 @@ def test_pipeline_smoke_then_cached(reference, capsys):
     assert run_main("pipeline", *SMOKE, "--out", str(run), "--resume", "--set", "seed=5") == 2
     assert "seed" in capsys.readouterr().err
     assert _files(run) == after, "a refused run touched the folder"
+
+
+def test_pipeline_report_names_networks_fitness_preset_and_code_version(reference):
+    """report.md's header and the evaluation files say which network made each learned row (from
+    its checkpoint), the fitness definition, the preset and the code version; IDAM rows carry
+    their caveat with the paper's numbers (issue 41)."""
+    from autosynth.io import code_version
+    from autosynth.labels import fitness_label, idam_caveat
+    from autosynth.registration.learned.describe import describe_run
+
+    run, _, _ = reference
+    report = (run / "report.md").read_text()
+    head = report.split("## Searched policy")[0]
+    assert "- Preset: `smoke`" in head and f"- Fitness: {fitness_label('target')}" in head
+    commit = code_version().split("+")[0]  # "+dirty" may differ from the run's (a file edited since)
+    assert re.search(rf"- Code version: `{re.escape(commit)}(\+dirty)?`", head), head
+    for net, name in (("bpnet", "BPNet"), ("idam", "IDAM")):  # smoke trains BPNet's own network, IDAM on GNN
+        d = describe_run(run / "models" / f"{net}-searched")
+        assert d["name"] == name and d["preset"] == "smoke" and d["fitness"] == "target"
+        assert d["code_version"].split("+")[0] == commit
+        assert (f"| `models/{net}-searched` | {name} | {d['path']} | {d['parameters']:,} | {d['steps']} | `smoke` | "
+                f"`target` | `{d['code_version']}` |") in head
+    for ds in ("lmo", "tudl"):
+        section = report.split(f"## Registration on `{ds}`")[1].split("## ")[0]
+        assert "| IDAM-AutoSynth |" in section and f"Note on IDAM-AutoSynth: {idam_caveat(ds)}" in section
+        summary = json.loads((run / "eval" / ds / "summary.json").read_text())
+        nets = {m["label"]: m["network"]["name"] for m in summary.values() if "network" in m}
+        assert nets == {"bpnet-searched": "BPNet", "idam-searched": "IDAM"}
+        meta = json.loads((run / "eval" / ds / "report.json").read_text())
+        assert meta["provenance"]["code_version"].split("+")[0] == commit and meta["provenance"]["preset"] == "smoke"
+        assert sorted(n["name"] for n in meta["networks"].values()) == ["BPNet", "IDAM"]
+        table = (run / "eval" / ds / "table.md").read_text()
+        assert "| bpnet-searched (BPNet) |" in table and idam_caveat(ds) in table
+    assert "R@5deg 0.40, AR 0.474 on TUD-L, Table 1" in report and "R@5deg 0.14, AR 0.303 on LM-O, Table 3" in report
 
 
 def _kill_when(cmd, ready, what: str, timeout: float = 600):
