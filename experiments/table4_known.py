@@ -56,6 +56,32 @@ def set_bootstrap(x, y, n: int, seed: int) -> tuple[float, list[float], int]:
     return float(spearman(x, y)), ci, int(len(rhos))
 
 
+def pool(docs: list[dict]) -> dict:
+    """One accuracy document from several (`table4_fitness.py` results): their sets side by
+    side; the same preset and datasets required, a set name may appear once."""
+    out = {"preset": docs[0]["preset"], "policies": {}, "fitness": {}, "datasets": {}}
+    for d in docs:
+        if d["preset"] != out["preset"]:
+            raise SystemExit(f"--accuracy files of two presets ({out['preset']}, {d['preset']})")
+        clash = set(d["policies"]) & set(out["policies"])
+        if clash:
+            raise SystemExit(f"--accuracy files share set names {sorted(clash)}")
+        out["policies"].update(d["policies"])
+        for v, f in (d.get("fitness") or {}).items():
+            out["fitness"].setdefault(v, {}).update(f)
+        for ds, dsv in d["datasets"].items():
+            for metric, mv in dsv["metrics"].items():
+                out["datasets"].setdefault(ds, {"metrics": {}})["metrics"].setdefault(metric, {"accuracy": {}})[
+                    "accuracy"].update(mv["accuracy"])
+    if len(docs) > 1:
+        names = set(out["policies"])
+        out["fitness"] = {v: f for v, f in out["fitness"].items() if set(f) == names}  # only definitions every file has
+        for ds, dsv in list(out["datasets"].items()):
+            if any(set(mv["accuracy"]) != names for mv in dsv["metrics"].values()):
+                raise SystemExit(f"dataset {ds}: not every --accuracy file measured it")
+    return out
+
+
 def values(recs: dict, variant: str, names: list[str], seeds: int) -> dict[str, float] | None:
     """Each set's fitness under ``variant`` (mean over the fitness seeds), None if not measured."""
     base, field, at = variant, "fitness", None
@@ -80,7 +106,8 @@ def values(recs: dict, variant: str, names: list[str], seeds: int) -> dict[str, 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--accuracy", required=True, type=Path, help="a results JSON written by table4_fitness.py")
+    ap.add_argument("--accuracy", required=True, type=Path, action="append",
+                    help="a results JSON written by table4_fitness.py (repeat to pool the sets of several)")
     ap.add_argument("--variant", action="append", choices=sorted(VARIANTS), help="trials to run (default: all)")
     ap.add_argument("--fitness-seeds", type=int, default=2)
     ap.add_argument("--workers", type=int, default=2)
@@ -88,7 +115,7 @@ def main(argv=None) -> None:
     ap.add_argument("--draws", type=int, default=4000)
     ap.add_argument("--key", default="table4_known")
     args = ap.parse_args(argv)
-    acc_doc = json.loads(args.accuracy.read_text())
+    acc_doc = pool([json.loads(p.read_text()) for p in args.accuracy])
     pols, preset = acc_doc["policies"], acc_doc["preset"]
     names = list(pols)
     variants = args.variant or list(VARIANTS)
@@ -128,7 +155,7 @@ def main(argv=None) -> None:
             per = [values({(k[0], k[1], 0): r for k, r in recs.items() if k[2] == s}, d, names, 1) for s in (0, 1)]
             if None not in per:  # a definition read from the accuracy file has no trials here
                 agreement[d] = float(spearman([per[0][n] for n in names], [per[1][n] for n in names]))
-    res = {"machine": m, "preset": preset, "accuracy_from": str(args.accuracy), "policies": pols,
+    res = {"machine": m, "preset": preset, "accuracy_from": [str(p) for p in args.accuracy], "policies": pols,
            "variants": {v: VARIANTS[v] for v in variants}, "derived": {k: list(v) for k, v in DERIVED.items()},
            "fitness_seeds": args.fitness_seeds, "fitness": fitness, "seconds_per_trial": seconds,
            "seed_agreement": agreement,
@@ -162,7 +189,7 @@ def main(argv=None) -> None:
              f"Measured on {machine_line(m)}; {describe(limit_start)} at the start, "
              f"{describe(res['machine_limit']['end'])} at the end (trials cached from earlier runs keep their own "
              "seconds). Command:", "", "```", cmd, "```", "",
-             f"Accuracy: `{args.accuracy}` (`cpu` preset networks, mean over their training seeds). Fitness: mean "
+             f"Accuracy: {', '.join(f'`{p}`' for p in args.accuracy)} (`cpu` preset networks, mean over their training seeds). Fitness: mean "
              f"of {args.fitness_seeds} trials (seeds 0-{args.fitness_seeds - 1}); "
              + "; ".join(f"`{v}`: " + " ".join(VARIANTS[v]) for v in variants)
              + "; `holdout` = the held-out Chamfer alone from the `relative` trials (target-free control); "

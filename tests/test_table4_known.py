@@ -59,3 +59,18 @@ def test_table4_known_reads_accuracy_and_derives_the_control_and_the_budgets(tmp
 def test_set_bootstrap_drops_draws_without_a_rank_order():
     rho, ci, kept = t4k.set_bootstrap([1.0, 2.0, 3.0], [3.0, 2.0, 1.0], n=300, seed=0)
     assert rho == pytest.approx(-1.0) and ci == [pytest.approx(-1.0), pytest.approx(-1.0)] and 0 < kept < 300
+
+
+def test_accuracy_files_pool_their_sets_and_refuse_clashes():
+    a = {"preset": "cpu", "policies": {"a": "1,1,1,1,1,1,1,1,1,1,1"}, "fitness": {"target": {"a": 1.0}, "x": {"a": 2.0}},
+         "datasets": {"lmo": {"metrics": {"AR": {"accuracy": {"a": 0.5}}}}}}
+    b = {"preset": "cpu", "policies": {"b": "2,2,2,2,2,2,2,2,2,2,2"}, "fitness": {"target": {"b": 3.0}},
+         "datasets": {"lmo": {"metrics": {"AR": {"accuracy": {"b": 0.7}}}}}}
+    p = t4k.pool([a, b])
+    assert p["policies"] == {**a["policies"], **b["policies"]}
+    assert p["fitness"] == {"target": {"a": 1.0, "b": 3.0}}  # "x" is not measured on b's set
+    assert p["datasets"]["lmo"]["metrics"]["AR"]["accuracy"] == {"a": 0.5, "b": 0.7}
+    with pytest.raises(SystemExit, match="share set names"):
+        t4k.pool([a, a])
+    with pytest.raises(SystemExit, match="two presets"):
+        t4k.pool([a, {**b, "preset": "quick"}])
