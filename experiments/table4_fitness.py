@@ -84,6 +84,28 @@ def _trial(job: tuple[str, str, list[str], int, str]) -> dict:
     return rec
 
 
+def fitness_trials(fit_dir: Path, preset: str, pols: dict[str, str], variants: list[str], seeds: int,
+                   workers: int) -> dict[tuple[str, str, int], dict]:
+    """``{(variant, set, seed): trial record}``: each read from its cache file in ``fit_dir``
+    or run (``workers`` side by side) and cached there."""
+    fit_dir.mkdir(parents=True, exist_ok=True)
+    jobs, recs = [], {}
+    for v in variants:
+        for name, labels in pols.items():
+            for s in range(seeds):
+                path = fit_dir / f"{preset}-{v}-{labels.replace(',', '')}-s{s}.json"
+                if path.is_file():
+                    recs[(v, name, s)] = json.loads(path.read_text())
+                else:
+                    jobs.append(((v, name, s), (preset, labels, ALL_VARIANTS[v], s, str(path))))
+    if jobs:
+        with ProcessPoolExecutor(max(1, workers)) as ex:
+            for (key, _), rec in zip(jobs, ex.map(_trial, [j for _, j in jobs])):
+                recs[key] = rec
+                print(f"fitness {key[0]} {key[1]} seed {key[2]}: {rec['fitness']:.4f} ({rec['seconds']:.0f} s)", flush=True)
+    return recs
+
+
 def _rows(rep: Path, label: str) -> dict[tuple, dict]:
     """The instances of method ``label`` in an evaluation report (`ladder._rows`), refused when absent."""
     rows = ladder_rows(rep).get(label)
@@ -127,22 +149,7 @@ def main(argv=None) -> None:
     variants = args.variant or list(VARIANTS)
     m = machine()
     t0 = time.perf_counter()
-    fit_dir = args.out / "fitness"
-    fit_dir.mkdir(parents=True, exist_ok=True)
-    jobs, recs = [], {}
-    for v in variants:
-        for name, labels in pols.items():
-            for s in range(args.fitness_seeds):
-                path = fit_dir / f"{args.preset}-{v}-{labels.replace(',', '')}-s{s}.json"
-                if path.is_file():
-                    recs[(v, name, s)] = json.loads(path.read_text())
-                else:
-                    jobs.append(((v, name, s), (args.preset, labels, ALL_VARIANTS[v], s, str(path))))
-    if jobs:
-        with ProcessPoolExecutor(max(1, args.workers)) as ex:
-            for (key, _), rec in zip(jobs, ex.map(_trial, [j for _, j in jobs])):
-                recs[key] = rec
-                print(f"fitness {key[0]} {key[1]} seed {key[2]}: {rec['fitness']:.4f} ({rec['seconds']:.0f} s)", flush=True)
+    recs = fitness_trials(args.out / "fitness", args.preset, pols, variants, args.fitness_seeds, args.workers)
     fitness = {v: {n: float(np.mean([recs[(v, n, s)]["fitness"] for s in range(args.fitness_seeds)])) for n in pols}
                for v in variants}
     labels_of = {str(p): method_label(f"bpnet:{p}") for ps in runs.values() for p in ps}

@@ -24,7 +24,6 @@ import argparse
 import json
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from _common import machine, machine_line, md_table, save_json, spearman, spearman_permutation_p, write_section  # noqa: E402
 from machine_limit import describe, matmul_reference  # noqa: E402
 from table4_fitness import ALL_VARIANTS as VARIANTS
-from table4_fitness import DERIVED, REGISTRATION_AT, _trial  # noqa: E402
+from table4_fitness import DERIVED, REGISTRATION_AT, fitness_trials  # noqa: E402
 
 METRICS = ("R@10deg", "AR")
 
@@ -122,22 +121,7 @@ def main(argv=None) -> None:
     m = machine()
     limit_start = matmul_reference()
     t0 = time.perf_counter()
-    fit_dir = args.out / "fitness"
-    fit_dir.mkdir(parents=True, exist_ok=True)
-    jobs, recs = [], {}
-    for v in variants:
-        for name, labels in pols.items():
-            for s in range(args.fitness_seeds):
-                path = fit_dir / f"{preset}-{v}-{labels.replace(',', '')}-s{s}.json"
-                if path.is_file():
-                    recs[(v, name, s)] = json.loads(path.read_text())
-                else:
-                    jobs.append(((v, name, s), (preset, labels, VARIANTS[v], s, str(path))))
-    if jobs:
-        with ProcessPoolExecutor(max(1, args.workers)) as ex:
-            for (key, _), rec in zip(jobs, ex.map(_trial, [j for _, j in jobs])):
-                recs[key] = rec
-                print(f"fitness {key[0]} {key[1]} seed {key[2]}: {rec['fitness']:.4f} ({rec['seconds']:.0f} s)", flush=True)
+    recs = fitness_trials(args.out / "fitness", preset, pols, variants, args.fitness_seeds, args.workers)
     defs = [*variants, *[d for d, (b, _) in DERIVED.items() if b in variants],
             *[f"registration@{t}" for t in REGISTRATION_AT if "registration" in variants]]
     fitness = {d: values(recs, d, names, args.fitness_seeds) for d in defs}

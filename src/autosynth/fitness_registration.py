@@ -85,7 +85,7 @@ class RegistrationTrialConfig:
     union: str
 
     def tail_points(self, t: int) -> list[int]:
-        from .fitness import tail_points
+        from .trial_settings import tail_points
 
         return tail_points(t, self.tail, self.tail_every)
 
@@ -116,10 +116,10 @@ def registration_options(fit: Mapping[str, Any]) -> dict[str, Any]:
 
 def registration_trial_config(config: Mapping[str, Any], seed: int, target=None) -> RegistrationTrialConfig:
     """The settings of a registration trial with ``seed`` under ``config``, checked."""
-    from .fitness import _fitness_options, _pos_int, _schedule_options, _section, _stream_seed
     from .registration.learned import models
     from .registration.learned.train import train_config
     from .registration.pairs.make import PairConfig
+    from .trial_settings import _fitness_options, _pos_int, _schedule_options, _section, _stream_seed
 
     fit = _section(config, "fitness")
     syn = _section(config, "synth")
@@ -217,7 +217,7 @@ def run_registration_trial(pol: Policy, target, config: Mapping[str, Any], seed:
     after training and for the untrained network."""
     import torch
 
-    from .fitness import _torch_settings, trial_threads
+    from .trial_settings import _torch_settings, trial_threads
 
     t_start = time.perf_counter() if t_start is None else t_start
     tc = registration_trial_config(config, seed, target)
@@ -308,11 +308,11 @@ class _RegistrationRun:
         """The target's views, D_syn's meshes, the network (fresh or from ``resume``)."""
         import torch
 
-        from .fitness import load_checkpoint
         from .registration.learned import models
         from .registration.pairs.datasets import PairDataset
         from .registration.pairs.meshes import normalise_mesh
         from .synth import generate_meshes
+        from .trial_settings import load_checkpoint
 
         tc = self.tc
         t0 = time.perf_counter()
@@ -420,7 +420,7 @@ class _RegistrationRun:
 
     def _save(self, path, step: int) -> None:
         from .checkpoint_io import write_checkpoint
-        from .fitness import CHECKPOINT_FORMAT
+        from .trial_settings import CHECKPOINT_FORMAT
 
         write_checkpoint(path, {"format": CHECKPOINT_FORMAT, "key": self.key, "iteration": int(step),
                                 "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),

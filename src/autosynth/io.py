@@ -42,14 +42,20 @@ def check_writable(path: str | os.PathLike, probe: bool = True) -> Path:
         raise InputError("output path is a folder, expected a file", p)
     if probe:
         remove_stale_temps(p)
-        try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.probe-", dir=parent)
-        except OSError as e:
-            raise InputError(f"cannot write in output folder {parent}: {e.strerror}", p) from None
-        os.close(fd)
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
+        _probe(parent, f".{p.name}.probe-", f"output folder {parent}", p)
     return p
+
+
+def _probe(folder: Path, prefix: str, what: str, path: Path) -> None:
+    """Create and remove a file in ``folder``: `InputError` naming ``path`` when that fails
+    (permission bits say nothing for root or ``/proc``)."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=prefix, dir=folder)
+    except OSError as e:
+        raise InputError(f"cannot write in {what}: {e.strerror}", path) from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(tmp)
 
 
 def check_folder_writable(folder: str | os.PathLike, option: str = "--out") -> Path:
@@ -64,13 +70,7 @@ def check_folder_writable(folder: str | os.PathLike, option: str = "--out") -> P
         base = base.parent
     if not base.is_dir():
         raise InputError(f"cannot create {option} folder: {base} is a file", f)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=".autosynth-probe-", dir=base)
-    except OSError as e:
-        raise InputError(f"cannot write in {base}: {e.strerror}", f) from None
-    os.close(fd)
-    with contextlib.suppress(OSError):
-        os.unlink(tmp)
+    _probe(base, ".autosynth-probe-", str(base), f)
     return f
 
 
