@@ -166,3 +166,18 @@ def test_no_preset_ranks_by_the_target_free_control():
         cfg = load_preset(name, [])
         assert fitness_score(cfg) != "holdout", name
         assert set(cfg["fitness"]["registration"]) == {"net", "views", "max_error_deg", "workers"}
+
+
+@pytest.mark.parametrize("sets, match", [
+    (["fitness.score=relative"], "holdout"),
+    (["fitness.score=registration", "fitness.registration.views=0"], "views"),
+])
+def test_a_search_refuses_fitness_settings_no_trial_could_run_before_its_first_trial(tmp_path, sets, match):
+    from autosynth.search.driver import prepare_config
+
+    cfg = load_preset("smoke", sets)
+    with pytest.raises(InputError, match=match):
+        prepare_config(cfg, target=str(BUNNY_SMALL))
+    r = run_cli("search", "--target", str(BUNNY_SMALL), "--preset", "smoke", "--out", str(tmp_path / "s"),
+                *[x for kv in sets for x in ("--set", kv)])
+    assert r.returncode == 2 and match in r.stderr and not (tmp_path / "s" / "journal.jsonl").exists()

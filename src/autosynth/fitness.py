@@ -700,6 +700,19 @@ def run_trial(policy, target, config: Mapping[str, Any], seed: int,
     return _trial_record(pol, tc, config, seed, device, threads, t_start, run)
 
 
+def check_config(config: Mapping[str, Any]) -> None:
+    """Refuse (`InputError`) fitness settings no trial could run, before a search starts its
+    first trial: otherwise each trial would fail alone and the search end without a policy."""
+    placeholder = "(the search's target)"  # the target file is checked by the search itself
+    if fitness_score(config) == "registration":
+        from .fitness_registration import registration_trial_config  # lazy: loads the registration networks
+
+        registration_trial_config(config, 0, placeholder)
+    else:
+        trial_config(config, 0, placeholder)
+        fit_repeats(config)
+
+
 def fitness_unit(config: Mapping[str, Any]) -> str:
     """What a fitness value under ``config`` measures (``fitness.score``), for tables and
     messages: D_tgt's Chamfer x 10^3, or its ratio to the held-out shapes' Chamfer."""

@@ -140,6 +140,10 @@ def prepare_config(config: dict[str, Any], target: str | os.PathLike | None = No
     if tpath is not None:
         require_data_path(tpath, "target object", "--target MESH")
     fn = resolve_fitness(s["fitness"])
+    if s["fitness"] == DEFAULT_FITNESS:  # the built-in fitness: its settings checked once, up front
+        from ..fitness import check_config
+
+        check_config(cfg)
     if s.get("rungs") and not _accepts_options(fn):
         raise InputError(f"search.rungs needs a fitness function that accepts checkpoint= and resume= "
                          f"keyword arguments; {s['fitness']} does not")
