@@ -128,6 +128,8 @@ def main(argv=None) -> None:
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--draws", type=int, default=4000)
     ap.add_argument("--key", default="table4_fitness", help="docs/results.md section and results JSON name")
+    ap.add_argument("--title", default="Table 4 with the relative fitness: surrogate value vs registration accuracy",
+                    help="the docs/results.md section's heading")
     ap.add_argument("--command", default=None, help="the command line to quote in the docs (default: this one)")
     args = ap.parse_args(argv)
     from autosynth.eval.estimates import method_label
@@ -194,7 +196,7 @@ def main(argv=None) -> None:
     cmd = args.command or "python experiments/table4_fitness.py " + " ".join(argv if argv is not None else sys.argv[1:])
     head = ["training set", "policy", *[f"fitness: {v}" for v in variants],
             *[f"{ds} {mt} (seeds)" for ds in args.datasets for mt in METRICS]]
-    lines = ["## Table 4 with the relative fitness: surrogate value vs registration accuracy", "",
+    lines = [f"## {args.title}", "",
              f"Measured on {machine_line(m)}. Command:", "", "```", cmd, "```", "",
              f"{len(names)} training sets (policies) at the `{args.preset}` preset; fitness: the mean of "
              f"{args.fitness_seeds} trials (seeds 0-{args.fitness_seeds - 1}) of each definition "
