@@ -55,6 +55,23 @@ def set_bootstrap(x, y, n: int, seed: int) -> tuple[float, list[float], int]:
     return float(spearman(x, y)), ci, int(len(rhos))
 
 
+def permutation_p(x, y, draws: int = 20000, seed: int = 0) -> float:
+    """One-sided permutation p of a negative Spearman rho: exact over every ordering for up
+    to 9 sets (`_common.spearman_permutation_p`), else from ``draws`` seeded random orderings,
+    (count + 1) / (draws + 1)."""
+    if len(x) <= 9:
+        return spearman_permutation_p(x, y)
+    from scipy.stats import rankdata
+
+    rx, ry = rankdata(x), rankdata(y)
+    rx = (rx - rx.mean()) / np.linalg.norm(rx - rx.mean())
+    ry = ry - ry.mean()
+    rng = np.random.default_rng(seed)
+    perms = np.stack([rng.permutation(ry) for _ in range(draws)])
+    rhos = perms @ rx / np.linalg.norm(ry)
+    return float((np.sum(rhos <= spearman(x, y) + 1e-12) + 1) / (draws + 1))
+
+
 def pool(docs: list[dict]) -> dict:
     """One accuracy document from several (`table4_fitness.py` results): their sets side by
     side; the same preset and datasets required, a set name may appear once."""
@@ -161,7 +178,7 @@ def main(argv=None) -> None:
             for d in defs:
                 x, y = [fitness[d][n] for n in names], [acc[n] for n in names]
                 rho, ci, kept = set_bootstrap(x, y, args.draws, seed=0)
-                p = spearman_permutation_p(x, y)
+                p = permutation_p(x, y)
                 res["datasets"][ds][metric][d] = {"rho": rho, "ci": ci, "draws": kept, "p_permutation": p}
                 rho_rows.append([d, ds, metric, f"{rho:+.2f} [{ci[0]:+.2f}, {ci[1]:+.2f}]", f"{p:.3f}"])
     res["seconds"] = time.perf_counter() - t0
@@ -181,7 +198,8 @@ def main(argv=None) -> None:
              "accuracy file (its trials of that day).", "",
              md_table(head, [table[n] for n in names]), "",
              "Spearman correlation over the sets (lower fitness should mean better registration: rho < 0); interval: "
-             "the sets resampled with replacement; p(order): the exact permutation test, one-sided (rho <= observed).",
+             "the sets resampled with replacement; p(order): the permutation test, one-sided (rho <= observed; exact up "
+             "to 9 sets, else 20,000 seeded orderings).",
              "", md_table(["fitness", "dataset", "metric", "Spearman rho [95% interval over sets]", "p (order)"], rho_rows),
              "", "Seed-to-seed agreement over the sets (Spearman of fitness seed 0 with seed 1) and seconds per trial "
              "(one thread, two trials side by side):", "",
