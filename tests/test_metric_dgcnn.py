@@ -140,3 +140,18 @@ def _metric_val(metric_run, run):
 
     spec, model, _ = models.load_network(metric_run)
     return evaluate_pairs(spec, model, read_pairs(run / "val_pairs.h5"))[0]
+
+
+def test_a_fine_tuning_run_keeps_its_start_when_no_step_validates_better(tmp_path, metric_run):
+    """With --init, step 0 holds trained weights and is a checkpoint candidate: at a zero
+    learning rate every step validates alike, so best.pt is the start (the metric itself); a
+    run from seeded weights still never keeps its untrained step 0."""
+    run = train("bpnet", "shapes", _cfg("metric_dgcnn", iterations=2, **{"registration.train.lr": 0.0,
+                                                                          "registration.train.val_every": 1}),
+                tmp_path / "keep", seed=4, progress=False, meshes=_meshes(), init=metric_run)
+    m = json.loads((run / "metrics.json").read_text())
+    assert [h["step"] for h in m["history"]] == [0, 1, 2] and m["best"]["step"] == 0
+    fresh = train("bpnet", "shapes", _cfg("metric_dgcnn", iterations=2, **{"registration.train.lr": 0.0,
+                                                                            "registration.train.val_every": 1}),
+                  tmp_path / "fresh", seed=4, progress=False, meshes=_meshes())
+    assert json.loads((fresh / "metrics.json").read_text())["best"]["step"] == 1

@@ -3,7 +3,8 @@
 ``train(net, data, config, out, seed)`` makes a *run folder*:
 
 * ``best.pt`` (best validation mAP at 10 deg, ties broken by the lower median rotation
-  error) and ``last.pt`` (model, optimizer, step: what ``resume`` continues from);
+  error; after step 0 only, unless ``init`` gave step 0 trained weights: a fine-tuning run keeps
+  its start when nothing validates better) and ``last.pt`` (model, optimizer, step: what ``resume`` continues from);
 * ``log.csv`` (one row per logged step: step, loss, seconds, and validation metrics
   on validation steps) and ``metrics.json`` (summary, validation history including the
   untrained network at step 0, best, provenance);
@@ -546,7 +547,9 @@ class _Run:
             m |= {BOP_VAL + k: v for k, v in evaluate_pairs(self.spec, self.scored, self.scene_pairs, self.device)[0].items()}
         m["step"] = self.step
         self.history.append(m)
-        if self.step > 0 and _better(self.best, m, BOP_VAL if self.scene_pairs else ""):
+        # step 0 is a candidate only when it holds trained weights (--init): a fine-tuning run keeps
+        # its start when no step validates better, so refining a trained metric cannot lose on validation
+        if (self.step > 0 or self.init_info is not None) and _better(self.best, m, BOP_VAL if self.scene_pairs else ""):
             self.best = dict(m)
             self.save(self.out / models.BEST, with_opt=False)
         return m
