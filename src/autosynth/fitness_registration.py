@@ -394,29 +394,13 @@ class _RegistrationRun:
             self._save(checkpoint, tc.iterations)
 
     def _step(self, batch: dict, step: int) -> float:
-        """One optimizer step (the training loop's: `registration.learned.train._Run._train_step`)."""
-        import torch
+        """One optimizer step, the training loop's (`registration.learned.train.optimizer_step`);
+        nan for a skipped non-finite loss."""
+        from .registration.learned.train import optimizer_step
 
-        from .registration.learned import models
-
-        dev = self.device
-        src = batch["source"].to(device=dev, dtype=torch.float32)
-        tgt = batch["target"].to(device=dev, dtype=torch.float32)
-        pose = batch["pose"].to(device=dev, dtype=torch.float32)
-        n = models.normalise(src, tgt)
-        R = pose[:, :3, :3]
-        t_n = models.normalise_pose(R, pose[:, :3, 3], n)
-        gen = seeding.torch_generator(self.tc.stream, "fitness", "step", step)
-        extra = {}
-        if "source_features" in batch:
-            extra["features"] = (batch["source_features"].to(dev), batch["target_features"].to(dev))
-        value, _ = self.spec.loss(self.model, n.src, n.tgt, R, t_n, gen, **extra)
-        self.opt.zero_grad(set_to_none=True)
-        if not torch.isfinite(value):
-            return float("nan")  # skipped, as the training loop skips it
-        value.backward()
-        self.opt.step()
-        return float(value.detach())
+        loss = optimizer_step(self.spec, self.model, self.opt, batch, self.device,
+                              seeding.torch_generator(self.tc.stream, "fitness", "step", step))
+        return float("nan") if loss is None else loss
 
     def _save(self, path, step: int) -> None:
         from .checkpoint_io import write_checkpoint

@@ -201,6 +201,29 @@ def _batch_to_device(batch: dict, device: str):
     return src, tgt, pose
 
 
+def optimizer_step(spec, model, opt, batch: dict, device: str, generator) -> float | None:
+    """One training step of ``model`` on a collated batch of pairs: the loss in the
+    Match-Normalised frame (``generator``: the step's random draws), backward and ``opt``'s
+    step; the loss, or None when it is not finite (then nothing is updated). The training loop
+    and the registration fitness (`autosynth.fitness_registration`) step with it."""
+    import torch
+
+    src, tgt, pose = _batch_to_device(batch, device)
+    n = models.normalise(src, tgt)
+    R = pose[:, :3, :3]
+    t_n = models.normalise_pose(R, pose[:, :3, 3], n)
+    extra = {}
+    if "source_features" in batch:
+        extra["features"] = (batch["source_features"].to(device), batch["target_features"].to(device))
+    value, _ = spec.loss(model, n.src, n.tgt, R, t_n, generator, **extra)
+    opt.zero_grad(set_to_none=True)
+    if not torch.isfinite(value):
+        return None
+    value.backward()
+    opt.step()
+    return float(value.detach())
+
+
 def _worker_quiet_sigterm(_worker_id: int) -> None:
     """DataLoader worker init: SIGTERM ends a worker the way Ctrl-C does (torch's worker loop
     exits quietly on KeyboardInterrupt). A SIGTERM sent to the whole process group (``kill --
@@ -588,24 +611,12 @@ class _Run:
 
     def _train_step(self, batch: dict) -> None:
         """One optimizer step on ``batch`` (skipped, and counted, when the loss is not finite)."""
-        import torch
-
-        src, tgt, pose = _batch_to_device(batch, self.device)
-        n = models.normalise(src, tgt)
-        R = pose[:, :3, :3]
-        t_n = models.normalise_pose(R, pose[:, :3, 3], n)
-        gen = seeding.torch_generator(self.seed, "step", self.step)
-        extra = {}
-        if "source_features" in batch:
-            extra["features"] = (batch["source_features"].to(self.device), batch["target_features"].to(self.device))
-        value, stats = self.spec.loss(self.model, n.src, n.tgt, R, t_n, gen, **extra)
-        self.opt.zero_grad(set_to_none=True)
-        if torch.isfinite(value):
-            value.backward()
-            self.opt.step()
-            self.losses.append(float(value.detach()))
-        else:
+        loss = optimizer_step(self.spec, self.model, self.opt, batch, self.device,
+                              seeding.torch_generator(self.seed, "step", self.step))
+        if loss is None:
             self.skipped += 1
+        else:
+            self.losses.append(loss)
         self.step += 1
         if self.average is not None:
             self.average.update(self.step)
