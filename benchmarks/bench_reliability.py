@@ -174,7 +174,7 @@ def agreement(args, argv) -> int:
 
     from autosynth import reliability as rel
     from autosynth.config import load_preset
-    from autosynth.fitness import tail_points
+    from autosynth.fitness.settings import tail_points
 
     sets = ["threads=1", "device=cpu", *args.set]
     cfg = load_preset(args.preset, sets)

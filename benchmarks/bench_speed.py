@@ -17,7 +17,7 @@ change of load on the shared machine hits both forms alike; only one computes at
   two trees' loss, log-assignment and parameter gradients on the same weights and batch
   (float32 and float64).
 * Surrogate at the ``--surrogate-preset`` sizes (default ``quick``): seconds of
-  ``--iterations`` steps of `autosynth.fitness.train_surrogate` on the same D_syn, the
+  ``--iterations`` steps of `autosynth.fitness.training.train_surrogate` on the same D_syn, the
   largest difference of the trained weights, and with ``--trials`` > 0 whole quick
   trials (`run_trial`: D_syn, training, scoring) with their fitness, bitwise compared.
   ``--trial-set KEY=VALUE`` (repeatable) overrides this tree's trial config only, so that
@@ -168,7 +168,7 @@ def _serve(cmd: dict, state: dict) -> dict:
                      make=lambda: init_parameters(SurrogateAE(spec), seeding.torch_generator(0, "init")))
         return {"ok": True}
     if op == "surrogate_train":
-        from autosynth.fitness import train_surrogate
+        from autosynth.fitness.training import train_surrogate
 
         model = state["make"]()
         fit = state["cfg"]["fitness"]

@@ -44,7 +44,8 @@ import numpy as np
 import torch
 
 from autosynth.config import load_preset
-from autosynth.fitness import peak_rss_mb, run_trial
+from autosynth.device import peak_rss_mb
+from autosynth.fitness import run_trial
 from autosynth.io import provenance, relative_paths, write_json
 from autosynth.nn.chamfer import chamfer, chamfer_cdist, chamfer_naive
 from autosynth.nn.dgcnn import EdgeConv, knn, knn_naive, knn_public

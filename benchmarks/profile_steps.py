@@ -172,7 +172,7 @@ def profile_surrogate(preset: str, steps: int, top: int, lim: dict, threads: int
 
     from autosynth import seeding
     from autosynth.config import load_preset
-    from autosynth.fitness import evaluate_chamfer
+    from autosynth.fitness.training import evaluate_chamfer
     from autosynth.nn.chamfer import chamfer
     from autosynth.nn.flat_adam import FlatAdam
     from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec, init_parameters

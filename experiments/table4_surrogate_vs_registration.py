@@ -76,7 +76,7 @@ def surrogate_chamfer(kind: str, source: str, preset: str, seed: int, num_clouds
         pol = Policy.from_dict(json.loads(Path(source).read_text()))
         return float(run_trial(pol, None, cfg, seed)["fitness"])
 
-    from autosynth.fitness import SCALE, evaluate_chamfer, train_surrogate
+    from autosynth.fitness.training import SCALE, evaluate_chamfer, train_surrogate
     from autosynth.geometry.surface_sampling import sample_triangles
     from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec, init_parameters
     from autosynth.paths import resolve_data_path

@@ -11,7 +11,8 @@ from conftest import BUNNY, BUNNY_SMALL, run_cli, run_main
 
 from autosynth.config import load_preset
 from autosynth.errors import InputError
-from autosynth.fitness import run_trial, trial_threads
+from autosynth.fitness import run_trial
+from autosynth.fitness.settings import read_settings, surrogate_checkpoint_key, trial_threads
 from autosynth.target import clear_cache, make_target
 
 POLICY = "2,2,2,1,1,1,2,2,2,1,0"
@@ -157,13 +158,13 @@ def test_bad_sizes():
 # ----------------------------------------------------------------------------- threads
 def test_trial_threads(monkeypatch):
     monkeypatch.delenv("AUTOSYNTH_PARALLEL_TRIALS", raising=False)
-    assert trial_threads({"threads": 3}) == 3
-    assert trial_threads({"threads": 0}) >= 1
+    assert trial_threads(3) == 3
+    assert trial_threads(0) >= 1
     monkeypatch.setenv("AUTOSYNTH_PARALLEL_TRIALS", "1000")
-    assert trial_threads({"threads": 0}) == 1
-    assert trial_threads({"threads": 2}) == 2
+    assert trial_threads(0) == 1
+    assert trial_threads(2) == 2
     with pytest.raises(InputError):
-        trial_threads({"threads": -1})
+        trial_threads(-1)
 
 
 # ----------------------------------------------------------------------------- trials
@@ -193,7 +194,7 @@ def test_fitness_is_the_trained_surrogates_chamfer_on_d_tgt_of_the_policys_d_syn
     import torch
 
     from autosynth import seeding
-    from autosynth.fitness import SCALE, evaluate_chamfer
+    from autosynth.fitness.training import SCALE, evaluate_chamfer
     from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec
     from autosynth.policy import Policy
     from autosynth.synth import generate_points
@@ -255,7 +256,7 @@ def test_fitness_ranks_the_target_itself_above_unrelated_shapes(data_dir):
     from scipy.spatial.transform import Rotation
 
     from autosynth import seeding
-    from autosynth.fitness import SCALE, evaluate_chamfer, train_surrogate
+    from autosynth.fitness.training import SCALE, evaluate_chamfer, train_surrogate
     from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec, init_parameters
 
     cfg = _smoke()
@@ -414,7 +415,7 @@ def test_a_malicious_fitness_checkpoint_is_refused_without_running_its_code(tmp_
     format check; now the load refuses it (InputError naming the file) and nothing runs."""
     import torch
 
-    from autosynth.fitness import load_checkpoint
+    from autosynth.fitness.checkpoints import load_checkpoint
 
     marker = tmp_path / "pwned"
     bad = tmp_path / "3-r0.ckpt"
@@ -523,7 +524,7 @@ def test_tail_fitness_is_the_mean_of_the_last_scores_and_resumes(data_dir, tmp_p
 
 # ----------------------------------------------------------------------------- learning-rate schedule
 def test_cosine_rate_is_the_worked_formula_and_constant_leaves_the_optimiser_alone():
-    from autosynth.fitness import lr_rate
+    from autosynth.fitness.settings import lr_rate
 
     assert lr_rate("constant", 1e-3, 0.0, 100) is None
     rate = lr_rate("cosine", 2e-3, 0.1, 4)
@@ -551,7 +552,7 @@ def test_cosine_trial_steps_at_the_scheduled_rates_and_is_not_continued_to_anoth
     with monkeypatch.context() as m:
         m.setattr(FlatAdam, "step", spy)
         cos = run_trial(POLICY, None, _smoke(*sets), seed=4)
-    from autosynth.fitness import lr_rate
+    from autosynth.fitness.settings import lr_rate
 
     assert seen == pytest.approx([lr_rate("cosine", 0.004, 0.2, 6)(t) for t in range(1, 7)], rel=1e-12)
     assert seen[0] == 0.004 and seen[-1] < 0.004 * 0.3
@@ -579,13 +580,13 @@ def test_search_rungs_refuse_a_decaying_schedule():
 # ----------------------------------------------------------------------------- repeated trainings
 def test_repeated_trial_is_the_mean_of_independent_one_repeat_trials(data_dir, tmp_path):
     from autosynth import seeding
-    from autosynth.fitness import repeat_seeds
+    from autosynth.fitness.settings import repeat_seeds
 
     sets = ("fitness.iterations=6", "fitness.tail=2", "fitness.tail_every=2")
     one = run_trial(POLICY, None, _smoke(*sets), seed=3, score_at=[4])
     other = run_trial(POLICY, None, _smoke(*sets), seed=seeding.derive_int(3, "repeat", 1), score_at=[4])
     two = run_trial(POLICY, None, _smoke(*sets, "fitness.repeats=2"), seed=3, score_at=[4])
-    assert repeat_seeds(_smoke(), 3, 2) == [(3, 0), (seeding.derive_int(3, "repeat", 1), 0)]
+    assert repeat_seeds(read_settings(_smoke("fitness.repeats=2")), 3) == [(3, 0), (seeding.derive_int(3, "repeat", 1), 0)]
     assert two["fitness"] == (one["fitness"] + other["fitness"]) / 2 and one["fitness"] != other["fitness"]
     assert two["fitness_at"] == {t: (one["fitness_at"][t] + other["fitness_at"][t]) / 2 for t in ("4", "6")}
     assert [r["fitness"] for r in two["repeats"]] == [one["fitness"], other["fitness"]]
@@ -614,8 +615,10 @@ def test_search_rungs_refuse_repeated_trainings():
 def test_new_fitness_options_at_their_defaults_keep_the_checkpoint_key_of_earlier_versions():
     import copy
 
-    from autosynth.fitness import _checkpoint_key
     from autosynth.policy import Policy
+
+    def _checkpoint_key(pol, seed, config):
+        return surrogate_checkpoint_key(pol, seed, read_settings(config))
 
     pol = Policy.from_labels(POLICY)
     cfg = load_preset("smoke")
@@ -633,14 +636,14 @@ def test_new_fitness_options_at_their_defaults_keep_the_checkpoint_key_of_earlie
 def test_a_checkpoint_of_another_training_arithmetic_is_not_continued(monkeypatch):
     """The key holds `ARITHMETIC`: checkpoints written before the fused kernels (other
     roundings) no longer match, so such a trial trains again rather than continuing."""
-    from autosynth import fitness
+    from autosynth.fitness import settings
     from autosynth.policy import Policy
 
     pol = Policy.from_labels(POLICY)
-    cfg = load_preset("smoke")
-    now = fitness._checkpoint_key(pol, 1, cfg)
-    monkeypatch.setattr(fitness, "ARITHMETIC", fitness.ARITHMETIC - 1)
-    assert fitness._checkpoint_key(pol, 1, cfg) != now
+    s = read_settings(load_preset("smoke"))
+    now = settings.surrogate_checkpoint_key(pol, 1, s)
+    monkeypatch.setattr(settings, "ARITHMETIC", settings.ARITHMETIC - 1)
+    assert settings.surrogate_checkpoint_key(pol, 1, s) != now
 
 
 def test_held_out_shapes_leave_the_trial_unchanged_and_the_relative_score_is_their_ratio(data_dir, tmp_path):
@@ -651,7 +654,7 @@ def test_held_out_shapes_leave_the_trial_unchanged_and_the_relative_score_is_the
     import torch
 
     from autosynth import seeding
-    from autosynth.fitness import SCALE, _checkpoint_key, evaluate_chamfer
+    from autosynth.fitness.training import SCALE, evaluate_chamfer
     from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec
     from autosynth.policy import Policy
     from autosynth.synth import generate_points
@@ -679,6 +682,9 @@ def test_held_out_shapes_leave_the_trial_unchanged_and_the_relative_score_is_the
     assert float(evaluate_chamfer(model, shapes).mean() * SCALE) == pytest.approx(rel["holdout_at"]["6"], rel=1e-6)
     # the options at their defaults keep earlier checkpoints' key; set, they make their own
     pol = Policy.from_labels(POLICY)
+    def _checkpoint_key(pol, seed, config):
+        return surrogate_checkpoint_key(pol, seed, read_settings(config))
+
     keys = {_checkpoint_key(pol, 3, _smoke(*s)) for s in (sets, (*sets, "fitness.holdout=0", "fitness.score=target"))}
     assert len(keys) == 1
     assert _checkpoint_key(pol, 3, cfg) not in keys

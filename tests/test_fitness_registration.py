@@ -24,7 +24,7 @@ def _reg(*sets):
 def test_view_score_worked_by_hand():
     """mean of min(error, theta) / theta: errors 0, 15, 30, 90 deg at theta 30 give
     (0 + 0.5 + 1 + 1) / 4 = 0.625; at theta 90: (0 + 1/6 + 1/3 + 1) / 4 = 0.375."""
-    from autosynth.fitness_registration import view_score
+    from autosynth.fitness.registration import view_score
 
     assert view_score(np.array([0.0, 15.0, 30.0, 90.0]), 30.0) == pytest.approx(0.625)
     assert view_score(np.array([0.0, 15.0, 30.0, 90.0]), 90.0) == pytest.approx(0.375)
@@ -35,18 +35,19 @@ def test_view_errors_are_the_rotation_errors_of_the_networks_poses(data_dir):
     """The score's errors are the rotation errors of the network's test-time poses, worked
     here from the same poses through the rotation-error formula: a pose rotated by 90 deg
     about z from the truth is 90 deg off."""
-    from autosynth.fitness_registration import registration_trial_config, target_views, view_errors
+    from autosynth.fitness.registration import target_views, view_errors
+    from autosynth.fitness.settings import read_settings
     from autosynth.geometry.rotations import rotation_error_deg
     from autosynth.registration.learned import models
     from autosynth.registration.learned.train import evaluate_pairs
 
     cfg = _reg()
-    tc = registration_trial_config(cfg, 0, str(BUNNY_SMALL))
+    s = read_settings(cfg, str(BUNNY_SMALL))
     spec = models.get_net("bpnet")
-    model = models.init_weights(spec.build(dict(tc.net_config)), 0)
-    dense = models.dense_features_for(dict(tc.net_config))
-    views = target_views(tc, dense)
-    assert len(views) == 3 and views is target_views(tc, dense)  # cached: every trial scores the same views
+    model = models.init_weights(spec.build(dict(s.registration.net_config)), 0)
+    dense = models.dense_features_for(dict(s.registration.net_config))
+    views = target_views(s, dense)
+    assert len(views) == 3 and views is target_views(s, dense)  # cached: every trial scores the same views
     err = view_errors(spec, model, views, "cpu")
     _, pred = evaluate_pairs(spec, model, views, "cpu")
     gt = np.stack([v.pose for v in views])
@@ -114,7 +115,7 @@ def test_bad_registration_settings_are_refused(data_dir, sets, match):
 
 
 def test_unknown_registration_key_and_point_cloud_target_are_refused(data_dir, tmp_path):
-    from autosynth.fitness_registration import registration_options
+    from autosynth.fitness.settings import registration_options
 
     with pytest.raises(InputError, match="unknown key 'view'"):
         registration_options({"registration": {"view": 3}})

@@ -423,7 +423,7 @@ def test_both_checkpoint_readers_say_the_file_holds_code(tmp_path):
     it and called the file "corrupt", quoting torch's weights_only=False advice."""
     import torch
 
-    from autosynth.fitness import load_checkpoint
+    from autosynth.fitness.checkpoints import load_checkpoint
     from autosynth.registration.learned.checkpoints import read_checkpoint
 
     marker = tmp_path / "pwned"

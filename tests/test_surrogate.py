@@ -10,7 +10,7 @@ import torch
 
 from autosynth.config import load_preset
 from autosynth.errors import InputError
-from autosynth.fitness import train_surrogate
+from autosynth.fitness.training import train_surrogate
 from autosynth.nn.chamfer import chamfer
 from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec, build_surrogate, count_parameters, init_parameters
 from autosynth.policy import Policy
@@ -117,7 +117,7 @@ def test_cached_input_graph_trains_bitwise_as_searching_every_batch(monkeypatch)
     """`train_surrogate` computes the first kNN graph of every training cloud once and
     hands each batch its rows; the trained weights equal those of a run that searches the
     graph of every batch again (`fitness.GRAPH_CACHE_ELEMS` = 0), to the last bit."""
-    import autosynth.fitness as fitness
+    import autosynth.fitness.training as fitness
 
     data = generate_points(Policy.from_labels("2,1,1,1,1,1,2,2,2,1,1"), 12, SMALL["points"], 3)
     runs = []

@@ -1,7 +1,7 @@
 """The one writer and the one reader of torch checkpoints.
 
 Both kinds of training state go through here: a fitness trial's
-(`autosynth.fitness.save_checkpoint` / `load_checkpoint`) and a registration network's
+(`autosynth.fitness.checkpoints`) and a registration network's
 (`autosynth.registration.learned.checkpoints.save_checkpoint` / `read_checkpoint`). Each
 caller builds and checks its own dict (its format tag and keys); this module only writes
 and reads the file.

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 
 from .errors import InputError
 
@@ -92,3 +94,26 @@ def peak_rss_mb() -> float:
 
     r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return r / 1e6 if sys.platform == "darwin" else r * 1024 / 1e6
+
+
+@contextlib.contextmanager
+def torch_settings(device: str, threads: int) -> Iterator[None]:
+    """Torch's thread count ``threads`` (and, on CUDA, deterministic algorithms and fresh
+    peak-memory statistics) for the block; the previous settings are restored after it."""
+    import torch
+
+    old_threads = torch.get_num_threads()
+    set_threads(threads)
+    prev_det = torch.are_deterministic_algorithms_enabled()
+    prev_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+    if device.startswith("cuda"):
+        # index_add_/scatter_add_ use atomics on CUDA unless deterministic mode is on
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.cuda.reset_peak_memory_stats(device)
+    try:
+        yield
+    finally:
+        set_threads(old_threads)
+        if device.startswith("cuda"):
+            torch.use_deterministic_algorithms(prev_det, warn_only=prev_warn)

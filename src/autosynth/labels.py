@@ -26,6 +26,20 @@ def fitness_score(config: Mapping[str, Any] | None) -> str:
     return str(((config or {}).get("fitness") or {}).get("score") or "target")
 
 
+#: ``fitness.score`` -> the unit of a fitness value, for tables and messages (Chamfer x10^3 for ``target``)
+FITNESS_UNITS = {
+    "relative": "D_tgt / held-out Chamfer",
+    "holdout": "held-out Chamfer x10^3 (target-free control)",
+    "registration": "target views' mean rotation error / max_error_deg (eq. 1)",
+}
+
+
+def fitness_unit(config: Mapping[str, Any] | None) -> str:
+    """What a fitness value under ``config`` measures (``fitness.score``): D_tgt's Chamfer
+    x 10^3, its ratio to the held-out shapes' Chamfer, ..."""
+    return FITNESS_UNITS.get(fitness_score(config), "Chamfer x10^3")
+
+
 def fitness_label(score: str | None) -> str:
     """A readable definition of a ``fitness.score`` value, ``"LABEL (fitness.score: VALUE)"``;
     an unknown value is returned as it is (a score added later still gets a name)."""

@@ -18,7 +18,7 @@ from typing import Any
 
 from . import io as aio
 from .errors import InputError
-from .labels import fitness_label, fitness_score, idam_caveat
+from .labels import fitness_label, fitness_score, fitness_unit, idam_caveat
 
 METRIC_COLS = [
     ("R@5deg", "5°"), ("R@10deg", "10°"), ("R@20deg", "20°"),
@@ -140,7 +140,6 @@ def write_report(cfg, opts, out: Path, sets: list[str], specs: dict[str, str], d
     fig = out / "figures"
     fig.mkdir(parents=True, exist_ok=True)
     lines: list[str] = ["# AutoSynth pipeline report", ""]
-    from .fitness import fitness_unit  # lazy: loads torch
 
     best = aio.read_json(out / "best_policy.json", "best policy")
     pol = best.get("policy", {})

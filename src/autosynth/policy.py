@@ -321,7 +321,12 @@ def as_policy(p: Policy | Mapping[str, Any] | str | Sequence[int]) -> Policy:
     return Policy.from_labels(p)
 
 
+def load_space(path: str | os.PathLike | None) -> SearchSpace:
+    """The search space of a ``synth.space`` value (a YAML path, ``data:`` paths allowed),
+    else the built-in one: the one place a search-space file is parsed."""
+    return SearchSpace.from_yaml(resolve_data_path(path)) if path else SearchSpace.default()
+
+
 def space_from_config(cfg: Mapping[str, Any]) -> SearchSpace:
     """The search space a config names (``synth.space``: a YAML path), else the built-in one."""
-    path = (cfg.get("synth") or {}).get("space")
-    return SearchSpace.from_yaml(resolve_data_path(path)) if path else SearchSpace.default()
+    return load_space((cfg.get("synth") or {}).get("space"))

@@ -37,7 +37,8 @@ def fitness_cmd(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    from ..fitness import fitness_unit, run_trial  # lazy: loads torch, trimesh
+    from ..fitness import run_trial  # lazy: loads torch, trimesh
+    from ..labels import fitness_unit
     from ..policy import Policy  # lazy: loads trimesh
     from ..target import make_target  # lazy: loads trimesh
 

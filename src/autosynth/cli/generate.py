@@ -24,9 +24,9 @@ def resolve_policy(policy: Path | None, labels: str | None):
 
 
 def resolve_space(space: str | None):
-    from ..policy import SearchSpace  # lazy: loads trimesh
+    from ..policy import load_space  # lazy: loads trimesh
 
-    return SearchSpace.from_yaml(resolve_data_path(space)) if space else SearchSpace.default()
+    return load_space(space)
 
 
 @app.command("generate")

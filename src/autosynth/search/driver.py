@@ -44,7 +44,7 @@ from ..config import diff_configs, dump_yaml, strict_yaml
 from ..errors import InputError
 from ..io import provenance, write_json, write_text
 from ..paths import require_data_path, resolve_data_path
-from ..policy import SearchSpace  # the search-space YAML is the shape engine's format
+from ..policy import load_space  # the search-space YAML is the shape engine's format
 from ..runfolder import owned_folder, write_marker
 from ..target import check_target
 from .evolution import Job, as_label_space
@@ -103,9 +103,7 @@ def _strip(cfg: dict[str, Any]) -> dict[str, Any]:
 
 def _search_space(cfg: dict[str, Any]):
     path = (cfg.get("synth") or {}).get("space")
-    if not path:
-        return as_label_space(None)
-    return as_label_space(SearchSpace.from_yaml(resolve_data_path(path)))
+    return as_label_space(load_space(path) if path else None)
 
 
 def prepare_config(config: dict[str, Any], target: str | os.PathLike | None = None, strategy: str | None = None,
@@ -140,22 +138,28 @@ def prepare_config(config: dict[str, Any], target: str | os.PathLike | None = No
     if tpath is not None:
         require_data_path(tpath, "target object", "--target MESH")
     fn = resolve_fitness(s["fitness"])
-    if s["fitness"] == DEFAULT_FITNESS:  # the built-in fitness: its settings checked once, up front
-        from ..fitness import check_config
-
-        check_config(cfg)
     if s.get("rungs") and not _accepts_options(fn):
         raise InputError(f"search.rungs needs a fitness function that accepts checkpoint= and resume= "
                          f"keyword arguments; {s['fitness']} does not")
-    fit = cfg.get("fitness") or {}
-    schedule = fit.get("lr_schedule") or "constant"
-    if s.get("rungs") and schedule != "constant":
-        raise InputError(f"search.rungs continues a trial to a longer budget, which fitness.lr_schedule={schedule} "
-                         "does not allow (its rates depend on fitness.iterations); use lr_schedule=constant")
-    if s.get("rungs") and fit.get("repeats", 1) not in (1, None):
+    if s["fitness"] == DEFAULT_FITNESS:  # the built-in fitness: its settings checked once, up front
+        from ..fitness import check_config
+
+        _check_rungs(s, check_config(cfg).fitness)
+    return cfg
+
+
+def _check_rungs(s: dict[str, Any], fit) -> None:
+    """Refuse multi-fidelity rungs (continuing a trial to a longer budget from its checkpoint)
+    under fitness settings that cannot be continued (``fit``: the built-in fitness's options)."""
+    if not s.get("rungs"):
+        return
+    if fit.lr_schedule != "constant":
+        raise InputError(f"search.rungs continues a trial to a longer budget, which fitness.lr_schedule="
+                         f"{fit.lr_schedule} does not allow (its rates depend on fitness.iterations); use "
+                         "lr_schedule=constant")
+    if fit.repeats != 1:
         raise InputError("search.rungs continues a trial from its checkpoint, which fitness.repeats > 1 (several "
                          "independent trainings per trial) does not allow; use fitness.repeats=1")
-    return cfg
 
 
 def _check_out(out: Path, cfg: dict[str, Any], resume: bool) -> None:

@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 from ..io import atomic_path
-from ..paths import resolve_data_path
 
 
 def best_so_far(records: Sequence[dict[str, Any]]) -> tuple[list[int], list[float]]:
@@ -71,10 +70,10 @@ def plot_gallery(policy: dict[str, int], out_png: str | Path, config: dict[str, 
     """Gallery of ``num`` shapes of ``policy`` drawn by the shape engine (`autosynth.synth`)
     with the config's ``synth`` settings (points per shape, union, search space)."""
     from .. import synth, viz  # lazy: loads trimesh
-    from ..policy import Policy, SearchSpace  # lazy: loads trimesh
+    from ..policy import Policy, load_space  # lazy: loads trimesh
 
     sc = config.get("synth") or {}
-    space = SearchSpace.from_yaml(resolve_data_path(sc["space"])) if sc.get("space") else None
+    space = load_space(sc["space"]) if sc.get("space") else None
     pts = synth.generate_points(Policy.from_dict(policy), num_shapes=int(num), points=int(sc.get("points", 1024)),
                                 seed=int(seed), space=space, union=str(sc.get("union", "fast")))
     viz.gallery(pts, out_png, title=title)

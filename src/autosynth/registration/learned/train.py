@@ -205,7 +205,7 @@ def optimizer_step(spec, model, opt, batch: dict, device: str, generator) -> flo
     """One training step of ``model`` on a collated batch of pairs: the loss in the
     Match-Normalised frame (``generator``: the step's random draws), backward and ``opt``'s
     step; the loss, or None when it is not finite (then nothing is updated). The training loop
-    and the registration fitness (`autosynth.fitness_registration`) step with it."""
+    and the registration fitness (`autosynth.fitness.registration`) step with it."""
     import torch
 
     src, tgt, pose = _batch_to_device(batch, device)
