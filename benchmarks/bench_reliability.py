@@ -15,7 +15,7 @@ estimators of the same policy's fitness at no extra training:
   D_tgt's Chamfer to that of N held-out shapes of the policy, and ``tgt_last@T`` /
   ``tgt_tail@T`` the same trials' D_tgt Chamfer (the paper's fitness).
 
-Two regimes are read from the same trials (`autosynth.reliability`):
+Two regimes are read from the same trials (`benchmarks/reliability.py`):
 
 * **independent**: every trial of a search has its own seed (today's search): the
   one-way ICC(1), and seed-to-seed Spearman between two replicates in which each policy
@@ -66,6 +66,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).resolve().parent / "results"
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # reliability.py, machine_limit.py beside this file
 
 
 def ordinary_policies(n: int, seed: int) -> dict[str, str]:
@@ -170,9 +171,9 @@ def cache_file(cache: Path, args, labels: str, seed: int) -> Path:
 
 def agreement(args, argv) -> int:
     """quick (the preset's budget) against ``args.agreement`` iterations: see module doc."""
+    import reliability as rel  # benchmarks/reliability.py
     from scipy.stats import kendalltau
 
-    from autosynth import reliability as rel
     from autosynth.config import load_preset
     from autosynth.fitness import tail_points
 
@@ -300,7 +301,7 @@ def repeats_splits(x: np.ndarray, r: int, draws: int = 200, boot: int = 300, see
     policies for the Spearman (``boot`` draws of 20 splits each)."""
     import itertools
 
-    from autosynth import reliability as rel
+    import reliability as rel  # benchmarks/reliability.py
 
     rng = np.random.default_rng(seed)
 
@@ -326,7 +327,7 @@ def repeats_splits(x: np.ndarray, r: int, draws: int = 200, boot: int = 300, see
 
 
 def summarise(matrix: dict[str, np.ndarray], names: list[str], boot: int, seed: int) -> dict:
-    from autosynth import reliability as rel
+    import reliability as rel  # benchmarks/reliability.py
 
     out = {}
     for est, x in matrix.items():
@@ -379,7 +380,7 @@ def fidelity_report(args) -> None:
     d = json.loads((RESULTS / "bench_fidelity.json").read_text())
     seeds = [str(s) for s in d["seeds"]]
     out = {"source": "benchmarks/results/bench_fidelity.json", "seeds": d["seeds"], "budgets": {}}
-    from autosynth import reliability as rel
+    import reliability as rel  # benchmarks/reliability.py
 
     for excl, key in [((), "all_policies"), (("all-0",), "without_all-0")]:
         names = [p for p in d["policies"] if p not in excl]
@@ -432,7 +433,7 @@ def main(argv=None) -> int:
         return 0
     if args.agreement:
         return agreement(args, argv)
-    from autosynth import reliability as rel
+    import reliability as rel  # benchmarks/reliability.py
 
     pols = ordinary_policies(args.policies, args.policy_seed)
     cache = Path(args.cache)

@@ -3,7 +3,7 @@
 Reads ``data:ycbv/data/000001-{depth,label}.png``, ``000001-meta.mat`` and the objects'
 ``models/*/points.xyz`` from the shared data folder, measures the axial residual, the
 dropout on edge and interior pixels, the depth quantisation and the label-mask error
-(`autosynth.eval.sensor_calibration`), prints a table per object and pooled, and writes
+(`experiments/sensor_calibration.py`), prints a table per object and pooled, and writes
 ``experiments/results/sensor_calibration.json`` with the recommended parameters under
 ``recommended``. Deterministic: every bootstrap draw comes from ``--seed``.
 
@@ -32,7 +32,8 @@ def main() -> None:
     ap.add_argument("--out", default="sensor_calibration", help="name of the JSON in experiments/results/")
     args = ap.parse_args()
 
-    from autosynth.eval.sensor_calibration import TABLE_HEADER, calibrate_ycbv, table_rows
+    from sensor_calibration import TABLE_HEADER, calibrate_ycbv, table_rows
+
     from autosynth.paths import resolve_data_path
 
     t0 = time.perf_counter()

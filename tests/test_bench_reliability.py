@@ -87,7 +87,7 @@ def test_agreement_reads_the_preset_fitness_of_each_budget_from_cached_trials(tm
 def test_repeats_splits_one_training_is_the_plain_seed_to_seed_spearman():
     """r = 1 with two seeds: the one split is the two columns, Spearman exactly theirs;
     policies far apart against their noise give ICC and Spearman near 1 for r = 2."""
-    from autosynth import reliability as rel
+    import reliability as rel  # benchmarks/reliability.py
 
     x = np.array([[1.0, 1.4], [2.0, 1.1], [3.0, 3.5], [4.0, 2.9], [5.0, 5.2]])
     res = br.repeats_splits(x, 1, draws=5, boot=20)

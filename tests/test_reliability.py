@@ -1,13 +1,17 @@
-"""autosynth.reliability against published values and naive re-implementations."""
+"""benchmarks/reliability.py against published values and naive re-implementations."""
 
 import itertools
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.stats import spearmanr
 
-from autosynth import reliability as rel
 from autosynth.errors import InputError
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+import reliability as rel  # noqa: E402
 
 #: Shrout & Fleiss (1979) Table 2: 6 targets x 4 judges
 SF = [[9, 2, 5, 8], [6, 1, 3, 2], [8, 4, 6, 8], [7, 1, 2, 6], [10, 5, 6, 9], [6, 2, 4, 7]]

@@ -3,13 +3,15 @@
 Noise tests use exact sampling distributions: chi-square for a variance with known mean,
 F for a ratio of two variances, binomial for dropout counts, each at 99.9% two-sided, and
 each with a deliberately wrong parameter that must fall outside (so the test can fail).
-The calibration estimators (`autosynth.eval.sensor_calibration`) must recover the known
+The calibration estimators (`experiments/sensor_calibration.py`) must recover the known
 parameters of a synthetic frame, and give the documented numbers on the real YCB-V frame.
 """
 
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,9 +19,11 @@ import trimesh
 from scipy import stats
 
 from autosynth.errors import InputError
-from autosynth.eval import sensor_calibration as sc
 from autosynth.geometry.render import Camera, render_depth
 from autosynth.geometry.sensor import NoiseModel
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
+import sensor_calibration as sc  # noqa: E402
 
 ALPHA = 1e-3  # 99.9% intervals
 

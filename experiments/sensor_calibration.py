@@ -37,6 +37,9 @@ real frame, `synthetic_frame` / `fit_synthetic` on a frame with known parameters
 docs/sensor.md has the method and the measured numbers.
 
 Every random draw comes from a ``numpy.random.Generator`` made from an explicit seed.
+
+Research code of `calibrate_sensor.py` (imported as ``sensor_calibration`` with this folder on
+``sys.path``); not part of the library.
 """
 
 from __future__ import annotations
@@ -50,9 +53,9 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from ..errors import InputError
-from ..geometry.render import Camera, render_depth
-from ..geometry.sensor import NoiseModel
+from autosynth.errors import InputError
+from autosynth.geometry.render import Camera, render_depth
+from autosynth.geometry.sensor import NoiseModel
 
 #: 1.4826 * MAD estimates the standard deviation of a Gaussian
 MAD_TO_SIGMA = 1.482602218505602
@@ -256,7 +259,7 @@ def refine_pose(measured: np.ndarray, model: np.ndarray, mask: np.ndarray, K: np
     measured points of ``mask``: point-to-plane ICP (Open3D, Tukey loss ``robust_m``,
     correspondences within ``max_distance_m``), identity start. The refined pose is
     ``inv(correction) @ pose``. Deterministic (no random draws)."""
-    from .._o3d import o3d  # lazy: loads open3d
+    from autosynth._o3d import o3d  # lazy: loads open3d
 
     reg = o3d.pipelines.registration
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(

@@ -1,5 +1,8 @@
 """Reliability of a noisy fitness: how much of its spread is the policy, how much the seed.
 
+Research statistics of `bench_reliability.py` (imported as ``reliability`` with this folder
+on ``sys.path``); not part of the library.
+
 Input: a matrix ``x`` of shape (n policies, k seeds), one trial per cell.
 
 * `icc1`: one-way random-effects ICC(1) (Shrout & Fleiss 1979, case 1): the share of a
@@ -29,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from . import seeding
-from .errors import InputError
+from autosynth import seeding
+from autosynth.errors import InputError
 
 
 def _matrix(x) -> np.ndarray:
