@@ -18,6 +18,9 @@ with 0 / 50% outlier points in the target (min_score 0.3 there: half the target 
 be explained). "silent" = a wrong pose not flagged ``failed``.
 
     PYTHONPATH=src python benchmarks/bench_global.py [--pairs 2] [--sweep --sweep-pairs 10]
+
+The JSON carries the machine's dense matmul rate at the start (``machine_limit``, before the
+timings) and at the end (``machine_limit_end``), as every benchmark here does.
 """
 
 from __future__ import annotations
@@ -162,6 +165,9 @@ def main(argv=None):
                                         "machine_limit": matmul_reference(), "provenance": provenance(benchmark="bench_global", argv=sys.argv[1:])}))
         print(f"wrote {out}")
         return
+    from machine_limit import matmul_reference  # the machine's own matmul rate, this run
+
+    limit = matmul_reference()  # at the start, before the timings it is read against
     res = {"timing": timing(a.pairs)}
     print(f"{'points':<8}{'method':<16}{'success':>8}{'failed':>8}{'silent':>8}{'med. rot err':>14}{'s / pair':>10}"
           f"{'x ICP':>8}")
@@ -177,10 +183,10 @@ def main(argv=None):
             for label, v in rows.items():
                 print(f"{setting:<24}{label:<16}{v['success']:>8.2f}{v.get('flagged_failed', float('nan')):>8.2f}"
                       f"{v.get('silent_wrong', float('nan')):>8.2f}{v['seconds_per_pair']:>10.3f}")
-    from machine_limit import matmul_reference  # the machine's own matmul rate, this run
     write_json(a.out, relative_paths({**res, "object": "bop_lmo obj_000001 (ape)",
                        "success": "rotation < 2 deg and translation < 1% of the diameter, not flagged failed",
-                       "machine_limit": matmul_reference(), "provenance": provenance(benchmark="bench_global", argv=sys.argv[1:])}))
+                       "machine_limit": limit, "machine_limit_end": matmul_reference(),
+                       "provenance": provenance(benchmark="bench_global", argv=sys.argv[1:])}))
     print(f"wrote {a.out}")
 
 
