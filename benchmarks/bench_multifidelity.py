@@ -182,7 +182,7 @@ def main(argv=None) -> int:
     cache.mkdir(parents=True, exist_ok=True)
     arms = {
         # the quick search as it shipped before this measurement (500 iterations; the preset
-        # now uses 1000, see docs/results.md "Fitness fidelity")
+        # now uses 1000, see docs/results_log.md "Fitness fidelity")
         "plain": [*common, f"search.workers={args.workers}", *([] if args.smoke else ["fitness.iterations=500"])],
         "multifidelity": [*common, f"search.workers={args.workers}", f"search.rungs=[{', '.join(map(str, rungs))}]",
                           f"search.eta={args.eta}"],

@@ -18,7 +18,7 @@ and reports:
 
 The machine's dense matmul rate at the start and the end (`machine_limit`). Without
 ``--data`` a D_syn is generated first (the ladder's searched policy, 256 shapes of 1024
-points, seed 0, as in docs/results.md's Table 6 at `cpu`).
+points, seed 0, as in docs/results_log.md's Table 6 at `cpu`).
 
 Writes ``benchmarks/results/train_workers.json``.
 """

@@ -1,4 +1,4 @@
-"""Shared helpers of the experiment scripts: machine facts, tables, results.md sections."""
+"""Shared helpers of the experiment scripts: machine facts, tables, results-page sections."""
 
 from __future__ import annotations
 
@@ -14,7 +14,10 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the current answers, written by hand from the JSONs; a script section kept there is rewritten there
 RESULTS_MD = ROOT / "docs" / "results.md"
+#: the dated log beside it (``results_log.md`` in RESULTS_MD's folder): every other script section
+RESULTS_LOG_NAME = "results_log.md"
 RESULTS_DIR = ROOT / "experiments" / "results"
 
 
@@ -66,10 +69,28 @@ def md_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     return "\n".join(lines)
 
 
+def results_log() -> Path:
+    """The log page: ``results_log.md`` beside `RESULTS_MD`."""
+    return RESULTS_MD.with_name(RESULTS_LOG_NAME)
+
+
+def section_page(key: str) -> Path:
+    """The page that holds the ``<!-- KEY -->`` markers: docs/results.md or docs/results_log.md.
+    A key on neither page belongs to the log (new measurements are dated entries there; the
+    results page is rewritten by hand when they change a current answer)."""
+    start = f"<!-- {key} -->"
+    for page in (RESULTS_MD, results_log()):
+        if page.exists() and start in page.read_text():
+            return page
+    return results_log()
+
+
 def write_section(key: str, text: str) -> Path:
-    """Replace (or append) the section between ``<!-- KEY -->`` markers of docs/results.md."""
-    RESULTS_MD.parent.mkdir(parents=True, exist_ok=True)
-    doc = RESULTS_MD.read_text() if RESULTS_MD.exists() else "# Measured results\n\n"
+    """Replace the section between the ``<!-- KEY -->`` markers of the page holding them
+    (`section_page`), or append it to the log page; returns the page written."""
+    page = section_page(key)
+    page.parent.mkdir(parents=True, exist_ok=True)
+    doc = page.read_text() if page.exists() else "# Measured results: the log\n\n"
     start, end = f"<!-- {key} -->", f"<!-- /{key} -->"
     block = f"{start}\n{text.rstrip()}\n{end}"
     if start in doc:
@@ -78,8 +99,8 @@ def write_section(key: str, text: str) -> Path:
         doc = doc.rstrip() + "\n\n" + block + "\n"
     from autosynth.io import write_text
 
-    write_text(RESULTS_MD, doc)
-    return RESULTS_MD
+    write_text(page, doc)
+    return page
 
 
 def save_json(name: str, obj: Any) -> Path:

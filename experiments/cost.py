@@ -9,7 +9,7 @@ is that stage's alone:
 
     python experiments/cost.py [--preset quick] [--net bpnet] [--out runs/exp-cost]
 
-Results: experiments/results/cost.json and the "cost" section of docs/results.md.
+Results: experiments/results/cost.json and the "cost" section of docs/results_log.md.
 """
 
 from __future__ import annotations

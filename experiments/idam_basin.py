@@ -12,7 +12,7 @@ reference a learned refiner has to beat.
     python experiments/idam_basin.py --bop-root BOP --dataset lmo --run idam=RUNS/idam \\
         [--angles 0 5 10 20 45 90 180] [--max-instances 60] [--key idam_basin]
 
-Writes the KEY section of docs/results.md and experiments/results/KEY.json.
+Writes the KEY section of docs/results_log.md and experiments/results/KEY.json.
 """
 
 from __future__ import annotations

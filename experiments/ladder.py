@@ -19,7 +19,7 @@ instances, and the paired difference row minus ``prior`` (instances resampled jo
         --run prior=RUNS/a_prior --run indomain=RUNS/b_indomain --run searched=RUNS/c_searched \\
         --out runs/ladder [--max-instances 0] [--key ladder]
 
-Writes the KEY section of docs/results.md and experiments/results/KEY.json; the
+Writes the KEY section of docs/results_log.md and experiments/results/KEY.json; the
 evaluation reports stay under OUT (an existing report is reused).
 """
 
@@ -63,7 +63,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--max-instances", type=int, default=0)
-    ap.add_argument("--key", default="ladder", help="docs/results.md section and results JSON name")
+    ap.add_argument("--key", default="ladder", help="docs/results_log.md section and results JSON name")
     ap.add_argument("--command", default=None, help="the command line to quote in the docs (default: this one)")
     ap.add_argument("--title", default="Where the value is lost: trained networks against their untrained prior",
                     help="the section's heading")

@@ -24,7 +24,7 @@ test over the orderings of the sets (`experiments/_common.spearman_bootstrap`).
         --row searched=4,8,1,4,7,2,3,6,2,1,8 --run searched=RUNS/m_s0 --run searched=RUNS/m_s1 ... \\
         --fitness-seeds 2 [--key table4_fitness]
 
-Writes the KEY section of docs/results.md and experiments/results/KEY.json.
+Writes the KEY section of docs/results_log.md and experiments/results/KEY.json.
 """
 
 from __future__ import annotations
@@ -127,9 +127,9 @@ def main(argv=None) -> None:
     ap.add_argument("--out", required=True, type=Path, help="folder of the evaluation reports and fitness trials")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--draws", type=int, default=4000)
-    ap.add_argument("--key", default="table4_fitness", help="docs/results.md section and results JSON name")
+    ap.add_argument("--key", default="table4_fitness", help="docs/results_log.md section and results JSON name")
     ap.add_argument("--title", default="Table 4 with the relative fitness: surrogate value vs registration accuracy",
-                    help="the docs/results.md section's heading")
+                    help="the docs/results_log.md section's heading")
     ap.add_argument("--command", default=None, help="the command line to quote in the docs (default: this one)")
     args = ap.parse_args(argv)
     from autosynth.eval.estimates import method_label

@@ -26,7 +26,7 @@ registration.
     python experiments/table4_surrogate_vs_registration.py --preset cpu --seeds 2 [--table6 runs/exp-table6]
 
 Every stage goes through the command line and is skipped when its output exists (an
-interrupted run continues). Writes the "table4" section of docs/results.md and
+interrupted run continues). Writes the "table4" section of docs/results_log.md and
 experiments/results/table4.json.
 """
 

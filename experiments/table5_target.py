@@ -8,7 +8,7 @@ with the same budget, and all are evaluated on the same rendered BOP scenes.
 
     python experiments/table5_target.py [--preset quick] [--out runs/exp-table5]
 
-Results: experiments/results/table5.json and the "table5" section of docs/results.md.
+Results: experiments/results/table5.json and the "table5" section of docs/results_log.md.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ skipped when its output exists, so an interrupted run continues where it stopped
 Per cell: the mean over seeds and instances, a 95% percentile bootstrap interval
 (instances resampled, seeds resampled per cell) and the per-seed means; per alternative:
 the paired difference searched minus it, with its interval (`_common.seeds_bootstrap`).
-Writes the "table6" section of docs/results.md and experiments/results/table6.json.
+Writes the "table6" section of docs/results_log.md and experiments/results/table6.json.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ unless ``--policy FILE`` is given.
 
 Every stage is cached in the run folder (rendered splits, finished training runs, the
 evaluation report): a rerun only redoes what is missing. Results go to
-experiments/results/table7.json and the "table7" section of docs/results.md.
+experiments/results/table7.json and the "table7" section of docs/results_log.md.
 """
 
 from __future__ import annotations

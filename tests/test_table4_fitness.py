@@ -67,7 +67,7 @@ def test_table4_fitness_correlates_cached_fitness_with_hand_made_reports(tmp_pat
     assert m["AR"]["spearman"]["relative"]["rho"] == pytest.approx(-1.0)
     assert m["AR"]["spearman"]["target"]["rho"] == pytest.approx(1.0)
     assert m["AR"]["seeds"] == {"a": 2, "b": 1, "c": 1}
-    text = (tmp_path / "results.md").read_text()
+    text = (tmp_path / "results_log.md").read_text()  # a new key: the log page
     assert "<!-- t4test -->" in text and "| a | 0,8,6,0,3,1,0,4,3,8,2 | 20.000 | 1.200 | 0.750 (2) | 0.800 (2) |" in text
     # a row without a run, or a run that is not a finished training, is refused
     with pytest.raises(SystemExit, match="run"):

@@ -53,7 +53,7 @@ def test_table4_known_reads_accuracy_and_derives_the_control_and_the_budgets(tmp
     assert ar["relative"]["p_permutation"] == pytest.approx(1 / 6)  # one of the 3! orders is as extreme
     assert res["seed_agreement"]["relative"] == pytest.approx(1.0)
     assert res["seconds_per_trial"] == {"relative": 2.0, "registration": 4.0}
-    assert "<!-- t4k -->" in (tmp_path / "results.md").read_text()
+    assert "<!-- t4k -->" in (tmp_path / "results_log.md").read_text()  # a new key: the log page
 
 
 def test_set_bootstrap_drops_draws_without_a_rank_order():
