@@ -3,9 +3,11 @@
     PYTHONPATH=src python benchmarks/profile_steps.py [--bpnet-preset cpu] [--surrogate-preset quick]
         [--steps 5] [--threads 0] [--top 15]
 
-* BPNet (``--bpnet-preset``, default ``cpu``): a training step exactly as
-  ``autosynth train`` runs it (normalise, `NetSpec.loss`, backward, Adam) on pairs of the
-  preset, split into stages: pair making and the dense FPFH features (timed per batch,
+* BPNet (``--bpnet-preset``, default ``cpu``): a training step of BPNet's network
+  (``learned: dgcnn``, one FPFH scale; the preset's own ``learned`` is overridden, since
+  ``quick`` and ``cpu`` train the FPFH metric, whose step is milliseconds) as ``autosynth
+  train`` runs it (normalise, `NetSpec.loss`, backward, Adam) on pairs of the preset, split
+  into stages: pair making and the dense FPFH features (timed per batch,
   made in a DataLoader worker during training), DGCNN embedding, transformer, scores
   and Sinkhorn, labels + loss (``record_function`` ranges inside the forward), backward,
   optimiser; and one validation pass (the preset's ``val_pairs``, eval mode, pose head)
@@ -162,7 +164,7 @@ def profile_bpnet(preset: str, steps: int, top: int, lim: dict, threads: int) ->
         "per_step_s": per_step, "validation_stages_s": vstages,
         "ops": _op_table(prof, top, step_s * steps), "validation_ops": _op_table(vprof, 8, val_s),
         "achieved": achieved(flops, step_s, lim, threads),
-        "note": "pair making runs in a DataLoader worker during training (workers: 1), on the other core",
+        "note": f"pair making runs in DataLoader workers during training (the preset's workers: {tcfg['workers']})",
     }
 
 
