@@ -1,3 +1,4 @@
+# long because: one reader of the whole official BOP layout (models, camera, scene ground truth, masks, depth, targets), each part checked with the file and field named; split, its checks would be repeated
 """Reader for datasets in the official BOP format (LM, LM-O, TUD-L, or any other).
 
 Shared by the evaluation (`autosynth.eval`: test splits) and the registration training

@@ -1,6 +1,8 @@
-"""Presets (``smoke``, ``quick``, ``paper``) and dotted ``--set key.sub=value`` overrides.
+"""Presets (``smoke``, ``quick``, ``cpu``, ``paper``) and dotted ``--set key.sub=value`` overrides.
 
-A config is a plain nested dict loaded from ``configs/<preset>.yaml``. Overrides may
+A config is a plain nested dict loaded from ``configs/<preset>.yaml``, checked here against
+the shipped presets' keys and types; each stage then reads its sections once into typed
+settings (a fitness trial: `autosynth.fitness.settings.read_settings`). Overrides may
 only change keys that exist in the preset (a typo is an error that lists the valid
 keys at that level); values are parsed as YAML scalars (``3``, ``1e-3``, ``true``,
 ``[64,128]``, ``null``).

@@ -1,3 +1,4 @@
+# long because: the training loop of every registration network with its run folder (resume, fine-tuning start, validation on scenes, checkpoint choice); its parts share the run state
 """Training loop for the registration networks (BPNet, IDAM) on generated pairs.
 
 ``train(net, data, config, out, seed)`` makes a *run folder*:
