@@ -205,3 +205,43 @@ def test_the_layer_check_sees_a_module_that_loads_torch():
     """The subprocess check itself: a module known to load torch is reported as the culprit."""
     loaded = _first_importer(["autosynth.errors", "autosynth.nn.chamfer"], ("torch",))
     assert loaded["torch"] == ["autosynth.nn.chamfer"]
+
+
+#: most lines a module of the package has without saying why at its top
+LONG = 600
+
+
+def test_a_long_module_says_why_it_is_long():
+    long = {m: len(p.read_text().splitlines()) for m, p in _modules().items() if len(p.read_text().splitlines()) > LONG}
+    bad = [f"{m} ({n} lines)" for m, n in long.items()
+           if not any(line.startswith("# long because:") for line in _modules()[m].read_text().splitlines()[:3])]
+    assert not bad, "over 600 lines without a '# long because:' line at the top: " + ", ".join(bad)
+
+
+def _calls_in_source(attr: str) -> list[str]:
+    """``module:line`` of every call of ``<something>.attr(...)`` in the package."""
+    out = []
+    for m, p in _modules().items():
+        for node in ast.walk(ast.parse(p.read_text(), str(p))):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == attr:
+                out.append(f"{m}:{node.lineno}")
+    return out
+
+
+def test_the_search_space_file_is_parsed_in_one_place():
+    """Every reader of ``synth.space`` goes through `autosynth.policy.load_space`."""
+    calls = _calls_in_source("from_yaml")
+    assert calls and all(c.startswith("autosynth.policy:") for c in calls), calls
+    assert len(calls) == 1, calls
+
+
+def test_a_fitness_trial_reads_its_config_in_one_place():
+    """Past `autosynth.fitness.settings.read_settings` no module of the trial indexes the raw
+    config: the trial modules take the typed settings."""
+    for m in ("autosynth.fitness.trial", "autosynth.fitness.registration", "autosynth.fitness.scoring",
+              "autosynth.fitness.training", "autosynth.fitness.checkpoints"):
+        tree = ast.parse(_modules()[m].read_text())
+        reads = [n.lineno for n in ast.walk(tree)
+                 if (isinstance(n, ast.Subscript) and isinstance(n.value, ast.Name) and n.value.id == "config")
+                 or (isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name) and n.value.id == "config")]
+        assert not reads, f"{m} reads the raw config at lines {reads}"
