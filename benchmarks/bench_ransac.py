@@ -7,7 +7,7 @@ prefilter against the einsum form they replaced.
 the whole transformed source with the target (nearest target point within the inlier
 distance). Until 2026-12-23 the nearest point came from the expanded squared distances
 (``einsum`` over the 3 coordinates, then ``argmin``, then the exact distance of that point);
-now a compiled exhaustive search (`autosynth.nn._kernels.nearest_sq_dist`) gives the exact
+now a compiled exhaustive search (`autosynth.nn.compiled.search.nearest_sq_dist`) gives the exact
 nearest squared distance; and since 2026-12-24 samples whose edge lengths rule out any fit
 are dropped before Kabsch (`ransac._rigid_possible`), and a hypothesis's overlap search
 stops once it cannot reach the best count so far (`nearest_sq_dist_bounded`). This runs

@@ -47,8 +47,9 @@ from autosynth.config import load_preset
 from autosynth.fitness import peak_rss_mb, run_trial
 from autosynth.io import provenance, relative_paths, write_json
 from autosynth.nn.chamfer import chamfer, chamfer_cdist, chamfer_naive
-from autosynth.nn.dgcnn import EdgeConv, knn, knn_naive, knn_public
+from autosynth.nn.dgcnn import EdgeConv
 from autosynth.nn.flat_adam import FlatAdam
+from autosynth.nn.knn import knn, knn_naive, knn_public
 from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec, init_parameters
 
 RESULTS = Path(__file__).resolve().parent / "results"

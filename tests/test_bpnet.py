@@ -7,8 +7,9 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from autosynth.errors import InputError
+from autosynth.nn import assignment
 from autosynth.registration.base import RegistrationResult, get_method
-from autosynth.registration.learned import bpnet, models
+from autosynth.registration.learned import bpnet, matchnorm, models, poses
 
 SMALL = {"k": 6, "widths": [8, 8, 16, 16], "embedding": 16, "heads": 4, "ff": 32, "sinkhorn_iters": 10, "match_radius": 0.15}
 
@@ -17,10 +18,10 @@ SMALL = {"k": 6, "widths": [8, 8, 16, 16], "embedding": 16, "heads": 4, "ff": 32
 def test_sinkhorn_matches_naive_and_marginals(B, N, M):
     g = torch.Generator().manual_seed(N * 100 + M)
     scores = torch.randn(B, N, M, generator=g, dtype=torch.float64) * 2
-    out = bpnet.sinkhorn_log(scores, torch.tensor(0.3, dtype=torch.float64), 30)
-    ref = bpnet.sinkhorn_naive(scores.numpy(), 0.3, 30)
+    out = assignment.sinkhorn_log(scores, torch.tensor(0.3, dtype=torch.float64), 30)
+    ref = assignment.sinkhorn_naive(scores.numpy(), 0.3, 30)
     np.testing.assert_allclose(out.numpy(), ref, atol=1e-8)
-    P = bpnet.sinkhorn_log(scores, torch.tensor(0.3, dtype=torch.float64), 500).exp()
+    P = assignment.sinkhorn_log(scores, torch.tensor(0.3, dtype=torch.float64), 500).exp()
     np.testing.assert_allclose(P[:, :N].sum(2).numpy(), 1.0, atol=1e-6)  # real rows
     np.testing.assert_allclose(P[:, :, :M].sum(1).numpy(), 1.0, atol=1e-6)  # real columns
     np.testing.assert_allclose(P[:, N].sum(1).numpy(), M, atol=1e-5)  # dustbin row mass
@@ -43,16 +44,16 @@ def test_match_norm_invariances():
     g = torch.Generator().manual_seed(0)
     fs = torch.randn(2, 10, 5, 4, generator=g)
     ft = torch.randn(2, 7, 5, 4, generator=g)
-    a_s, a_t = bpnet.match_norm(fs, ft)
-    b_s, b_t = bpnet.match_norm(3.0 * fs + 0.0, 3.0 * ft)
+    a_s, a_t = matchnorm.match_norm(fs, ft)
+    b_s, b_t = matchnorm.match_norm(3.0 * fs + 0.0, 3.0 * ft)
     torch.testing.assert_close(a_s, b_s)
     torch.testing.assert_close(a_t, b_t)
-    c_s, c_t = bpnet.match_norm(fs, ft + 5.0)  # target offset: removed by centring (scale from source)
+    c_s, c_t = matchnorm.match_norm(fs, ft + 5.0)  # target offset: removed by centring (scale from source)
     torch.testing.assert_close(a_t, c_t, atol=1e-5, rtol=1e-5)
     # centred per channel over points and neighbours
     torch.testing.assert_close(a_s.mean(dim=(1, 2)), torch.zeros(2, 4), atol=1e-6, rtol=0)
     # the target is measured with the source's scale, not its own
-    d_s, d_t = bpnet.match_norm(fs, 2.0 * ft)
+    d_s, d_t = matchnorm.match_norm(fs, 2.0 * ft)
     torch.testing.assert_close(d_t, 2.0 * a_t, atol=1e-5, rtol=1e-5)
 
 
@@ -85,14 +86,14 @@ def test_pose_from_perfect_assignment_is_exact():
     src, tgt, R, t = _pair(B=2, N=20, M=20)
     big = torch.full((2, 21, 21), -50.0)
     big[:, torch.arange(20), torch.arange(20)] = 0.0
-    Rp, tp, conf = bpnet.pose_from_assignment(big, src, tgt, 0.02)
+    Rp, tp, conf = poses.pose_from_assignment(big, src, tgt, 0.02)
     torch.testing.assert_close(Rp, R, atol=1e-4, rtol=0)
     torch.testing.assert_close(tp, t, atol=1e-4, rtol=0)
     assert (conf == 1).all()
     # everything in the dustbin: the most likely real matches are used, confidence 0
     lowconf = big.clone()
     lowconf[:, 20, :] = 10.0
-    Rp, tp, conf = bpnet.pose_from_assignment(lowconf, src, tgt, 0.02)
+    Rp, tp, conf = poses.pose_from_assignment(lowconf, src, tgt, 0.02)
     assert (conf == 0).all()
     torch.testing.assert_close(Rp, R, atol=1e-4, rtol=0)
 

@@ -9,7 +9,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from autosynth.nn import assignment
 from autosynth.registration.learned import bpnet, models
+from autosynth.registration.learned.fpfh_metric import FPFHMetricNet
 from autosynth.registration.pairs.cache import read_pairs, write_pairs
 from autosynth.registration.pairs.datasets import PairDataset
 from autosynth.registration.pairs.make import PairConfig
@@ -199,7 +201,7 @@ def test_context_false_drops_the_attention_and_keeps_the_untrained_scores():
         cos = a @ b.transpose(1, 2)
         scores = 0.7 * (fs @ ft.transpose(1, 2)) / math.sqrt(fs.shape[-1]) \
             + local.log_beta.exp() * (cos - cos.mean(dim=(1, 2), keepdim=True))
-        want = bpnet.sinkhorn_log(scores / SMALL.get("lam", 0.5), local.dustbin, SMALL["sinkhorn_iters"])
+        want = assignment.sinkhorn_log(scores / SMALL.get("lam", 0.5), local.dustbin, SMALL["sinkhorn_iters"])
         torch.testing.assert_close(local(src, tgt, feats), want)
         assert not torch.allclose(full(src, tgt, feats), local(src, tgt, feats))  # the attention changes them
     with pytest.raises(Exception, match="context"):
@@ -217,7 +219,8 @@ def test_fpfh_metric_is_the_identity_untrained_and_the_worked_formula_trained():
     feats = (torch.rand(2, 30, 33, generator=g, dtype=torch.float64), torch.rand(2, 20, 33, generator=g, dtype=torch.float64))
     full = models.init_weights(bpnet.build(SMALL), 0).double().eval()
     met = models.init_weights(bpnet.build({**SMALL, "learned": "fpfh_metric", "metric_hidden": 8}), 0).double().eval()
-    assert met.emb is None and met.pointer is None and not hasattr(met, "gain")
+    assert isinstance(met, FPFHMetricNet)  # its own network class: no DGCNN, no attention, no gain
+    assert not any(hasattr(met, a) for a in ("emb", "pointer", "gain"))
     assert sorted(met.state_dict()) == ["dustbin", "log_beta", "metric.inner.bias", "metric.inner.weight", "metric.outer"]
     assert float(met.metric.inner.weight.detach().abs().sum()) > 0  # drawn from the seed, not left at zero
     with torch.no_grad():
@@ -234,7 +237,7 @@ def test_fpfh_metric_is_the_identity_untrained_and_the_worked_formula_trained():
         b /= np.linalg.norm(b, axis=-1, keepdims=True)
         cos = a @ b.transpose(0, 2, 1)
         scores = 10.0 * (cos - cos.mean(axis=(1, 2), keepdims=True))
-        want = bpnet.sinkhorn_log(torch.from_numpy(scores) / 0.5, met.dustbin, SMALL["sinkhorn_iters"])
+        want = assignment.sinkhorn_log(torch.from_numpy(scores) / 0.5, met.dustbin, SMALL["sinkhorn_iters"])
         torch.testing.assert_close(met(src, tgt, feats), want)
         assert not torch.allclose(met(src, tgt, feats), full(src, tgt, feats))
         # per point: changing one source histogram changes that source row of m only

@@ -11,7 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from autosynth import seeding
 from autosynth.geometry.rotations import random_rotation
-from autosynth.registration.learned import bpnet, models
+from autosynth.nn import assignment
+from autosynth.registration.learned import bpnet, matchnorm, models, poses
 
 SMALL = {"k": 6, "widths": [8, 8, 16, 16], "embedding": 16, "heads": 2, "ff": 32, "sinkhorn_iters": 10,
          "match_radius": 0.2}
@@ -23,9 +24,9 @@ def test_scaled_sinkhorn_matches_log_domain_values_and_gradients(B, N, M, iters)
     scores = (4 * torch.randn(B, N, M, generator=g, dtype=torch.float64)).requires_grad_()
     dustbin = torch.tensor(0.3, dtype=torch.float64)
     w = torch.randn(B, N + 1, M + 1, generator=g, dtype=torch.float64)
-    ref = bpnet.sinkhorn_log(scores, dustbin, iters)
+    ref = assignment.sinkhorn_log(scores, dustbin, iters)
     (g_ref,) = torch.autograd.grad((ref * w).sum(), scores)
-    out = bpnet.sinkhorn_scaled(scores, dustbin, iters)
+    out = assignment.sinkhorn_scaled(scores, dustbin, iters)
     (g_out,) = torch.autograd.grad((out * w).sum(), scores)
     torch.testing.assert_close(out, ref, atol=1e-10, rtol=0)
     torch.testing.assert_close(g_out, g_ref, atol=1e-10, rtol=0)
@@ -34,8 +35,8 @@ def test_scaled_sinkhorn_matches_log_domain_values_and_gradients(B, N, M, iters)
 def test_scaled_sinkhorn_falls_back_when_the_kernel_underflows():
     scores = torch.zeros(1, 4, 3, dtype=torch.float32)
     scores[0, :, 0] = 200.0  # every other column is exp(-200) = 0 in float32 after row stabilisation
-    out = bpnet.sinkhorn_scaled(scores, torch.tensor(0.01), 20)
-    ref = bpnet.sinkhorn_log(scores, torch.tensor(0.01), 20)
+    out = assignment.sinkhorn_scaled(scores, torch.tensor(0.01), 20)
+    ref = assignment.sinkhorn_log(scores, torch.tensor(0.01), 20)
     assert torch.isfinite(out).all()
     torch.testing.assert_close(out, ref)
 
@@ -74,7 +75,7 @@ def test_linear_moments_match_direct_statistics():
     g = torch.Generator().manual_seed(2)
     x = torch.randn(2, 50, 5, generator=g, dtype=torch.float64) + 3.0
     W = torch.randn(7, 5, generator=g, dtype=torch.float64)
-    mean, var = bpnet.linear_moments(x, W)
+    mean, var = matchnorm.linear_moments(x, W)
     z = x @ W.T
     torch.testing.assert_close(mean, z.mean(dim=1))
     torch.testing.assert_close(var, z.var(dim=1, unbiased=False))
@@ -109,7 +110,7 @@ def test_ransac_head_recovers_pose_with_half_outliers():
     tgt = src @ R.T + t + rng.normal(0, 0.005, size=src.shape)
     bad = rng.permutation(200)[:100]
     tgt[bad] = rng.uniform(-2, 2, size=(100, 3))  # 50% wrong correspondences
-    pose, n_in = bpnet.ransac_from_correspondences(src, tgt, np.ones(200), 0.05, 5000, seed=0)
+    pose, n_in = poses.ransac_from_correspondences(src, tgt, np.ones(200), 0.05, 5000, seed=0)
     ang = np.degrees(Rotation.from_matrix(pose[:3, :3] @ R.T).magnitude())
     assert ang < 1.0 and np.linalg.norm(pose[:3, 3] - t) < 0.02
     assert 95 <= n_in <= 110
@@ -119,10 +120,10 @@ def test_ransac_head_recovers_pose_with_half_outliers():
     ls = kabsch(src, tgt)
     assert np.degrees(Rotation.from_matrix(ls[:3, :3] @ R.T).magnitude()) > 5.0
     # repeatable: same seed, same pose
-    again, _ = bpnet.ransac_from_correspondences(src, tgt, np.ones(200), 0.05, 5000, seed=0)
+    again, _ = poses.ransac_from_correspondences(src, tgt, np.ones(200), 0.05, 5000, seed=0)
     np.testing.assert_array_equal(again, pose)
     # too few usable correspondences: identity, zero inliers
-    eye, n0 = bpnet.ransac_from_correspondences(src, tgt, np.r_[1.0, 1.0, np.zeros(198)], 0.05, 100)
+    eye, n0 = poses.ransac_from_correspondences(src, tgt, np.r_[1.0, 1.0, np.zeros(198)], 0.05, 100)
     assert n0 == 0 and np.array_equal(eye, np.eye(4))
 
 
@@ -134,7 +135,7 @@ def test_ransac_pose_head_from_a_perfect_assignment():
     tgt = src @ R.transpose(1, 2) + t[:, None]
     log_p = torch.full((2, 21, 21), -50.0, dtype=torch.float64)
     log_p[:, torch.arange(20), torch.arange(20)] = 0.0
-    Rp, tp, conf = bpnet.pose_ransac(log_p, src, tgt, 0.02, 0.05, 1000)
+    Rp, tp, conf = poses.pose_ransac(log_p, src, tgt, 0.02, 0.05, 1000)
     torch.testing.assert_close(Rp, R, atol=1e-6, rtol=0)
     torch.testing.assert_close(tp, t, atol=1e-6, rtol=0)
     assert (conf == 1).all()

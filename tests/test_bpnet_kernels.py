@@ -8,7 +8,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from autosynth.registration.learned import bpnet
+from autosynth.nn import assignment
+from autosynth.nn.compiled import ops
 
 TOL = {torch.float64: dict(rtol=1e-10, atol=1e-12), torch.float32: dict(rtol=2e-5, atol=2e-5)}
 EDGE_SHAPES = [(1, 1, 1, 1), (2, 5, 3, 4), (3, 40, 20, 17), (8, 64, 10, 32), (2, 33, 7, 128)]
@@ -30,7 +31,7 @@ def test_affine_relu_max_matches_torch(shape, dtype):
     wp = torch.randn(B, L, C, generator=g, dtype=torch.float64).to(dtype)
     res = []
     for impl in ("cpu", "torch"):
-        y, p = bpnet.affine_relu_max(z, a, d, impl)
+        y, p = ops.affine_relu_max(z, a, d, impl)
         grads = torch.autograd.grad((y * wy).sum() + (p * wp).sum(), (z, a, d))
         res.append((y, p, *grads))
     for fast, ref in zip(*res):
@@ -45,7 +46,7 @@ def test_affine_relu_max_one_output_used(used):
     d = torch.randn(2, 6, generator=g, dtype=torch.float64, requires_grad=True)
     res = []
     for impl in ("cpu", "torch"):
-        y, p = bpnet.affine_relu_max(z, a, d, impl)
+        y, p = ops.affine_relu_max(z, a, d, impl)
         res.append(torch.autograd.grad((y if used == "y" else p).sum(), (z, a, d)))
     for fast, ref in zip(*res):
         torch.testing.assert_close(fast, ref, **TOL[torch.float64])
@@ -63,7 +64,7 @@ def test_edge_moments_match_torch(shape, dtype, with_max):
          torch.randn(B, generator=g, dtype=torch.float64).to(dtype)]
     res = []
     for impl in ("cpu", "torch"):
-        out = bpnet.edge_moments(z, with_max, impl)
+        out = ops.edge_moments(z, with_max, impl)
         terms = [(o * x).sum() for o, x in zip(out, w)][: 3 if with_max else 2]
         res.append((*out[: 3 if with_max else 2], torch.autograd.grad(sum(terms), z)[0]))
     for fast, ref in zip(*res):
@@ -72,8 +73,8 @@ def test_edge_moments_match_torch(shape, dtype, with_max):
 
 def test_edge_moments_magnitude_tie_goes_to_the_first_index():
     z = torch.tensor([[[1.0, -3.0], [3.0, 0.5]]], dtype=torch.float64, requires_grad=True)  # |-3| first
-    fast = torch.autograd.grad(bpnet.edge_moments(z, True, "cpu")[2].sum(), z)[0]
-    ref = torch.autograd.grad(bpnet.edge_moments(z, True, "torch")[2].sum(), z)[0]
+    fast = torch.autograd.grad(ops.edge_moments(z, True, "cpu")[2].sum(), z)[0]
+    ref = torch.autograd.grad(ops.edge_moments(z, True, "torch")[2].sum(), z)[0]
     assert torch.equal(fast, ref) and fast[0, 0, 1] == -1.0
 
 
@@ -83,15 +84,15 @@ def test_sinkhorn_matvecs_equal_bmm(shape):
     K = torch.rand(*shape, generator=g, dtype=torch.float64)
     v = torch.rand(shape[0], shape[2], 1, generator=g, dtype=torch.float64)
     u = torch.rand(shape[0], shape[1], 1, generator=g, dtype=torch.float64)
-    torch.testing.assert_close(bpnet._mv(K, v), torch.bmm(K, v), rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(bpnet._mtv(K, u), torch.bmm(K.transpose(1, 2), u), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(assignment._mv(K, v), torch.bmm(K, v), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(assignment._mtv(K, u), torch.bmm(K.transpose(1, 2), u), rtol=1e-12, atol=1e-12)
 
 
 def test_bad_impl_raises():
     z = torch.zeros(1, 2, 3, 4)
     with pytest.raises(ValueError):
-        bpnet.affine_relu_max(z, torch.zeros(1, 4), torch.zeros(1, 4), "gpu")
+        ops.affine_relu_max(z, torch.zeros(1, 4), torch.zeros(1, 4), "gpu")
     with pytest.raises(ValueError):
-        bpnet.edge_moments(z, True, "gpu")
+        ops.edge_moments(z, True, "gpu")
     with pytest.raises(ValueError):
-        bpnet.affine_relu_max(z.half(), torch.zeros(1, 4).half(), torch.zeros(1, 4).half(), "cpu")
+        ops.affine_relu_max(z.half(), torch.zeros(1, 4).half(), torch.zeros(1, 4).half(), "cpu")

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from autosynth.nn.dgcnn import DGCNN, EdgeConv, gather_neighbors, knn, knn_naive, knn_public, neighbor_max_sum
+from autosynth.nn.compiled.ops import neighbor_max_sum
+from autosynth.nn.dgcnn import DGCNN, EdgeConv
+from autosynth.nn.knn import gather_neighbors, knn, knn_naive, knn_public
 from autosynth.nn.surrogate import init_parameters
 
 
@@ -161,7 +163,7 @@ def test_neighbor_max_sum_impls_agree_and_bad_impl():
 def test_select_k_smallest_matches_sort(n, k):
     import numpy as np
 
-    from autosynth.nn._kernels import select_k_smallest
+    from autosynth.nn.compiled.search import select_k_smallest
 
     rng = np.random.default_rng(n * 100 + k)
     for dtype in (np.float32, np.float64):
@@ -177,7 +179,7 @@ def test_select_k_smallest_matches_sort(n, k):
 def test_select_k_smallest_nan_rows_stay_in_range():
     import numpy as np
 
-    from autosynth.nn._kernels import select_k_smallest
+    from autosynth.nn.compiled.search import select_k_smallest
 
     d = np.random.default_rng(0).standard_normal((4, 64)).astype(np.float32)
     d[1, :] = np.nan
@@ -224,7 +226,7 @@ def test_max_mean_pool_cpu_backward_is_torchs_to_the_last_bit(dtype):
     """The compiled backward of the global max + mean pooling gives autograd's gradient
     of ``cat([f.amax(1), f.mean(1)], 1)`` bitwise, ties (split evenly, as ``amax`` does)
     included; the forward is torch's own."""
-    from autosynth.nn.dgcnn import max_mean_pool
+    from autosynth.nn.compiled.ops import max_mean_pool
 
     g = torch.Generator().manual_seed(3)
     for trial in range(10):
@@ -291,7 +293,7 @@ def test_edgeconv_fused_equals_its_torch_composition(b, n, cin, cout, k, offset,
 def test_edgeconv_fused_kernel_worked_by_hand():
     """`edgeconv_bn_forward` on a case small enough to write out: 3 points, 2 neighbours
     each, one channel; mean and variance over the 6 edges, then the activation."""
-    from autosynth.nn import _kernels
+    from autosynth.nn.compiled import layers
 
     p = np.array([[1.0], [2.0], [4.0]])
     q = np.array([[0.5], [-1.0], [0.0]])
@@ -303,7 +305,7 @@ def test_edgeconv_fused_kernel_worked_by_hand():
     want = np.where(u > 0, u, slope * u)
     y, pmax, psum = np.empty((3, 1)), np.empty((3, 1)), np.empty((3, 1))
     arg, deg, m, v = np.empty((3, 1), np.int32), np.empty(3), np.empty(1), np.empty(1)
-    _kernels.edgeconv_bn_forward(p, q, nbr, np.array([abs(gamma)]), np.array([beta]), eps, slope, y, pmax, arg,
+    layers.edgeconv_bn_forward(p, q, nbr, np.array([abs(gamma)]), np.array([beta]), eps, slope, y, pmax, arg,
                                  psum, deg, m, v)
     np.testing.assert_allclose(m, [mean], rtol=1e-15)
     np.testing.assert_allclose(v, [var], rtol=1e-14)

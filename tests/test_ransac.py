@@ -42,7 +42,7 @@ def test_bounded_overlap_abandons_only_rows_that_cannot_reach_the_bound(need):
     """`nearest_sq_dist_bounded` fills every row that keeps ``need`` points within reach
     bitwise as `nearest_sq_dist` does, and abandons only rows whose full count is below
     ``need``; `_overlap` gives those count -1 and the others the full search's count and sum."""
-    from autosynth.nn._kernels import nearest_sq_dist, nearest_sq_dist_bounded
+    from autosynth.nn.compiled.search import nearest_sq_dist, nearest_sq_dist_bounded
 
     rng = np.random.default_rng(need)
     T = rng.normal(size=(192, 3))
@@ -127,7 +127,7 @@ def test_overlap_kernel_equals_the_exhaustive_numpy_search(h, p, q):
     """The compiled nearest squared distance of every transformed point is the minimum of
     the explicitly summed squared differences (bitwise), and the overlap counts and sums
     those below d2."""
-    from autosynth.nn._kernels import nearest_sq_dist
+    from autosynth.nn.compiled.search import nearest_sq_dist
 
     rng = np.random.default_rng(h * 1000 + p + q)
     X, T = rng.normal(size=(h, p, 3)), rng.normal(size=(q, 3))

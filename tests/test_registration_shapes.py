@@ -7,10 +7,11 @@ import pytest
 import torch
 
 from autosynth.array_checks import ShapeError
+from autosynth.nn import assignment
 from autosynth.registration import RegistrationResult, get_method
 from autosynth.registration.baselines import features as F
 from autosynth.registration.baselines import teaser as TE
-from autosynth.registration.learned import bpnet, models
+from autosynth.registration.learned import models
 from autosynth.registration.learned.train import pose_metrics
 from autosynth.registration.resampling import resample_pair, voxel_downsample
 from autosynth.registration.svd import weighted_procrustes
@@ -31,7 +32,7 @@ FLAT = GOOD[:, :2]
     (lambda: voxel_downsample(GOOD.T, 0.1), "points"),
     (lambda: weighted_procrustes(torch.zeros(2, 5, 3), torch.zeros(2, 5, 3), torch.ones(2, 4)), "weights"),
     (lambda: models.normalise(torch.zeros(2, 5, 3), torch.zeros(3, 5, 3)), "tgt"),
-    (lambda: bpnet.sinkhorn_log(torch.zeros(5, 6), torch.tensor(0.0), 3), "scores"),
+    (lambda: assignment.sinkhorn_log(torch.zeros(5, 6), torch.tensor(0.0), 3), "scores"),
     (lambda: pose_metrics(np.tile(np.eye(4), (3, 1, 1)), np.tile(np.eye(4), (2, 1, 1)), np.ones(3)), "gt"),
 ])
 def test_bad_shape_raises_shape_error_naming_the_argument(call, name):

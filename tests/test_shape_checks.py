@@ -8,7 +8,8 @@ import torch
 
 from autosynth.array_checks import ShapeError
 from autosynth.nn.chamfer import chamfer
-from autosynth.nn.dgcnn import EdgeConv, knn
+from autosynth.nn.dgcnn import EdgeConv
+from autosynth.nn.knn import knn
 from autosynth.nn.surrogate import SurrogateAE, SurrogateSpec
 from autosynth.synth import write_dataset
 

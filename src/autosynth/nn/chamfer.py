@@ -52,7 +52,7 @@ def _check_pair(x: torch.Tensor, y: torch.Tensor) -> None:
 METHODS = ("auto", "kdtree", "matmul", "brute")
 
 #: ``auto`` searches CPU clouds of at most this many (x, y) pairs per item exhaustively
-#: (`autosynth.nn._kernels.nearest_brute`, the kd-tree's float64 distances): at the quick
+#: (`autosynth.nn.compiled.search.nearest_brute`, the kd-tree's float64 distances): at the quick
 #: preset's 256 points that is 3-5x faster than two kd-trees per item (bench_surrogate.py)
 BRUTE_PAIRS = 1 << 17
 
@@ -84,7 +84,7 @@ def nearest(
 
 
 def _nearest_brute(xn: np.ndarray, yn: np.ndarray) -> NearestResult:
-    from ._kernels import nearest_brute  # numba: imported on first use
+    from .compiled.search import nearest_brute  # numba: imported on first use
 
     b, n, _ = xn.shape
     x_to_y = np.empty((b, n), dtype=np.int64)

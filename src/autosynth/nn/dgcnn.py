@@ -1,8 +1,8 @@
-"""DGCNN building blocks: kNN graphs and EdgeConv layers (Wang et al., 2019).
+"""The surrogate's DGCNN (Wang et al., 2019): EdgeConv layers, the per-point embedding and
+the encoder stacking them.
 
 Layout convention: every function here takes point features **channels-last**,
-``x: (B, N, C)`` (batch, points, channels). Code written for the public DGCNN/DCP layout
-``(B, C, N)`` passes ``channels_first=True`` to `knn` or transposes once.
+``x: (B, N, C)`` (batch, points, channels). The kNN graphs come from `autosynth.nn.knn`.
 
 EdgeConv computes, for each point i and its k neighbours j (the point itself included,
 as in DGCNN),
@@ -15,192 +15,28 @@ Wa x_j + (Wb - Wa) x_i``, so one per-point matmul replaces a matmul per edge), a
 batch norm is a per-channel affine map whose sign is the sign of its scale, so
 ``max_j LeakyReLU(BN(e_j)) = LeakyReLU(BN'(max_j s e_j))`` with ``s = sign(gamma)``: the
 normalised, activated (B, N, k, F) tensor is never formed. On the CPU the neighbour
-max/sum and the kNN selection run as compiled loops (`autosynth.nn._kernels`, Numba), so
+max/sum runs as compiled loops (`autosynth.nn.compiled.ops.neighbor_max_sum`), so
 no (B, N, k, F) tensor is formed at all, and in training mode the max, the batch
 statistics and the output of a layer are one compiled function with its own backward
-(`edgeconv_bn`; ``EdgeConv.fused = False`` gives the torch composition it replaces, the
-same function to rounding); elsewhere they are torch ops. ``naive=True`` runs the public
-code's form (concatenated edge features through a 1x1 Conv2d, BatchNorm2d, LeakyReLU, max)
-on the same parameters; the tests check both forms agree.
+(`autosynth.nn.compiled.ops.edgeconv_bn`; ``EdgeConv.fused = False`` gives the torch
+composition it replaces, the same function to rounding); elsewhere they are torch ops.
+``naive=True`` runs the public code's form (concatenated edge features through a 1x1
+Conv2d, BatchNorm2d, LeakyReLU, max) on the same parameters; the tests check both forms
+agree.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from ..array_checks import check_shape
-
-#: bound on the elements of one (B, rows, N) distance block in `knn`
-CHUNK_ELEMS = 1 << 24
-#: ``auto`` searches 3-D CPU clouds of at most this many points squared exhaustively
-#: (`autosynth.nn._kernels.knn_brute`, the kd-tree's float64 distances): faster than a
-#: kd-tree per item at a few hundred points
-BRUTE_PAIRS = 1 << 17
-
-
-def knn(
-    x: torch.Tensor,
-    k: int,
-    *,
-    channels_first: bool = False,
-    method: str = "auto",
-    chunk_elems: int = CHUNK_ELEMS,
-) -> torch.Tensor:
-    """Indices of the k nearest neighbours of every point, in feature space.
-
-    Args:
-        x: (B, N, C) features (or (B, C, N) with ``channels_first=True``); any C.
-        k: neighbours per point, 1 <= k <= N. The point itself is included (distance 0).
-        method: ``auto`` (3-D CPU inputs: ``brute`` up to ``BRUTE_PAIRS`` = N^2, else
-            kd-tree; otherwise matmul + top-k), ``kdtree`` (CPU, float64, exact),
-            ``brute`` (CPU, compiled exhaustive search, the kd-tree's float64 distances,
-            ascending, ties to the lower index) or ``matmul`` (|x_i|^2 - 2 x_i.x_j +
-            |x_j|^2, top-k).
-        chunk_elems: memory bound for one block of the distance matrix (matmul).
-
-    Returns:
-        (B, N, k) int64 indices into the N points, in no particular order; no gradient.
-    """
-    check_shape(x, "B C N" if channels_first else "B N C", "x")
-    if channels_first:
-        x = x.transpose(1, 2)
-    b, n, c = x.shape
-    if not 1 <= int(k) <= n:
-        raise ValueError(f"knn needs 1 <= k <= N, got k={k} for N={n}")
-    k = int(k)
-    if method not in ("auto", "kdtree", "matmul", "brute"):
-        raise ValueError(f"unknown knn method {method!r}; valid: auto, kdtree, matmul, brute")
-    with torch.no_grad():
-        if method == "auto":
-            method = ("brute" if n * n <= BRUTE_PAIRS else "kdtree") if (x.device.type == "cpu" and c <= 3) else "matmul"
-        if method in ("kdtree", "brute") and x.device.type == "cpu":
-            xn = x.detach().numpy()
-            if np.isfinite(xn).all():
-                return _knn_brute(xn, k) if method == "brute" else _knn_kdtree(xn, k)
-        return _knn_matmul(x.detach(), k, chunk_elems)
-
-
-def _knn_kdtree(xn: np.ndarray, k: int) -> torch.Tensor:
-    from scipy.spatial import cKDTree
-
-    b, n, _ = xn.shape
-    out = np.empty((b, n, k), dtype=np.int64)
-    for i in range(b):
-        pts = xn[i].astype(np.float64)
-        _, idx = cKDTree(pts).query(pts, k=k)
-        out[i] = idx.reshape(n, k)
-    return torch.from_numpy(out)
-
-
-def _knn_brute(xn: np.ndarray, k: int) -> torch.Tensor:
-    from ._kernels import knn_brute  # numba: imported on first use
-
-    out = np.empty(xn.shape[:2] + (k,), dtype=np.int64)
-    knn_brute(np.ascontiguousarray(xn, dtype=np.float64), k, out)
-    return torch.from_numpy(out)
-
-
-def _knn_matmul(x: torch.Tensor, k: int, chunk_elems: int) -> torch.Tensor:
-    b, n, _ = x.shape
-    xx = (x * x).sum(-1)  # (B, N)
-    xt = x.transpose(1, 2)
-    if _compiled_ok(x):
-        return _knn_matmul_cpu(x, xx, xt, k, chunk_elems)
-    rows = max(1, min(n, int(chunk_elems) // max(1, b * n)))
-    out = torch.empty(b, n, k, dtype=torch.long, device=x.device)
-    for s in range(0, n, rows):
-        e = min(n, s + rows)
-        # |x_j|^2 - 2 x_i . x_j  (|x_i|^2 is constant along the row)
-        d = torch.baddbmm(xx[:, None, :], x[:, s:e], xt, alpha=-2.0)
-        out[:, s:e] = d.topk(k, dim=2, largest=False, sorted=False).indices
-    return out
-
-
-#: bound on one (rows, N) distance block on the CPU: small enough to stay in cache
-CPU_BLOCK_ELEMS = 1 << 18
-#: batches whose whole (B, N, N) distance tensor has at most this many entries get it from
-#: one ``baddbmm`` and one selection call (the quick surrogate's 8 x 256 x 256): the same
-#: work as item by item, without 2 B calls' overhead (-0.3 ms of a 2.5 ms graph)
-CPU_BATCH_ELEMS = 1 << 21
-
-
-def _knn_matmul_cpu(x, xx, xt, k: int, chunk_elems: int) -> torch.Tensor:
-    """CPU kNN: per-item row blocks of the distance matrix (BLAS), then the compiled
-    k-smallest selection of `autosynth.nn._kernels` (two compare-only passes per row;
-    see the kNN rows of benchmarks/bench_surrogate.py for ``torch.topk`` next to it).
-    Blocks of at most ``CPU_BLOCK_ELEMS`` keep each distance block in cache; a batch of
-    at most ``CPU_BATCH_ELEMS`` distances is one block (one ``baddbmm``, one selection).
-    """
-    from ._kernels import select_k_smallest  # numba: imported on first use
-
-    b, n, _ = x.shape
-    out = np.empty((b, n, k), dtype=np.int64)
-    if b * n * n <= min(int(chunk_elems), CPU_BATCH_ELEMS):
-        d = torch.baddbmm(xx[:, None, :], x, xt, alpha=-2.0).numpy()
-        select_k_smallest(d.reshape(b * n, n), k, out.reshape(b * n, k))
-        return torch.from_numpy(out)
-    rows = max(1, min(n, min(int(chunk_elems), CPU_BLOCK_ELEMS) // max(1, n)))
-    for i in range(b):
-        for s in range(0, n, rows):
-            e = min(n, s + rows)
-            d = torch.addmm(xx[i][None, :], x[i, s:e], xt[i], alpha=-2.0).numpy()
-            select_k_smallest(d, k, out[i, s:e])
-    return torch.from_numpy(out)
-
-
-def knn_public(x: torch.Tensor, k: int) -> torch.Tensor:
-    """kNN as the public DGCNN/DCP code computes it: the full (B, N, N) matrix of
-    -|x_i - x_j|^2 from one matmul, then a sorted ``topk`` of every row. x (B, N, C).
-
-    The baseline of benchmarks/bench_surrogate.py's "public code" step; `knn` is the
-    fast form (same neighbour sets, see the tests).
-    """
-    with torch.no_grad():
-        xt = x.transpose(1, 2)
-        inner = -2 * torch.matmul(x, xt)
-        xx = (xt ** 2).sum(dim=1, keepdim=True)
-        return (-xx - inner - xx.transpose(2, 1)).topk(k=k, dim=-1)[1]
-
-
-def knn_naive(x: torch.Tensor, k: int) -> torch.Tensor:
-    """Reference kNN: explicit pairwise squared differences, stable argsort. x (B, N, C)."""
-    d = (x[:, :, None, :] - x[:, None, :, :]).pow(2).sum(-1)
-    return torch.argsort(d, dim=2, stable=True)[:, :, :k]
-
-
-def flat_neighbors(idx: torch.Tensor, n: int) -> torch.Tensor:
-    """idx (B, N', k) indices into each item's n points -> (B, N', k) rows of the
-    flattened (B * n, ...) tensor."""
-    return idx + (torch.arange(idx.shape[0], device=idx.device) * n).view(-1, 1, 1)
-
-
-def _compiled_ok(t: torch.Tensor) -> bool:
-    """Whether the compiled CPU loops of `autosynth.nn._kernels` take this tensor."""
-    return t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
-
-
-def _use_compiled(t: torch.Tensor, impl: str, what: str) -> bool:
-    """Whether ``what`` (an op with ``impl`` auto / cpu / torch) runs its compiled CPU form
-    on ``t``: ``cpu`` always (refused for a tensor the loops do not take), ``auto`` when they
-    take it, ``torch`` never."""
-    if impl not in ("auto", "cpu", "torch"):
-        raise ValueError(f"unknown {what} impl {impl!r}; valid: auto, cpu, torch")
-    ok = _compiled_ok(t)
-    if impl == "cpu" and not ok:
-        raise ValueError(f"impl='cpu' needs a float32/float64 CPU tensor, got {t.dtype} on {t.device}")
-    return impl == "cpu" or (impl == "auto" and ok)
-
-
-def gather_neighbors(p: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """p (B, N, F), idx (B, N, k) -> (B, N, k, F) with out[b, i, j] = p[b, idx[b, i, j]]."""
-    b, n, f = p.shape
-    k = idx.shape[2]
-    return p.reshape(b * n, f).index_select(0, flat_neighbors(idx, n).reshape(-1)).view(b, idx.shape[1], k, f)
+from .compiled.check import compiled_ok
+from .compiled.ops import bn_leaky, edgeconv_bn, neighbor_max_sum
+from .knn import flat_neighbors, gather_neighbors, knn, knn_public
 
 
 class EdgeConv(nn.Module):
@@ -251,7 +87,7 @@ class EdgeConv(nn.Module):
         p = F.linear(x, w_a * sgn[:, None])  # (B, N, F)
         q = F.linear(x, (w_b - w_a) * sgn[:, None])  # (B, N, F)
         use_batch = self.training or bn.running_mean is None
-        if use_batch and self.fused and _compiled_ok(p):
+        if use_batch and self.fused and compiled_ok(p):
             # the compiled form of everything below (`edgeconv_bn`): four passes over the
             # per-point maps forward (the neighbour max and sums among them), three backward
             y, mean, var = edgeconv_bn(p, q, idx, gamma, beta, bn.eps, self.negative_slope)
@@ -290,119 +126,6 @@ class EdgeConv(nn.Module):
         return y.max(dim=-1)[0].permute(0, 2, 1)
 
 
-class _NeighborMaxSumTorch(torch.autograd.Function):
-    """(max_j p[idx], sum_j p[idx]) over the k neighbours in PyTorch ops (any device)."""
-
-    @staticmethod
-    def forward(ctx, p, idx):
-        g = gather_neighbors(p, idx)
-        pmax = g.amax(dim=2)
-        psum = g.sum(dim=2)
-        if ctx.needs_input_grad[0]:
-            # where the max is attained: 1 byte per edge instead of keeping g alive
-            ctx.save_for_backward(idx, g == pmax.unsqueeze(2))
-        ctx.shape = p.shape
-        return pmax, psum
-
-    @staticmethod
-    def backward(ctx, g_max, g_sum):
-        idx, hit = ctx.saved_tensors
-        b, n, f = ctx.shape
-        if g_max is None:  # only one of the two outputs was used
-            g_max = torch.zeros_like(g_sum)
-        if g_sum is None:
-            g_sum = torch.zeros_like(g_max)
-        grad_edge = torch.where(hit, (g_max + g_sum).unsqueeze(2), g_sum.unsqueeze(2))
-        grad_p = torch.zeros(b * n, f, dtype=grad_edge.dtype, device=grad_edge.device)
-        grad_p.index_add_(0, flat_neighbors(idx, n).reshape(-1), grad_edge.reshape(-1, f))
-        return grad_p.view(b, n, f), None
-
-
-class _NeighborMaxSumCPU(torch.autograd.Function):
-    """The same on the CPU with the compiled loops of `autosynth.nn._kernels`.
-
-    The max's gradient goes to the first neighbour attaining it (as ``max(dim)`` in
-    the public code); the torch form splits it over ties, which are measure-zero.
-    """
-
-    @staticmethod
-    def forward(ctx, p, idx):
-        from . import _kernels  # lazy: loads numba
-
-        b, n, f = p.shape
-        k = idx.shape[2]
-        nbr = flat_neighbors(idx, n).reshape(b * n, k).numpy()
-        pn = p.detach().reshape(b * n, f).numpy()
-        pmax = np.empty((b * n, f), dtype=pn.dtype)
-        psum = np.empty((b * n, f), dtype=pn.dtype)
-        arg = np.empty((b * n, f), dtype=np.int32)
-        _kernels.neighbor_max_sum_forward(pn, nbr, pmax, psum, arg)
-        ctx.nbr, ctx.arg, ctx.shape, ctx.np_dtype = nbr, arg, (b, n, f), pn.dtype
-        return torch.from_numpy(pmax).view(b, n, f), torch.from_numpy(psum).view(b, n, f)
-
-    @staticmethod
-    def backward(ctx, g_max, g_sum):
-        from . import _kernels  # lazy: loads numba
-
-        b, n, f = ctx.shape
-        ref = g_max if g_max is not None else g_sum
-        g_max = torch.zeros_like(ref) if g_max is None else g_max
-        g_sum = torch.zeros_like(ref) if g_sum is None else g_sum
-        grad_p = np.zeros((b * n, f), dtype=ctx.np_dtype)
-        _kernels.neighbor_max_sum_backward(g_max.detach().reshape(b * n, f).contiguous().numpy(),
-                                           g_sum.detach().reshape(b * n, f).contiguous().numpy(),
-                                           ctx.nbr, ctx.arg, grad_p)
-        return torch.from_numpy(grad_p).view(b, n, f), None
-
-
-def neighbor_max_sum(p: torch.Tensor, idx: torch.Tensor, impl: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
-    """Max and sum of p (B, N, F) over each point's neighbours idx (B, N, k): (B, N, F) each.
-
-    ``impl``: ``auto`` (compiled CPU loops for float32/float64 CPU tensors, else torch),
-    ``cpu`` or ``torch``. The backward sends the max's gradient to the neighbour
-    attaining the max (ties are measure-zero for real data) and the sum's gradient to
-    all neighbours.
-    """
-    if _use_compiled(p, impl, "neighbor_max_sum"):
-        return _NeighborMaxSumCPU.apply(p, idx)
-    return _NeighborMaxSumTorch.apply(p, idx)
-
-
-class _MaxMeanPoolCPU(torch.autograd.Function):
-    """``cat([f.amax(1), f.mean(1)], 1)`` with torch's forward and a one-pass compiled
-    backward (`autosynth.nn._kernels.max_mean_pool_backward`) giving torch's gradient to
-    the last bit, ties split as ``amax`` splits them; torch's own backward makes five
-    (B, N, C) passes (mask, two products, a quotient, a sum)."""
-
-    @staticmethod
-    def forward(ctx, f):
-        fmax = f.amax(dim=1)
-        ctx.save_for_backward(f, fmax)
-        return torch.cat([fmax, f.mean(dim=1)], dim=1)
-
-    @staticmethod
-    def backward(ctx, g):
-        from . import _kernels  # lazy: loads numba
-
-        f, fmax = ctx.saved_tensors
-        c = f.shape[2]
-        out = torch.empty_like(f, memory_format=torch.contiguous_format)
-        _kernels.max_mean_pool_backward(f.detach().contiguous().numpy(), fmax.detach().contiguous().numpy(),
-                                        np.array(g[:, :c].detach().numpy()), np.array(g[:, c:].detach().numpy()),
-                                        out.numpy())
-        return out
-
-
-def max_mean_pool(f: torch.Tensor, impl: str = "auto") -> torch.Tensor:
-    """Global max and mean pooling of per-point features f (B, N, C) -> (B, 2C):
-    ``cat([f.amax(1), f.mean(1)], 1)``. ``impl``: ``auto`` (the compiled backward for
-    float32/float64 CPU tensors, else torch), ``cpu`` or ``torch``; the same values and
-    gradients either way (tests/test_dgcnn.py compares them bitwise)."""
-    if _use_compiled(f, impl, "max_mean_pool"):
-        return _MaxMeanPoolCPU.apply(f)
-    return torch.cat([f.amax(dim=1), f.mean(dim=1)], dim=1)
-
-
 def _update_running(bn: nn.modules.batchnorm._BatchNorm, mean: torch.Tensor, var: torch.Tensor,
                     count: int) -> None:
     """``BatchNorm``'s running-statistics update from a batch's mean and biased variance
@@ -414,120 +137,6 @@ def _update_running(bn: nn.modules.batchnorm._BatchNorm, mean: torch.Tensor, var
         mom = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
         bn.running_mean.mul_(1 - mom).add_(mom * mean.detach())
         bn.running_var.mul_(1 - mom).add_(mom * var.detach() * (count / max(1, count - 1)))
-
-
-class _EdgeConvBNCPU(torch.autograd.Function):
-    """`edgeconv_bn` with the compiled loops of `autosynth.nn._kernels`
-    (`edgeconv_bn_forward` / `edgeconv_bn_backward`)."""
-
-    @staticmethod
-    def forward(ctx, p, q, idx, gamma, beta, eps: float, slope: float):
-        from . import _kernels  # lazy: loads numba
-
-        b, n, f = p.shape
-        k = idx.shape[2]
-        nbr = flat_neighbors(idx, n).reshape(b * n, k).numpy()
-        pn = p.detach().reshape(b * n, f).contiguous().numpy()
-        qn = q.detach().reshape(b * n, f).contiguous().numpy()
-        gabs = gamma.detach().abs().double().numpy()
-        bt = beta.detach().double().numpy()
-        y = np.empty_like(pn)
-        pmax = np.empty_like(pn)
-        arg = np.empty((b * n, f), dtype=np.int32)
-        psum = np.empty_like(pn)
-        deg = np.empty(b * n)
-        mean = np.empty(f)
-        var = np.empty(f)
-        _kernels.edgeconv_bn_forward(pn, qn, nbr, gabs, bt, float(eps), float(slope), y, pmax, arg, psum, deg,
-                                     mean, var)
-        ctx.saved = (pn, qn, nbr, pmax, arg, psum, deg, mean, var, gabs, bt)
-        ctx.eps, ctx.slope, ctx.shape = float(eps), float(slope), (b, n, f)
-        ctx.gamma_sign = torch.sign(gamma.detach()).double()
-        mean_t = torch.from_numpy(mean).to(p.dtype)
-        var_t = torch.from_numpy(var).to(p.dtype)
-        ctx.mark_non_differentiable(mean_t, var_t)
-        return torch.from_numpy(y).view(b, n, f), mean_t, var_t
-
-    @staticmethod
-    def backward(ctx, g_y, _g_mean, _g_var):
-        from . import _kernels  # lazy: loads numba
-
-        pn, qn, nbr, pmax, arg, psum, deg, mean, var, gabs, bt = ctx.saved
-        b, n, f = ctx.shape
-        if g_y is None:
-            return None, None, None, None, None, None, None
-        gy = g_y.detach().reshape(b * n, f).contiguous().numpy()
-        grad_p = np.empty_like(pn)
-        grad_q = np.empty_like(qn)
-        g_scale = np.empty(f)
-        g_beta = np.empty(f)
-        _kernels.edgeconv_bn_backward(gy, pn, qn, nbr, pmax, arg, psum, deg, mean, var, gabs, bt, ctx.eps,
-                                      ctx.slope, grad_p, grad_q, g_scale, g_beta)
-        dtype = g_y.dtype
-        grad_gamma = (torch.from_numpy(g_scale) * ctx.gamma_sign).to(dtype)
-        return (torch.from_numpy(grad_p).view(b, n, f), torch.from_numpy(grad_q).view(b, n, f), None,
-                grad_gamma, torch.from_numpy(g_beta).to(dtype), None, None)
-
-
-def edgeconv_bn(p: torch.Tensor, q: torch.Tensor, idx: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
-                eps: float, slope: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """An EdgeConv layer's training-mode output from its per-point maps p, q (B, N, F)
-    (sign-folded, see `EdgeConv`): ``LeakyReLU((max_j e_ij - mean) |gamma| / sqrt(var +
-    eps) + beta)`` over the edges e_ij = p_j + q_i of idx (B, N, k), with the batch's
-    edge mean and biased variance (F,), which it also returns (no gradient), for the
-    running statistics. CPU float32/float64 tensors, compiled loops; the reference is the
-    torch composition of `neighbor_max_sum` and `_edge_stats` (``EdgeConv.fused =
-    False``): the same function, its sums in float64 and in another order, so the values
-    agree to rounding, not bitwise (tests/test_dgcnn.py)."""
-    return _EdgeConvBNCPU.apply(p, q, idx, gamma, beta, float(eps), float(slope))
-
-
-class _BNLeakyCPU(torch.autograd.Function):
-    """`bn_leaky` with the compiled loops `bn_leaky_forward` / `bn_leaky_backward`."""
-
-    @staticmethod
-    def forward(ctx, z, gamma, beta, eps: float, slope: float):
-        from . import _kernels  # lazy: loads numba
-
-        zn = z.detach().contiguous().numpy()
-        g = gamma.detach().double().numpy()
-        bt = beta.detach().double().numpy()
-        f = zn.shape[1]
-        y = np.empty_like(zn)
-        mean = np.empty(f)
-        var = np.empty(f)
-        _kernels.bn_leaky_forward(zn, g, bt, float(eps), float(slope), y, mean, var)
-        ctx.saved = (zn, g, bt, mean, var)
-        ctx.eps, ctx.slope = float(eps), float(slope)
-        mean_t = torch.from_numpy(mean).to(z.dtype)
-        var_t = torch.from_numpy(var).to(z.dtype)
-        ctx.mark_non_differentiable(mean_t, var_t)
-        return torch.from_numpy(y), mean_t, var_t
-
-    @staticmethod
-    def backward(ctx, g_y, _g_mean, _g_var):
-        from . import _kernels  # lazy: loads numba
-
-        if g_y is None:
-            return None, None, None, None, None
-        zn, g, bt, mean, var = ctx.saved
-        grad_z = np.empty_like(zn)
-        g_gamma = np.empty(zn.shape[1])
-        g_beta = np.empty(zn.shape[1])
-        _kernels.bn_leaky_backward(g_y.detach().contiguous().numpy(), zn, g, bt, mean, var, ctx.eps, ctx.slope,
-                                   grad_z, g_gamma, g_beta)
-        dtype = g_y.dtype
-        return torch.from_numpy(grad_z), torch.from_numpy(g_gamma).to(dtype), torch.from_numpy(g_beta).to(dtype), None, None
-
-
-def bn_leaky(z: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor, eps: float,
-             slope: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Training-mode batch norm of the rows of z (R, F) then LeakyReLU, and the batch's mean
-    and biased variance (F,) (no gradient) for the running statistics; CPU float32/float64,
-    two compiled passes forward and two backward instead of torch's batch norm and
-    activation (their reference: ``PointLinear.fused = False``; the same function to
-    rounding, tests/test_dgcnn.py)."""
-    return _BNLeakyCPU.apply(z, gamma, beta, float(eps), float(slope))
 
 
 def _edge_stats(p: torch.Tensor, q: torch.Tensor, psum: torch.Tensor, idx: torch.Tensor):
@@ -582,7 +191,7 @@ class PointLinear(nn.Module):
         b, n, _ = x.shape
         z = F.linear(x, self.weight).reshape(b * n, -1)
         bn = self.bn
-        if self.fused and bn.affine and (self.training or bn.running_mean is None) and _compiled_ok(z):
+        if self.fused and bn.affine and (self.training or bn.running_mean is None) and compiled_ok(z):
             y, mean, var = bn_leaky(z, bn.weight, bn.bias, bn.eps, self.negative_slope)
             if self.training:
                 _update_running(bn, mean, var, z.shape[0])

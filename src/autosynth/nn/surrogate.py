@@ -19,7 +19,8 @@ from torch import nn
 
 from ..array_checks import ShapeError, check_shape
 from ..errors import InputError
-from .dgcnn import DGCNN, max_mean_pool
+from .compiled.ops import max_mean_pool
+from .dgcnn import DGCNN
 
 
 @dataclass(frozen=True)

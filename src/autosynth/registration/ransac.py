@@ -87,12 +87,12 @@ def _corres_ratio(a: np.ndarray, b: np.ndarray, idx: np.ndarray, T: np.ndarray, 
 def _overlap(X: np.ndarray, T: np.ndarray, d2: float, need: int = -1) -> tuple[np.ndarray, np.ndarray]:
     """Per hypothesis: (count of points of X (H, P, 3) whose nearest point of T (Q, 3) is closer
     than sqrt(d2), sum of those squared distances). The nearest squared distance is exact
-    (a compiled exhaustive search, `autosynth.nn._kernels.nearest_sq_dist_bounded`; 7-8x the
+    (a compiled exhaustive search, `autosynth.nn.compiled.search.nearest_sq_dist_bounded`; 7-8x the
     expanded-form ``einsum`` + ``argmin`` it replaced, which could pick a slightly farther
     point in a near tie). A hypothesis that cannot reach ``need`` points is abandoned part
     way and gets count -1 and sum 0 (it could not win: the search keeps the most points,
     ties to the lower RMSE); every other row is what the full search gives, bitwise."""
-    from ..nn._kernels import nearest_sq_dist_bounded
+    from ..nn.compiled.search import nearest_sq_dist_bounded
 
     r = np.empty(X.shape[:2], dtype=np.float64)
     alive = np.empty(X.shape[0], dtype=np.bool_)

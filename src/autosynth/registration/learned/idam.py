@@ -37,10 +37,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from ...errors import InputError
+from ...nn.knn import knn_indices
 from ..base import register_method
 from ..svd import DegenerateAlignmentWarning, weighted_procrustes
 from . import models
-from .bpnet import knn_indices
+from .descriptors import fpfh_features
 
 DEFAULTS: dict[str, Any] = {
     "features": "gnn",  # gnn | fpfh
@@ -54,9 +55,6 @@ DEFAULTS: dict[str, Any] = {
     "icp_refine": False,
     "icp_distance": 0.1,
 }
-
-
-fpfh_features = models.fpfh_features  # shared with BPNet's ``features: fpfh``
 
 
 class MLP(nn.Module):
