@@ -16,7 +16,7 @@ call (the order alternating) and reports medians of wall-clock and CPU time:
 * Training pairs of the ``--preset`` (default ``cpu``) with the dense features of
   ``features: fpfh_dense`` (`PairDataset` with `models.DenseFeatures`, as
   benchmarks/profile_steps.py builds it): seconds per pair with
-  ``descriptors.FPFH_IMPL = "open3d"`` (before) and ``"numba"`` (after), the same pairs
+  ``DenseFeatures(impl="open3d")`` (before) and ``impl="numba"`` (after), the same pairs
   without features (what the features cost), and how far apart the two forms' float32
   features are.
 * The machine's dense matmul rate and load average at the start and the end
@@ -93,10 +93,12 @@ def bench_kernel(n: int, repeats: int, radius: float = 0.3, max_nn: int = 100) -
 
 
 def bench_pairs(preset: str, pairs: int) -> dict:
+    import dataclasses
+
     from bench_registration import _meshes
 
     from autosynth.config import load_preset
-    from autosynth.registration.learned import descriptors, models
+    from autosynth.registration.learned import models
     from autosynth.registration.pairs.datasets import PairDataset
     from autosynth.registration.pairs.make import PairConfig
 
@@ -106,35 +108,29 @@ def bench_pairs(preset: str, pairs: int) -> dict:
     dense = models.dense_features_for(ncfg)
     if dense is None:
         raise SystemExit(f"preset {preset}: registration.bpnet.features is not fpfh_dense, no dense features to time")
-    ds = PairDataset(_meshes(), pcfg, 0, features=dense)
+    ds = {k: PairDataset(_meshes(), pcfg, 0, features=dataclasses.replace(dense, impl=k)) for k in ("open3d", "numba")}
     plain = PairDataset(_meshes(), pcfg, 0)
     forms = ("open3d", "numba", "none")
     wall: dict = {k: [] for k in forms}
     cpu: dict = {k: [] for k in forms}
     diffs, equal = [], []
-    old = descriptors.FPFH_IMPL
-    try:
-        for k in forms[:2]:  # warm-up
-            descriptors.FPFH_IMPL = k
-            ds[10**6]
-        plain[10**6]
-        for i in range(pairs):
-            feats = {}
-            order = forms if i % 2 == 0 else forms[::-1]
-            for k in order:
-                if k == "none":
-                    w, c, _ = _timed(lambda: plain[i])
-                else:
-                    descriptors.FPFH_IMPL = k
-                    w, c, item = _timed(lambda: ds[i])
-                    feats[k] = (item["source_features"].numpy(), item["target_features"].numpy())
-                wall[k].append(w)
-                cpu[k].append(c)
-            for a, b in zip(feats["open3d"], feats["numba"]):
-                diffs.append(float(np.abs(a - b).max()))
-                equal.append(float((a == b).mean()))
-    finally:
-        descriptors.FPFH_IMPL = old
+    for k in forms[:2]:  # warm-up
+        ds[k][10**6]
+    plain[10**6]
+    for i in range(pairs):
+        feats = {}
+        order = forms if i % 2 == 0 else forms[::-1]
+        for k in order:
+            if k == "none":
+                w, c, _ = _timed(lambda: plain[i])
+            else:
+                w, c, item = _timed(lambda: ds[k][i])
+                feats[k] = (item["source_features"].numpy(), item["target_features"].numpy())
+            wall[k].append(w)
+            cpu[k].append(c)
+        for a, b in zip(feats["open3d"], feats["numba"]):
+            diffs.append(float(np.abs(a - b).max()))
+            equal.append(float((a == b).mean()))
     res = _summary(wall, cpu)
     none, none_cpu = float(np.median(wall["none"])), float(np.median(cpu["none"]))
     res.update(preset=preset, pairs=pairs, points=[pcfg.source_points, pcfg.target_points], source_dense=pcfg.source_dense,

@@ -402,7 +402,7 @@ def test_deterministic_and_order_free():
     assert _diff(F.fpfh(pts[perm], n[perm], r, k), a[perm]) <= TOL
 
 
-def test_learned_features_equal_the_open3d_path(monkeypatch):
+def test_learned_features_equal_the_open3d_path():
     """`_oriented_fpfh` (dense FPFH of BPNet / IDAM and training pairs) gives the same
     descriptors with the kernel as with Open3D's compute_fpfh_feature."""
     import trimesh
@@ -413,13 +413,11 @@ def test_learned_features_equal_the_open3d_path(monkeypatch):
     box = np.asarray(trimesh.sample.sample_surface(trimesh.creation.box(extents=(1.0, 0.6, 0.3)), 3000, seed=11)[0])
     out = {}
     for impl in ("open3d", "numba"):
-        monkeypatch.setattr(descriptors, "FPFH_IMPL", impl)
-        out[impl] = (descriptors.dense_fpfh_table(dense, 1.4)[1], descriptors.dense_fpfh_table(box, 0.6)[1],
-                     descriptors._oriented_fpfh(dense[::4], 0.2, 0.4, np.zeros(3)))
+        out[impl] = (descriptors.dense_fpfh_table(dense, 1.4, impl=impl)[1], descriptors.dense_fpfh_table(box, 0.6, impl=impl)[1],
+                     descriptors._oriented_fpfh(dense[::4], 0.2, 0.4, np.zeros(3), impl))
     for a, b in zip(out["open3d"], out["numba"]):
         assert a.dtype == b.dtype == np.float32
         # float32 of values that agree to ~1e-13: equal but for a rare last-bit rounding
         assert np.abs(a - b).max() <= 2e-5 and (a == b).mean() > 0.999
-    monkeypatch.setattr(descriptors, "FPFH_IMPL", "nope")
-    with pytest.raises(ValueError, match="FPFH_IMPL"):
-        descriptors._oriented_fpfh(dense[::4], 0.2, 0.4, np.zeros(3))
+    with pytest.raises(ValueError, match="impl"):
+        descriptors._oriented_fpfh(dense[::4], 0.2, 0.4, np.zeros(3), "nope")

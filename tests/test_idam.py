@@ -85,11 +85,11 @@ def _ellipsoid(n=256, seed=0):
     return torch.tensor((p / np.linalg.norm(p, axis=1, keepdims=True) * [1.0, 0.6, 0.3])[None])
 
 
-def test_fpfh_features_are_open3d_fpfh_with_rotation_invariant_normals(monkeypatch):
+def test_fpfh_features_are_open3d_fpfh_with_rotation_invariant_normals():
     """Three properties worked out from the definition, not from the output:
     - Open3D's FPFH: 3 histograms of 11 bins, each the point's SPFH (normalised to 100)
       plus the distance-weighted mean of its neighbours' SPFH, so each sums to 200, and
-      the histograms equal Open3D's ``compute_fpfh_feature`` (`descriptors.FPFH_IMPL`) for the
+      the histograms equal Open3D's ``compute_fpfh_feature`` (``impl="open3d"``) for the
       same normals;
     - a function of the cloud as a set: permuting the points permutes the rows;
     - invariant to a rotation about the origin (normals oriented away from it): on a
@@ -99,19 +99,17 @@ def test_fpfh_features_are_open3d_fpfh_with_rotation_invariant_normals(monkeypat
     from scipy.spatial.transform import Rotation
 
     x = _ellipsoid()
-    f = idam.fpfh_features(x, (0.3, 0.6)).double()
+    f = descriptors.fpfh_features(x, (0.3, 0.6)).double()
     assert f.shape == (1, 256, 33)
     torch.testing.assert_close(f[0].reshape(256, 3, 11).sum(-1), torch.full((256, 3), 200.0, dtype=torch.float64),
                                rtol=0, atol=1e-3)
-    with monkeypatch.context() as m:
-        m.setattr(descriptors, "FPFH_IMPL", "open3d")
-        ref = idam.fpfh_features(x, (0.3, 0.6)).double()
+    ref = descriptors.fpfh_features(x, (0.3, 0.6), impl="open3d").double()
     torch.testing.assert_close(f, ref, rtol=1e-5, atol=1e-3)
     perm = torch.randperm(256, generator=torch.Generator().manual_seed(0))
-    torch.testing.assert_close(idam.fpfh_features(x[:, perm], (0.3, 0.6)).double(), f[:, perm])
+    torch.testing.assert_close(descriptors.fpfh_features(x[:, perm], (0.3, 0.6)).double(), f[:, perm])
     for s in range(2):
         R = torch.tensor(Rotation.random(random_state=s).as_matrix())
-        moved = (idam.fpfh_features(x @ R.T, (0.3, 0.6)).double() - f).abs().sum(-1)
+        moved = (descriptors.fpfh_features(x @ R.T, (0.3, 0.6)).double() - f).abs().sum(-1)
         assert float(moved.mean()) < 2.0, float(moved.mean())
 
 

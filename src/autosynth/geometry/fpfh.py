@@ -1,12 +1,26 @@
-"""Fast Point Feature Histograms (FPFH, Rusu et al. 2009) exactly as Open3D 0.20 makes them.
+"""The one FPFH service of the package: normals, their orientation, and Fast Point Feature
+Histograms (FPFH, Rusu et al. 2009) exactly as Open3D 0.20 makes them.
 
-`fpfh(points, normals, radius, max_nn)` returns what
-``o3d.pipelines.registration.compute_fpfh_feature(pcd, KDTreeSearchParamHybrid(radius,
-max_nn))`` returns (transposed to (N, 33)), in float64 with the same operations, several
-times faster on one core: the neighbourhoods come from one SciPy
-kd-tree pair query and the histograms from serial Numba loops (``cache=True``, no
-``fastmath``: IEEE arithmetic, deterministic). `fpfh_open3d` is the reference the tests
-compare it with; the classical baselines keep calling Open3D.
+Every FPFH in the package comes from here: the classical baselines (RANSAC, FGR), TEASER++
+and the other baselines' cloud preparation (`autosynth.registration.baselines.clouds`), and
+the learned descriptors of BPNet, IDAM and the FPFH metric
+(`autosynth.registration.learned.descriptors`).
+
+* `estimate_normals`: Open3D's ``estimate_normals`` (hybrid radius / max_nn search,
+  unoriented), optionally with the normal of the k nearest points for points whose
+  radius ball is too sparse;
+* `orient_normals`: each normal flipped away from a centre (``outward``), towards a
+  viewpoint (``camera``), or left as is (``none``);
+* `fpfh(points, normals, radius, max_nn, impl=...)`: the histograms, the implementation
+  chosen by name: ``"numba"`` (the kernel below, the default) or ``"open3d"``
+  (`fpfh_open3d`, ``compute_fpfh_feature`` itself: the reference the tests compare the
+  kernel with, and what the classical baselines keep calling).
+
+The kernel returns what ``o3d.pipelines.registration.compute_fpfh_feature(pcd,
+KDTreeSearchParamHybrid(radius, max_nn))`` returns (transposed to (N, 33)), in float64
+with the same operations, several times faster on one core: the neighbourhoods come from
+one SciPy kd-tree pair query and the histograms from serial Numba loops (``cache=True``,
+no ``fastmath``: IEEE arithmetic, deterministic).
 
 Definition (Open3D's ``Feature.cpp`` and ``KDTreeFlann::SearchHybrid``, and where the
 two differ, what its x86-64 0.20 build executes):
@@ -139,12 +153,24 @@ def hybrid_neighbours(points: np.ndarray, radius: float, max_nn: int = 100) -> N
     return Neighbours(*_rows_from_pairs(p, pairs, r * r, max_nn - 1), pairs)
 
 
+#: the FPFH implementations `fpfh` takes by name: the kernel of this module and Open3D's
+IMPLS = ("numba", "open3d")
+
+
 def fpfh(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: int = 100,
-         neighbours: Neighbours | None = None) -> np.ndarray:
+         neighbours: Neighbours | None = None, impl: str = "numba") -> np.ndarray:
     """(N, 33) float64 FPFH of the cloud ``points`` (N, 3) with ``normals`` (N, 3), as
     Open3D's ``compute_fpfh_feature`` with ``KDTreeSearchParamHybrid(radius, max_nn)``
     (see the module docstring). ``neighbours``: a `hybrid_neighbours` result of the same
-    points, radius and max_nn, to reuse one search (not checked)."""
+    points, radius and max_nn, to reuse one search (not checked; kernel only).
+    ``impl``: ``"numba"`` (the kernel) or ``"open3d"`` (`fpfh_open3d`): the same numbers
+    to about 1e-13, the kernel about three times faster."""
+    if impl == "open3d":
+        if neighbours is not None:
+            raise ValueError("fpfh: neighbours are the kernel's (impl='numba'); Open3D searches itself")
+        return fpfh_open3d(points, normals, radius, max_nn)
+    if impl != "numba":
+        raise ValueError(f"fpfh impl must be one of {', '.join(IMPLS)}, got {impl!r}")
     return _histograms(points, normals, radius, max_nn, neighbours, final=True)
 
 
@@ -208,6 +234,55 @@ def fpfh_open3d(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: 
     pcd.normals = o3d.utility.Vector3dVector(n)
     f = o3d.pipelines.registration.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=r, max_nn=max_nn))
     return np.asarray(f.data, dtype=np.float64).T.copy()
+
+
+#: normal orientations `orient_normals` takes
+ORIENTATIONS = ("outward", "camera", "none")
+
+
+def estimate_normals(points: np.ndarray, radius: float, max_nn: int = 30, sparse_knn: int | None = None) -> np.ndarray:
+    """(N, 3) float64 unit normals of ``points`` (N, 3): Open3D's ``estimate_normals`` with
+    ``KDTreeSearchParamHybrid(radius, max_nn)``, unoriented (the eigen-solver's sign).
+
+    ``sparse_knn``: points with fewer than 4 points in their ``radius`` ball take the normal
+    of their ``sparse_knn`` nearest points instead (Open3D gives them a fixed (0, 0, 1),
+    which no rotation of the cloud moves); None keeps Open3D's.
+    """
+    from .._o3d import o3d  # lazy: loads open3d
+
+    p, _ = _check(points)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=int(max_nn)))
+    n = np.asarray(pcd.normals).copy()
+    if sparse_knn is not None and len(p):
+        from scipy.spatial import cKDTree
+
+        sparse = cKDTree(p).query_ball_point(p, float(radius), return_length=True) < 4
+        if sparse.any():
+            knn = o3d.geometry.PointCloud(pcd.points)
+            knn.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=int(sparse_knn)))
+            n[sparse] = np.asarray(knn.normals)[sparse]
+    return n
+
+
+def orient_normals(points: np.ndarray, normals: np.ndarray, orient: str = "outward", centre: np.ndarray | None = None,
+                   viewpoint: np.ndarray | None = None) -> np.ndarray:
+    """A copy of ``normals`` (N, 3) of ``points`` (N, 3), each flipped where it points the
+    wrong way: ``"outward"``: away from ``centre`` (default the points' centroid: the
+    outside of a whole object; a depth view's centroid lies behind its surface, so its
+    normals then face the camera); ``"camera"``: towards ``viewpoint`` (default the origin,
+    a depth view in the camera frame); ``"none"``: as given."""
+    p = np.asarray(points, dtype=np.float64)
+    n = np.array(normals, dtype=np.float64)
+    if orient == "outward":
+        away = p - (p.mean(axis=0) if centre is None else np.asarray(centre, dtype=np.float64))
+        n[np.einsum("ij,ij->i", n, away) < 0] *= -1
+    elif orient == "camera":
+        vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
+        n[np.einsum("ij,ij->i", n, vp - p) < 0] *= -1
+    elif orient != "none":
+        raise ValueError(f"normal orientation must be one of {', '.join(ORIENTATIONS)}, got {orient!r}")
+    return n
 
 
 # ----------------------------------------------------------------------------- kernels

@@ -1,5 +1,8 @@
 """Classical registration baselines through Open3D: ICP, FGR (FPFH), RANSAC (FPFH).
 
+Normals and FPFH come from the FPFH service `autosynth.geometry.fpfh` (Open3D's
+implementation, as Open3D's own pipelines compute them).
+
 Every length parameter is a *fraction of the object's diameter* ``d``, measured on the
 source (model) cloud for each call (largest distance between convex-hull vertices), so
 one setting works for a 5 cm duck and a 40 cm watering can:
@@ -42,8 +45,9 @@ from typing import Any
 import numpy as np
 
 from ...errors import InputError
+from ...geometry.fpfh import estimate_normals, fpfh, orient_normals
 from ..base import RegistrationResult, Timer, check_cloud, dataclass_from_kwargs, register_method
-from .clouds import to_pcd
+from .clouds import BASELINE_FPFH, o3d_feature, to_pcd
 from .icp import icp
 from .measure import diameter
 from .parts import Refinement, check_count
@@ -91,13 +95,16 @@ class ClassicalParams:
 
 
 def _features(pc, voxel: float, p: ClassicalParams):
+    """The voxel-downsampled cloud (an Open3D ``PointCloud`` with its unoriented normals) and
+    its FPFH as an Open3D ``Feature`` (normals and histograms by the FPFH service,
+    Open3D's implementation)."""
     from ..._o3d import o3d  # lazy: Open3D is heavy
 
     down = pc.voxel_down_sample(voxel)
-    down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=p.normal_radius * voxel, max_nn=p.max_nn_normal))
-    fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-        down, o3d.geometry.KDTreeSearchParamHybrid(radius=p.feature_radius * voxel, max_nn=p.max_nn_feature))
-    return down, fpfh
+    pts = np.asarray(down.points)
+    nrm = estimate_normals(pts, p.normal_radius * voxel, p.max_nn_normal)
+    down.normals = o3d.utility.Vector3dVector(nrm)
+    return down, o3d_feature(fpfh(pts, nrm, p.feature_radius * voxel, p.max_nn_feature, impl=BASELINE_FPFH))
 
 
 class _Classical:
@@ -129,9 +136,9 @@ class _Classical:
 
         with timer("refine"):
             if ref.point_to_plane and not tgt.has_normals():
-                tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
-                    radius=p.normal_radius * voxel, max_nn=p.max_nn_normal))
-                tgt.orient_normals_towards_camera_location(np.zeros(3))
+                pts = np.asarray(tgt.points)
+                nrm = orient_normals(pts, estimate_normals(pts, p.normal_radius * voxel, p.max_nn_normal), "camera")
+                tgt.normals = o3d.utility.Vector3dVector(nrm)
             r = ref.run(src, tgt, pose, ref.ratio * voxel)
         return r.pose, r
 

@@ -1,5 +1,10 @@
-"""Cloud preparation through Open3D: voxel down-sampling, normals (oriented), FPFH and
-minimum-distance thinning, and the Open3D ``PointCloud`` of an array."""
+"""Cloud preparation for the classical baselines: voxel down-sampling (Open3D), normals
+(oriented) and FPFH from the FPFH service `autosynth.geometry.fpfh`, minimum-distance
+thinning, and the Open3D ``PointCloud`` / ``Feature`` of an array.
+
+The baselines' FPFH is Open3D's ``compute_fpfh_feature`` (``impl="open3d"`` of the
+service), as Open3D's own RANSAC / FGR pipelines compute it.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +15,10 @@ from scipy.spatial import cKDTree
 
 from ...array_checks import check_shape
 from ...errors import InputError
+from ...geometry.fpfh import ORIENTATIONS, estimate_normals, fpfh, orient_normals
+
+#: the FPFH implementation of the baselines (`autosynth.geometry.fpfh.fpfh`): Open3D's own
+BASELINE_FPFH = "open3d"
 
 
 @dataclasses.dataclass
@@ -62,36 +71,29 @@ def prepare(
     the camera frame) or ``"none"``.
     """
     check_shape(points, "N 3", "points")
-    from ..._o3d import o3d  # lazy: Open3D is heavy
-
+    if orient not in ORIENTATIONS:
+        raise InputError(f"normal orientation must be outward, camera or none, got {orient!r}")
     pcd = to_pcd(points)
     if voxel > 0:
         pcd = pcd.voxel_down_sample(voxel)
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=max_nn))
     pts = np.asarray(pcd.points)
-    nrm = np.asarray(pcd.normals).copy()
-    if orient == "outward":
-        away = pts - pts.mean(axis=0)
-        flip = np.einsum("ij,ij->i", nrm, away) < 0
-        nrm[flip] *= -1
-    elif orient == "camera":
-        vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
-        flip = np.einsum("ij,ij->i", nrm, vp - pts) < 0
-        nrm[flip] *= -1
-    elif orient != "none":
-        raise InputError(f"normal orientation must be outward, camera or none, got {orient!r}")
+    nrm = orient_normals(pts, estimate_normals(pts, normal_radius, max_nn), orient, viewpoint=viewpoint)
     if min_distance > 0:
         keep = thin(pts, min_distance)
         pts, nrm = pts[keep], nrm[keep]
-        pcd = to_pcd(pts, nrm)
-    pcd.normals = o3d.utility.Vector3dVector(nrm)
-    feat = None
-    if fpfh_radius is not None:
-        f = o3d.pipelines.registration.compute_fpfh_feature(
-            pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=fpfh_radius, max_nn=100)
-        )
-        feat = np.asarray(f.data).T.copy()
-    return Prepared(pts.copy(), nrm, feat, pcd)
+    feat = None if fpfh_radius is None else fpfh(pts, nrm, fpfh_radius, 100, impl=BASELINE_FPFH)
+    return Prepared(pts.copy(), nrm, feat, to_pcd(pts, nrm))
+
+
+def o3d_feature(f: np.ndarray):
+    """The Open3D registration ``Feature`` holding descriptors ``f`` (N, D) (for Open3D's
+    RANSAC / FGR on feature matches)."""
+    from ..._o3d import o3d  # lazy: Open3D is heavy
+
+    check_shape(f, "N D", "features")
+    feat = o3d.pipelines.registration.Feature()
+    feat.data = np.asarray(f, dtype=np.float64).T
+    return feat
 
 
 def thin(points: np.ndarray, radius: float) -> np.ndarray:

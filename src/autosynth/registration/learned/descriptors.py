@@ -3,8 +3,10 @@
 `fpfh_features` gives rotation-invariant FPFH of the clouds a network sees (BPNet's and
 IDAM's ``features: fpfh``); `dense_fpfh` computes FPFH on a dense cloud and reads it at
 a network's few points (``features: fpfh_dense``, made with each pair by
-`DenseFeatures`). Histograms by `autosynth.geometry.fpfh.fpfh` (`FPFH_IMPL` selects
-Open3D's reference instead).
+`DenseFeatures`). Normals, their orientation and the histograms come from the FPFH
+service `autosynth.geometry.fpfh`; ``impl`` names its histogram implementation
+(``"numba"``, the default, or ``"open3d"``, the reference: the same numbers to ~1e-13,
+about three times slower; for benchmarks and tests).
 """
 
 from __future__ import annotations
@@ -17,16 +19,11 @@ import numpy as np
 
 from ...array_checks import check_shape
 from ...errors import InputError
-from ...geometry.fpfh import fpfh
+from ...geometry.fpfh import estimate_normals, fpfh, orient_normals
 from ..resampling import voxel_downsample
 
-#: how `_oriented_fpfh` computes the histograms: ``"numba"`` (`autosynth.geometry.fpfh.fpfh`,
-#: the default) or ``"open3d"`` (``compute_fpfh_feature``, its reference: the same numbers
-#: to ~1e-13, about three times slower; for benchmarks and tests)
-FPFH_IMPL = "numba"
 
-
-def _oriented_fpfh(pts: np.ndarray, r_n: float, r_f: float, centre: np.ndarray) -> np.ndarray:
+def _oriented_fpfh(pts: np.ndarray, r_n: float, r_f: float, centre: np.ndarray, impl: str = "numba") -> np.ndarray:
     """(N, 33) float32 FPFH (Open3D's definition) of one cloud (N, 3), normals oriented away from ``centre``.
 
     Points with fewer than 4 neighbours in the normal ball take the normal of their 8
@@ -34,50 +31,33 @@ def _oriented_fpfh(pts: np.ndarray, r_n: float, r_f: float, centre: np.ndarray) 
     every normal is flipped to point away from ``centre``, because the eigen-solver's
     sign is not rotation invariant. For a whole object that is the outward side; for a
     depth view the centroid lies behind the visible surface, so its normals also point
-    outward (to the camera). Normals by Open3D's ``estimate_normals``; histograms by
-    `autosynth.geometry.fpfh.fpfh` (hybrid search, radius ``r_f``, at most 100
-    neighbours), which equals ``compute_fpfh_feature`` (`FPFH_IMPL` selects that one).
+    outward (to the camera). Normals by Open3D's ``estimate_normals`` (radius ``r_n``, at
+    most 30 neighbours); histograms by `autosynth.geometry.fpfh.fpfh` (hybrid search,
+    radius ``r_f``, at most 100 neighbours; ``impl`` its implementation by name).
     """
-    from scipy.spatial import cKDTree
-
-    from ..._o3d import o3d  # lazy: _o3d imports Open3D (heavy), as `autosynth.geometry.fpfh` does
-
     pts = np.asarray(pts, dtype=np.float64)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=float(r_n), max_nn=30))
-    n = np.asarray(pcd.normals).copy()
-    sparse = cKDTree(pts).query_ball_point(pts, float(r_n), return_length=True) < 4
-    if sparse.any():
-        knn = o3d.geometry.PointCloud(pcd.points)
-        knn.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=8))
-        n[sparse] = np.asarray(knn.normals)[sparse]
-    n[np.einsum("ij,ij->i", n, pts - centre) < 0] *= -1.0
-    if FPFH_IMPL == "numba":
-        return fpfh(pts, n, float(r_f), 100).astype(np.float32)
-    if FPFH_IMPL != "open3d":
-        raise ValueError(f"FPFH_IMPL must be 'numba' or 'open3d', got {FPFH_IMPL!r}")
-    pcd.normals = o3d.utility.Vector3dVector(n)
-    f = o3d.pipelines.registration.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=float(r_f), max_nn=100))
-    return np.asarray(f.data, dtype=np.float32).T
+    n = orient_normals(pts, estimate_normals(pts, float(r_n), 30, sparse_knn=8), "outward", centre=centre)
+    return fpfh(pts, n, float(r_f), 100, impl=impl).astype(np.float32)
 
 
-def fpfh_features(x, radii=(0.1, 0.2)) -> Any:
+def fpfh_features(x, radii=(0.1, 0.2), impl: str = "numba") -> Any:
     """(B, N, 33) float32 FPFH descriptors (Open3D's) of clouds x (B, N, 3), no gradient.
 
     Invariant to rotations of x about its origin, so networks fed with them see the
     same input under any pose: neighbourhoods are radius balls and normals are oriented
     away from the origin (the clouds' centroid in the Match-Normalised frame), see
-    `_oriented_fpfh`. ``radii`` = (normal radius, feature radius) in the units of x.
+    `_oriented_fpfh`. ``radii`` = (normal radius, feature radius) in the units of x;
+    ``impl``: the histograms' implementation (`autosynth.geometry.fpfh.fpfh`).
     """
     check_shape(x, "B N 3", "x")
     import torch
 
     pts = x.detach().cpu().double().numpy()
-    out = np.stack([_oriented_fpfh(p, radii[0], radii[1], np.zeros(3)) for p in pts])
+    out = np.stack([_oriented_fpfh(p, radii[0], radii[1], np.zeros(3), impl) for p in pts])
     return torch.from_numpy(out).to(x.device)
 
 
-def dense_fpfh(dense: np.ndarray, points: np.ndarray, radius: float, radii=(0.12, 0.3)) -> np.ndarray:
+def dense_fpfh(dense: np.ndarray, points: np.ndarray, radius: float, radii=(0.12, 0.3), impl: str = "numba") -> np.ndarray:
     """(len(points), 33) float32 FPFH computed on the *dense* cloud, read at ``points``.
 
     The network sees a few hundred points, too sparse for stable normals and
@@ -88,13 +68,14 @@ def dense_fpfh(dense: np.ndarray, points: np.ndarray, radius: float, radii=(0.12
     ``points`` (P, 3) takes the descriptor of its nearest dense point. ``radii`` =
     (normal, feature) radius as fractions of ``radius`` (the object radius: 0.12 / 0.3
     are the RANSAC baseline's 0.06 / 0.15 of the diameter). Rotating both clouds changes
-    the result only through the voxel grid's alignment, as for the baseline.
+    the result only through the voxel grid's alignment, as for the baseline. ``impl``: the
+    histograms' implementation (`autosynth.geometry.fpfh.fpfh`).
     """
     check_shape(points, "P 3", "points")
-    return read_fpfh(dense_fpfh_table(dense, radius, radii), points)
+    return read_fpfh(dense_fpfh_table(dense, radius, radii, impl), points)
 
 
-def dense_fpfh_table(dense: np.ndarray, radius: float, radii=(0.12, 0.3)):
+def dense_fpfh_table(dense: np.ndarray, radius: float, radii=(0.12, 0.3), impl: str = "numba"):
     """(kd-tree of the thinned dense cloud, its (T, 33) FPFH): the part of `dense_fpfh`
     that depends on the dense cloud only, for callers that read one cloud many times."""
     from scipy.spatial import cKDTree
@@ -104,7 +85,7 @@ def dense_fpfh_table(dense: np.ndarray, radius: float, radii=(0.12, 0.3)):
     dense = np.asarray(dense, dtype=np.float64)
     thin = voxel_downsample(dense, 0.5 * r_n)
     thin = thin if len(thin) >= 16 else dense
-    return cKDTree(thin), _oriented_fpfh(thin, r_n, r_f, thin.mean(0))
+    return cKDTree(thin), _oriented_fpfh(thin, r_n, r_f, thin.mean(0), impl)
 
 
 def read_fpfh(table, points: np.ndarray) -> np.ndarray:
@@ -121,15 +102,17 @@ class DenseFeatures:
     ``scales`` (BPNet's ``fpfh_scales``): one 33-bin histogram per scale, concatenated in
     that order; scale ``s`` multiplies both radii (and so the thinning voxel) by ``s``. The
     first scale is the base histogram every FPFH score starts from; ``(1.0,)`` (the
-    default) gives exactly `dense_fpfh`.
+    default) gives exactly `dense_fpfh`. ``impl``: the histograms' implementation
+    (`autosynth.geometry.fpfh.fpfh`: ``"numba"`` or ``"open3d"``).
     """
 
     radii: tuple[float, float] = (0.12, 0.3)
     scales: tuple[float, ...] = (1.0,)
+    impl: str = "numba"
 
     def tables(self, dense: np.ndarray, radius: float) -> list:
         """One `dense_fpfh_table` of ``dense`` per scale (for a cloud read many times)."""
-        return [dense_fpfh_table(dense, radius, (s * self.radii[0], s * self.radii[1])) for s in self.scales]
+        return [dense_fpfh_table(dense, radius, (s * self.radii[0], s * self.radii[1]), self.impl) for s in self.scales]
 
     @staticmethod
     def read(tables: list, points: np.ndarray) -> np.ndarray:

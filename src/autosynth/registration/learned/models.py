@@ -9,7 +9,7 @@ The jobs live in modules of their own, and every name is also importable from he
   centred on its own centroid, both divided by one scale from the source):
   `normalise`, `normalise_pose`, `denormalise_pose`, `to_matrix`, `predict_poses`;
 * `descriptors`: FPFH point descriptors (`fpfh_features`, `dense_fpfh`,
-  `DenseFeatures`, ...; `descriptors.FPFH_IMPL` selects the implementation);
+  `DenseFeatures`, ...; normals and histograms by `autosynth.geometry.fpfh`);
 * `weights`: seeded initial weights (`init_weights`);
 * `checkpoints`: checkpoint files (`save_checkpoint`, `read_checkpoint`,
   `load_network`, ...; format described there).
