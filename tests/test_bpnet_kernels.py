@@ -96,3 +96,18 @@ def test_bad_impl_raises():
         ops.edge_moments(z, True, "gpu")
     with pytest.raises(ValueError):
         ops.affine_relu_max(z.half(), torch.zeros(1, 4).half(), torch.zeros(1, 4).half(), "cpu")
+
+
+def test_one_compiled_check():
+    """`nn.compiled.check`: CPU float32/float64 tensors of one dtype take the compiled loops."""
+    from autosynth.nn.compiled.check import compiled_ok, use_compiled
+
+    f32, f64 = torch.zeros(2, 3), torch.zeros(2, 3, dtype=torch.float64)
+    assert compiled_ok(f32) and compiled_ok(f64) and compiled_ok(f32, f32)
+    assert not compiled_ok(f32, f64) and not compiled_ok(f32.half()) and not compiled_ok(torch.zeros(2, dtype=torch.long))
+    assert use_compiled("op", "auto", f32) and use_compiled("op", "cpu", f64)
+    assert not use_compiled("op", "torch", f32) and not use_compiled("op", "auto", f32.half())
+    with pytest.raises(ValueError, match="op impl"):
+        use_compiled("op", "gpu", f32)
+    with pytest.raises(ValueError, match="impl='cpu'"):
+        use_compiled("op", "cpu", f32.half())

@@ -421,3 +421,46 @@ def test_learned_features_equal_the_open3d_path():
         assert np.abs(a - b).max() <= 2e-5 and (a == b).mean() > 0.999
     with pytest.raises(ValueError, match="impl"):
         descriptors._oriented_fpfh(dense[::4], 0.2, 0.4, np.zeros(3), "nope")
+
+
+def test_fpfh_service_implementation_by_name():
+    """``fpfh(impl=...)``: ``open3d`` is `fpfh_open3d` itself, ``numba`` the kernel; other names and
+    neighbours handed to Open3D are refused."""
+    pts, n, r, k = small_cloud("sphere")[0]
+    np.testing.assert_array_equal(F.fpfh(pts, n, r, k, impl="open3d"), F.fpfh_open3d(pts, n, r, k))
+    np.testing.assert_array_equal(F.fpfh(pts, n, r, k, impl="numba"), F.fpfh(pts, n, r, k))
+    with pytest.raises(ValueError, match="impl"):
+        F.fpfh(pts, n, r, k, impl="cuda")
+    with pytest.raises(ValueError, match="neighbours"):
+        F.fpfh(pts, n, r, k, neighbours=F.hybrid_neighbours(pts, r, k), impl="open3d")
+
+
+def test_orient_normals():
+    """Outward: away from the centre (default the centroid); camera: towards the viewpoint;
+    none: as given; always a copy."""
+    rng = np.random.default_rng(3)
+    p = rng.normal(size=(200, 3))
+    n = rng.normal(size=(200, 3))
+    keep = n.copy()
+    out = F.orient_normals(p, n, "outward")
+    assert (np.einsum("ij,ij->i", out, p - p.mean(0)) >= 0).all() and np.array_equal(np.abs(out), np.abs(n))
+    c = np.array([5.0, 0.0, 0.0])
+    assert (np.einsum("ij,ij->i", F.orient_normals(p, n, "outward", centre=c), p - c) >= 0).all()
+    vp = np.array([0.0, 0.0, -9.0])
+    assert (np.einsum("ij,ij->i", F.orient_normals(p, n, "camera", viewpoint=vp), vp - p) >= 0).all()
+    none = F.orient_normals(p, n, "none")
+    assert np.array_equal(none, n) and none is not n
+    assert np.array_equal(n, keep)  # the input is never flipped in place
+    with pytest.raises(ValueError, match="orientation"):
+        F.orient_normals(p, n, "inward")
+
+
+def test_estimate_normals_sparse_fallback():
+    """Open3D gives a point with too few neighbours a fixed (0, 0, 1); ``sparse_knn`` gives it the
+    normal of its nearest points instead (here: points on the plane x = 0, normal +-x)."""
+    rng = np.random.default_rng(4)
+    p = np.c_[np.zeros(60), rng.uniform(-1, 1, size=(60, 2))]
+    plain = F.estimate_normals(p, 1e-3, 30)
+    np.testing.assert_allclose(np.abs(plain), np.tile([0.0, 0.0, 1.0], (60, 1)), atol=1e-12)
+    fixed = F.estimate_normals(p, 1e-3, 30, sparse_knn=8)
+    np.testing.assert_allclose(np.abs(fixed[:, 0]), 1.0, atol=1e-9)

@@ -205,3 +205,33 @@ def test_the_layer_check_sees_a_module_that_loads_torch():
     """The subprocess check itself: a module known to load torch is reported as the culprit."""
     loaded = _first_importer(["autosynth.errors", "autosynth.nn.chamfer"], ("torch",))
     assert loaded["torch"] == ["autosynth.nn.chamfer"]
+
+
+# ----------------------------------------------------------------------------- one home per shared op
+def test_idam_does_not_import_bpnet():
+    """IDAM's kNN graph and descriptors are shared ops (`nn.knn`, `descriptors`), not BPNet's."""
+    g = import_graph()
+    assert "autosynth.registration.learned.bpnet" not in g["autosynth.registration.learned.idam"]
+    assert "autosynth.nn.knn" in g["autosynth.registration.learned.idam"]
+
+
+def test_fpfh_has_one_implementation_module():
+    """Only `autosynth.geometry.fpfh` calls Open3D's FPFH or estimates normals through Open3D for
+    it; nobody chooses the implementation through a module global."""
+    mods = _modules()
+    calls = sorted(m for m, p in mods.items() if "compute_fpfh_feature(" in p.read_text() and m != "autosynth.geometry.fpfh")
+    assert not calls, f"FPFH computed outside autosynth.geometry.fpfh: {calls}"
+    globals_ = sorted(m for m, p in mods.items() if "FPFH_IMPL" in p.read_text())
+    assert not globals_, f"an FPFH implementation chosen by a module global in {globals_}"
+
+
+def test_compiled_kernels_have_one_home():
+    """The compiled loops are imported from `nn.compiled` only, and the old module is gone."""
+    mods = _modules()
+    assert "autosynth.nn._kernels" not in mods
+    for m in ("autosynth.nn.compiled.check", "autosynth.nn.compiled.search", "autosynth.nn.compiled.layers",
+              "autosynth.nn.compiled.ops"):
+        assert m in mods
+    g = import_graph()
+    users = sorted(m for m, deps in g.items() if "autosynth.nn.compiled.layers" in deps)
+    assert users == ["autosynth.nn.compiled.ops"], users
