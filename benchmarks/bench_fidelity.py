@@ -2,7 +2,7 @@
 
 The surrogate trains with constant-learning-rate Adam and a batch stream fixed by the
 trial seed, so iteration t of a long run is the same computation as the end of a
-t-iteration trial (tests/test_fitness.py checks it to the last bit). One run of
+t-iteration trial (tests/fitness/test_trial.py checks it to the last bit). One run of
 ``--iterations`` (default 8000) per (policy, seed) therefore gives the fitness of every
 shorter budget: D_tgt is scored at each of ``--budgets`` along the way
 (`autosynth.fitness.run_trial` ``score_at``).
@@ -95,7 +95,7 @@ def _ckpt(cache: Path, task: dict, iteration: int) -> Path:
 def _run_task(task: dict) -> dict:
     """One stage of a training run in a worker process (one torch thread): iterations
     ``start`` -> ``end``, continued from the checkpoint of ``start`` (bitwise the same
-    as one uninterrupted run: tests/test_fitness.py), scoring D_tgt at ``score_at``."""
+    as one uninterrupted run: tests/fitness/test_trial.py), scoring D_tgt at ``score_at``."""
     os.environ["OMP_NUM_THREADS"] = "1"
     from autosynth.config import load_preset
     from autosynth.fitness import run_trial

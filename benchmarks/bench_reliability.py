@@ -22,7 +22,7 @@ Two regimes are read from the same trials (`benchmarks/reliability.py`):
   got a different seed (averaged over random seed assignments);
 * **crn**: common random numbers, every trial of a search uses the search's seed for
   D_syn, initial weights and batches (``fitness.crn: true``; a crn trial under search
-  seed g is bitwise the trial with seed g: tests/test_fitness.py): the consistency
+  seed g is bitwise the trial with seed g: tests/fitness/test_trial.py): the consistency
   ICC(C,1), and Spearman between the columns of two seeds.
 
 Intervals: F-distribution intervals for the ICCs (Shrout & Fleiss 1979, McGraw & Wong
@@ -45,7 +45,7 @@ the preset's ``tail`` / ``tail_every`` ending at LONG, which is what ``--set
 fitness.iterations=LONG`` gives a user), then Spearman and Kendall tau-b between the
 policies' quick and long fitness (seed means, and per seed), with bootstrap intervals over
 policies. With a constant learning rate the quick trial is the first T iterations of the
-long one (bitwise, tests/test_fitness.py), so one long trial scored at both tails gives both;
+long one (bitwise, tests/fitness/test_trial.py), so one long trial scored at both tails gives both;
 with a decaying schedule the quick trial is its own run on the same D_syn and initial weights.
 
 Writes benchmarks/results/bench_reliability.json (``--fidelity``:

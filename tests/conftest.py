@@ -1,17 +1,13 @@
-"""Shared fixtures: the real data folder beside the checkout, temp dirs, CLI runner."""
+"""Shared fixtures (the real data folder, a tiny BOP dataset), the slow files first; the helpers
+the tests import live in `tests.support` (`tests.support.common`: data paths, the CLI runners)."""
 
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-
-from autosynth.paths import shared_data_dir
-
-DATA = shared_data_dir()
 
 # `tests.support` (helpers such as the toy fitness ``tests.support.toy:fitness``) is imported
 # by name in this process, in worker processes (forkserver, Ray) and in the CLI subprocesses:
@@ -21,8 +17,8 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 if ROOT not in os.environ.get("PYTHONPATH", "").split(os.pathsep):
     os.environ["PYTHONPATH"] = os.pathsep.join([ROOT, *filter(None, [os.environ.get("PYTHONPATH")])])
-BUNNY = DATA / "stanford_bunny" / "bun_zipper.ply"
-BUNNY_SMALL = DATA / "stanford_bunny" / "bun_zipper_res3.ply"
+
+from tests.support.common import DATA  # noqa: E402 - after the path above
 
 
 @pytest.fixture(scope="session")
@@ -44,51 +40,15 @@ def _few_threads():
 
 #: the files whose tests take longest (end-to-end runs): collected first, so that with
 #: `pytest -n 2 --dist loadfile` they start at once instead of forming the tail of the run
-SLOW_FILES = ("test_pipeline.py", "test_cli_train.py", "test_bop_train.py", "test_bpnet_fast.py", "test_search_cli.py",
-              "test_surrogate.py", "test_run_folders.py")
+SLOW_FILES = ("test_pipeline.py", "cli/test_train.py", "registration/pairs/test_bop_items.py",
+              "registration/learned/test_bpnet_fast.py", "cli/test_search.py", "nn/test_surrogate.py", "test_runfolder.py")
+HERE = Path(__file__).resolve().parent
 
 
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(SLOW_FILES)}
-    items.sort(key=lambda it: rank.get(Path(str(it.fspath)).name, len(SLOW_FILES)))  # stable: file order kept otherwise
-
-
-def run_cli(*args: str, cwd: str | os.PathLike | None = None, timeout: float = 600, env=None):
-    """Run the real `autosynth` console entry point in a subprocess."""
-    e = dict(os.environ)
-    e.pop("AUTOSYNTH_DEBUG", None)
-    if env:
-        e.update(env)
-    return subprocess.run(
-        [sys.executable, "-m", "autosynth", *args],
-        cwd=cwd, capture_output=True, text=True, timeout=timeout, env=e,
-    )
-
-
-def run_main(*args: str) -> int:
-    """The same entry point as `run_cli`, in this process (no interpreter start, no torch
-    import: seconds less per call); returns the exit status, output goes to capsys.
-    For the refusals and error paths: each test keeps at least one real subprocess."""
-    import torch
-
-    from autosynth.cli import main
-
-    threads = torch.get_num_threads()  # a command's `threads` setting must not outlive it
-    try:
-        main(list(args))
-        return 0
-    except SystemExit as e:
-        return int(e.code or 0)
-    finally:
-        torch.set_num_threads(threads)
-
-
-def run_here(capsys, *args: str) -> subprocess.CompletedProcess:
-    """`run_main` with the output read from ``capsys``, shaped like `run_cli`'s result."""
-    capsys.readouterr()
-    code = run_main(*args)
-    out = capsys.readouterr()
-    return subprocess.CompletedProcess(["autosynth", *args], code, out.out, out.err)
+    # stable: file order kept otherwise
+    items.sort(key=lambda it: rank.get(Path(str(it.fspath)).resolve().relative_to(HERE).as_posix(), len(SLOW_FILES)))
 
 
 # ---- evaluation: a tiny BOP dataset rendered from the real LM-O models ----------

@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from conftest import BUNNY_SMALL, run_cli
 
 from autosynth import config as C
 from autosynth import io as aio
 from autosynth.errors import InputError
 from autosynth.geometry.meshio import load_object
 from autosynth.search.journal import Journal
+from tests.support.common import BUNNY_SMALL, run_cli
 
 LABELS = "2,2,2,2,2,2,2,2,2,2,2"
 

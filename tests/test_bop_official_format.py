@@ -48,7 +48,6 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import run_cli
 
 from autosynth.bop import BopDataset
 from autosynth.errors import InputError
@@ -56,6 +55,7 @@ from autosynth.eval.estimates import method_label
 from autosynth.eval.evaluate import evaluate
 from autosynth.eval.results_csv import Estimate, read_results_csv, results_file_name, write_results_csv
 from autosynth.eval.score import SUMMARY_KEYS
+from tests.support.common import run_cli
 
 FX, FY, CX, CY = 572.4114, 573.57043, 325.2611, 242.04899
 

@@ -18,14 +18,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from conftest import BUNNY_SMALL, run_cli
-from test_bad_input import LABELS, cli
 
 from autosynth import config as C
 from autosynth import io as aio
 from autosynth.errors import InputError
 from autosynth.runfolder import MARKER, RunLock, lock_path
 from autosynth.search.journal import read_journal
+from tests.support.common import BUNNY_SMALL, run_cli
+from tests.test_bad_input import LABELS, cli
 
 TOY = "tests.support.toy:fitness"
 GEN = ["generate", "--labels", LABELS, "--num-shapes", "2", "--points", "16", "--preset", "smoke"]

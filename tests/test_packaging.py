@@ -20,9 +20,9 @@ from importlib import metadata
 from pathlib import Path
 
 import pytest
-from conftest import BUNNY_SMALL
 
 from autosynth.paths import REPO_ROOT
+from tests.support.common import BUNNY_SMALL
 
 #: what a source distribution carries (MANIFEST.in + pyproject): enough to build the wheel
 SOURCES = ("src", "configs", "pyproject.toml", "setup.py", "MANIFEST.in", "README.md")

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import BUNNY_SMALL, run_cli, run_main
+
+from tests.support.common import BUNNY_SMALL, run_cli, run_main
 
 pytestmark = pytest.mark.slow
 

@@ -10,9 +10,9 @@ import sys
 import time
 
 import pytest
-from test_search_cli import search_args
 
 from autosynth.search.journal import read_journal
+from tests.cli.test_search import search_args
 
 
 def _start(args, ignore_sigint: bool = False):

@@ -50,7 +50,7 @@ normal first and d -> -d is exact, so each pair is computed once, except where t
 reversal is not bitwise exact (|a1| = |a2|, or a zero component of d, whose sign
 flips), where both orders are computed.
 
-Agreement with Open3D (tests/test_fpfh.py, benchmarks/bench_fpfh.py): the neighbour sets
+Agreement with Open3D (tests/geometry/test_fpfh.py, benchmarks/bench_fpfh.py): the neighbour sets
 and their squared distances are Open3D's, and the SPFH histograms do not depend on the
 order of the neighbours (each adds the same increment), but the FPFH sums the weighted
 neighbour histograms in the kd-tree's pair order where Open3D sums them by ascending

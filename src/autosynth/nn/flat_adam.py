@@ -15,7 +15,7 @@ elements, so where every parameter's size is a multiple of 32 (all the surrogate
 the shipped presets) each element is computed in the same kind of lane as before. Where a
 size is not, an element of a tail moves from the scalar loop to a vector lane; the scalar
 and vector forms of these kernels give the same bits on this project's machines (AVX2,
-tests/test_flat_adam.py checks both cases against ``torch.optim.Adam(foreach=True)``).
+tests/nn/test_flat_adam.py checks both cases against ``torch.optim.Adam(foreach=True)``).
 
 `state_dict` / `load_state_dict` use the per-parameter layout of ``torch.optim.Adam``, so
 checkpoints written before (and after) read either way.

@@ -132,7 +132,7 @@ def max_mean_pool(f: torch.Tensor, impl: str = "auto") -> torch.Tensor:
     """Global max and mean pooling of per-point features f (B, N, C) -> (B, 2C):
     ``cat([f.amax(1), f.mean(1)], 1)``. ``impl``: ``auto`` (the compiled backward for
     float32/float64 CPU tensors, else torch), ``cpu`` or ``torch``; the same values and
-    gradients either way (tests/test_dgcnn.py compares them bitwise)."""
+    gradients either way (tests/nn/test_dgcnn.py compares them bitwise)."""
     if use_compiled("max_mean_pool", impl, f):
         return _MaxMeanPoolCPU.apply(f)
     return torch.cat([f.amax(dim=1), f.mean(dim=1)], dim=1)
@@ -200,7 +200,7 @@ def edgeconv_bn(p: torch.Tensor, q: torch.Tensor, idx: torch.Tensor, gamma: torc
     running statistics. CPU float32/float64 tensors, compiled loops; the reference is the
     torch composition of `neighbor_max_sum` and `_edge_stats` (``EdgeConv.fused =
     False``): the same function, its sums in float64 and in another order, so the values
-    agree to rounding, not bitwise (tests/test_dgcnn.py)."""
+    agree to rounding, not bitwise (tests/nn/test_dgcnn.py)."""
     return _EdgeConvBNCPU.apply(p, q, idx, gamma, beta, float(eps), float(slope))
 
 
@@ -248,7 +248,7 @@ def bn_leaky(z: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor, eps: floa
     and biased variance (F,) (no gradient) for the running statistics; CPU float32/float64,
     two compiled passes forward and two backward instead of torch's batch norm and
     activation (their reference: ``PointLinear.fused = False``; the same function to
-    rounding, tests/test_dgcnn.py)."""
+    rounding, tests/nn/test_dgcnn.py)."""
     return _BNLeakyCPU.apply(z, gamma, beta, float(eps), float(slope))
 
 

@@ -29,7 +29,7 @@ camera frame), ``"outward"`` (away from the centroid: a whole object) or ``"auto
 own diameter, else outward). The result is ``failed=True`` when no model pair matches,
 or when the refined pose explains fewer than ``min_score`` of the target points.
 
-Measured success rates (README, asserted in ``tests/test_ppf.py``): on the LM-O ape,
+Measured success rates (README, asserted in ``tests/registration/baselines/test_ppf.py``): on the LM-O ape,
 full overlap and a 60% plane cut each recover the pose (rotation < 2 deg, translation
 < 1% of the diameter) in at least 4 of 5 random poses (measured 10/10 for full pairs,
 60% cuts and camera depth views in ``benchmarks/bench_global.py --sweep``).

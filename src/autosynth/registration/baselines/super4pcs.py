@@ -29,7 +29,7 @@ kept, optionally refined by Open3D point-to-plane ICP, and flagged ``failed=True
 
 ``overlap`` is the estimated fraction of the target that lies on the source and
 ``delta`` (``delta_ratio`` x diameter) the distance tolerance; lengths scale with the
-source diameter. Measured success rates (README, asserted in ``tests/test_super4pcs.py``):
+source diameter. Measured success rates (README, asserted in ``tests/registration/baselines/test_super4pcs.py``):
 on the LM-O ape, full overlap and a 60% plane cut of the target each recover the pose
 (rotation < 2 deg, translation < 1% of the diameter) in at least 4 of 5 random poses
 (measured 10/10 for full pairs, 60% cuts and camera depth views in

@@ -36,7 +36,7 @@ voxel is ``voxel_ratio`` x diameter, as RANSAC's). The result is flagged
 correspondences, when the final pose explains less than ``min_score`` of the target, or
 when the input is degenerate (collinear / planar).
 
-Measured success rates (docs/baselines.md, asserted in ``tests/test_teaser.py``):
+Measured success rates (docs/baselines.md, asserted in ``tests/registration/baselines/test_teaser.py``):
 on the LM-O ape (obj 1), 100 correspondences with noise 0.5% of the diameter and
 0 / 50 / 90% random outliers, every one of 8 random poses is recovered (rotation error
 < 2 deg, translation < 1% of the diameter); from clouds (FPFH, 2000 points) 10/10 60%
