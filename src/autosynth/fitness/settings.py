@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import labels
 from ..config import config_hash
 from ..device import available_cores
 from ..errors import InputError
@@ -87,8 +88,8 @@ def _opt_int(sec: Mapping[str, Any], key: str, default: int, minimum: int = 1) -
 
 
 def fitness_score(config: Mapping[str, Any]) -> str:
-    """``fitness.score`` of a config, checked (target when absent)."""
-    score = (config.get("fitness") or {}).get("score", "target") or "target"
+    """``fitness.score`` of a config (`autosynth.labels.fitness_score`), checked (target when absent)."""
+    score = labels.fitness_score(config)
     if score not in SCORES:
         raise InputError(f"fitness.score must be one of {', '.join(SCORES)}, got {score!r}")
     return str(score)
