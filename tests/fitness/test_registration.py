@@ -167,6 +167,9 @@ def test_no_preset_ranks_by_the_target_free_control():
         cfg = load_preset(name, [])
         assert fitness_score(cfg) != "holdout", name
         assert set(cfg["fitness"]["registration"]) == {"net", "views", "max_error_deg", "workers"}
+        # issue 40: no definition predicts registration accuracy on both BOP datasets yet
+        # (docs/results.md, Table 4), so every preset searches with the paper's fitness
+        assert fitness_score(cfg) == "target", name
 
 
 @pytest.mark.parametrize("sets, match", [
