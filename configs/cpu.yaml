@@ -151,8 +151,9 @@ registration:         # pairs, BPNet, IDAM; sizes in the README's registration s
     val_pairs: 32
     val_every: 250
     val_fraction: 0.1     # meshes held out for validation (when >= 5)
-    val_data: data:common_meshes   # checkpoint choice on BOP-format scenes of other objects (a mesh / BOP models folder, rendered
-                  # into RUN/val_scenes, or bop:ROOT/DATASET/SPLIT); null = on held-out training-data pairs
+    val_data: data:modelnet40_subset  # checkpoint choice on BOP-format scenes of objects no training set here uses (6 ModelNet40
+                  # airplanes: neither D_syn nor the designed meshes nor the evaluation objects); a mesh / BOP models folder, rendered
+                  # into RUN/val_scenes, or bop:ROOT/DATASET/SPLIT; null = on held-out training-data pairs
     val_instances: 64     # validation-scene instances scored (seeded subset)
     val_scenes: 3         # val_data scenes rendered ...
     val_images: 4         # ... with this many images each
