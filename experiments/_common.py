@@ -179,23 +179,29 @@ def seeds_bootstrap(cells: dict[str, Any], reference: str | None = None, n: int 
     return out
 
 
-def spearman_permutation_p(x: Sequence[float], y: Sequence[float]) -> float:
-    """One-sided exact permutation p of a negative Spearman rho: the fraction of the n!
-    orderings of ``y`` whose rho with ``x`` is at most the observed one (n <= 9). It asks
-    whether the sets' order could be chance, which the instance bootstrap does not."""
+def spearman_permutation_p(x: Sequence[float], y: Sequence[float], draws: int = 20000, seed: int = 0) -> float:
+    """One-sided permutation p of a negative Spearman rho: the fraction of the n!
+    orderings of ``y`` whose rho with ``x`` is at most the observed one, exact for n <= 9;
+    for more values, from ``draws`` seeded random orderings, (count + 1) / (draws + 1). It
+    asks whether the sets' order could be chance, which the instance bootstrap does not."""
     import itertools
 
     import numpy as np
     from scipy.stats import rankdata
 
-    if len(x) != len(y) or not 3 <= len(x) <= 9:
-        raise ValueError(f"need 3 to 9 paired values, got {len(x)} and {len(y)}")
+    if len(x) != len(y) or len(x) < 3:
+        raise ValueError(f"need at least 3 paired values, got {len(x)} and {len(y)}")
 
     rx, ry = rankdata(x), rankdata(y)  # Spearman = Pearson of the (average) ranks
     rx = (rx - rx.mean()) / np.linalg.norm(rx - rx.mean())
-    perms = np.array(list(itertools.permutations(ry - ry.mean())))
-    rhos = perms @ rx / np.linalg.norm(perms[0])
-    return float(np.mean(rhos <= spearman(x, y) + 1e-12))
+    ry = ry - ry.mean()
+    observed = spearman(x, y) + 1e-12
+    if len(x) <= 9:
+        perms = np.array(list(itertools.permutations(ry)))
+        return float(np.mean(perms @ rx / np.linalg.norm(ry) <= observed))
+    rng = np.random.default_rng(seed)
+    perms = np.stack([rng.permutation(ry) for _ in range(int(draws))])
+    return float((np.sum(perms @ rx / np.linalg.norm(ry) <= observed) + 1) / (int(draws) + 1))
 
 
 def spearman_bootstrap(x: Sequence[float], cells: Sequence[Any], n: int = 4000, seed: int = 0,

@@ -56,20 +56,9 @@ def set_bootstrap(x, y, n: int, seed: int) -> tuple[float, list[float], int]:
 
 
 def permutation_p(x, y, draws: int = 20000, seed: int = 0) -> float:
-    """One-sided permutation p of a negative Spearman rho: exact over every ordering for up
-    to 9 sets (`_common.spearman_permutation_p`), else from ``draws`` seeded random orderings,
-    (count + 1) / (draws + 1)."""
-    if len(x) <= 9:
-        return spearman_permutation_p(x, y)
-    from scipy.stats import rankdata
-
-    rx, ry = rankdata(x), rankdata(y)
-    rx = (rx - rx.mean()) / np.linalg.norm(rx - rx.mean())
-    ry = ry - ry.mean()
-    rng = np.random.default_rng(seed)
-    perms = np.stack([rng.permutation(ry) for _ in range(draws)])
-    rhos = perms @ rx / np.linalg.norm(ry)
-    return float((np.sum(rhos <= spearman(x, y) + 1e-12) + 1) / (draws + 1))
+    """One-sided permutation p of a negative Spearman rho (`_common.spearman_permutation_p`:
+    exact over every ordering for up to 9 sets, else from ``draws`` seeded random orderings)."""
+    return spearman_permutation_p(x, y, draws=draws, seed=seed)
 
 
 def pool(docs: list[dict]) -> dict:

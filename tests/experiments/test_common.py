@@ -96,3 +96,16 @@ def test_spearman_permutation_p_is_exact():
     assert spearman_permutation_p(x, y) == pytest.approx(want)
     with pytest.raises(ValueError):
         spearman_permutation_p([1, 2], [2, 1])
+
+
+def test_spearman_permutation_p_samples_orderings_beyond_nine_values():
+    from _common import spearman_permutation_p
+
+    x = list(range(12))
+    # only the reversed order (1 of 12!) reaches rho = -1: no random ordering does
+    assert spearman_permutation_p(x, x[::-1], draws=500) == pytest.approx(1 / 501)
+    assert spearman_permutation_p(x, x, draws=500) == 1.0
+    # no relation: about half the orderings fall at or below a rho near 0
+    y = [3, 9, 0, 7, 5, 11, 1, 6, 10, 2, 8, 4]
+    assert 0.2 < spearman_permutation_p(x, y, draws=2000) < 0.8
+    assert spearman_permutation_p(x, y, draws=300, seed=1) == spearman_permutation_p(x, y, draws=300, seed=1)
