@@ -31,7 +31,7 @@ surrogate:            # DGCNN autoencoder
 
 fitness:              # one trial
   num_shapes: 512     # shapes in D_syn per trial
-  iterations: 1000    # Adam steps per trial (paper: 20000); the cheapest budget ranking like 8000 (docs/results.md "The fitness: does it rank policies reliably?")
+  iterations: 500     # Adam steps per training (paper: 20000); two trainings per trial (repeats), see score
   batch_size: 8
   lr: 0.001
   log_every: 25       # training-curve resolution (iterations per point)
@@ -39,17 +39,17 @@ fitness:              # one trial
   train_eval_shapes: 32  # D_syn shapes also scored after training (train_fitness); 0 = skip
   crn: false          # common random numbers: D_syn, initial weights and batches of every trial from the search seed
   ema: 0.0            # > 0: score an exponential moving average of the weights with this decay (0 = last weights)
-  tail: 5             # the fitness is the mean of this many scores: the last iteration's and every tail_every before it
-                      # (here 600, 700, ..., 1000; docs/results.md "The fitness: does it rank")
+  tail: 3             # the fitness is the mean of this many scores: the last iteration's and every tail_every before it
+                      # (here 300, 400, 500; docs/results.md "The fitness: does it rank")
   tail_every: 100     # iterations between the scores averaged by tail
   lr_schedule: constant  # constant | cosine (decay to lr * lr_final at fitness.iterations; not with search.rungs)
   lr_final: 0.0       # cosine only: the last step's rate as a fraction of lr
-  repeats: 1          # independent trainings (own D_syn, weights, batches) per trial; the fitness is their mean
-  holdout: 0          # shapes of the policy held out of training, scored beside D_tgt (target_at / holdout_at)
-  score: target       # target (D_tgt Chamfer x1e3, the paper's) | relative (D_tgt / held-out Chamfer; needs holdout)
+  repeats: 2          # independent trainings (own D_syn, weights, batches) per trial; the fitness is their mean
+  holdout: 128        # shapes of the policy held out of training, scored beside D_tgt (target_at / holdout_at)
+  score: relative     # target (D_tgt Chamfer x1e3, the paper's) | relative (D_tgt / held-out Chamfer; needs holdout)
                       # | holdout (the held-out Chamfer alone: a control, never a default) | registration (eq. 1, below).
-                      # No definition yet predicts registration accuracy on both BOP datasets (docs/results.md "Table 4"),
-                      # so the presets keep the paper's
+                      # relative is the one definition whose Spearman with the cpu metric's AR is below 0 on both
+                      # datasets over 17 training sets (docs/results.md "Table 4"); seed to seed it agrees 0.99
   registration:       # fitness.score: registration (eq. 1): fitness.iterations steps of registration.<net> on D_syn(P)
     net: bpnet        # the network trained (its registration.<net> section, registration.train's batch / lr)
     views: 64         # partial views of the target object scored (target.seed: the same for every trial)

@@ -4,8 +4,8 @@ For training sets given as policies (``--row NAME=LABELS``) with trained network
 (``--run NAME=RUN_FOLDER``, repeated for training seeds), every set gets
 
 * its fitness under each ``--variant`` (default: ``target``, the surrogate's D_tgt Chamfer
-  x 10^3 averaged over the scores at 600-1000 of a 1000-iteration trial, the presets'
-  fitness (relative from 2026-12-24 to 12-25); ``relative``, the mean of two 500-iteration trainings of the
+  x 10^3 averaged over the scores at 600-1000 of a 1000-iteration trial, the fitness the
+  presets had until 2026-12-24; ``relative``, the mean of two 500-iteration trainings of the
   ratio of D_tgt's Chamfer to that of 128 held-out shapes of the policy, averaged over the
   scores at 300-500), each the mean of ``--fitness-seeds`` trials run by
   `autosynth.fitness.run_trial` (seeds 0, 1, ...; one thread each, ``--workers`` at a time;

@@ -167,9 +167,9 @@ def test_no_preset_ranks_by_the_target_free_control():
         cfg = load_preset(name, [])
         assert fitness_score(cfg) != "holdout", name
         assert set(cfg["fitness"]["registration"]) == {"net", "views", "max_error_deg", "workers"}
-        # issue 40: no definition predicts registration accuracy on both BOP datasets yet
-        # (docs/results.md, Table 4), so every preset searches with the paper's fitness
-        assert fitness_score(cfg) == "target", name
+        # issue 40: quick and cpu search with the one definition whose Spearman with accuracy is
+        # below 0 on both BOP datasets (docs/results.md, Table 4); smoke and paper keep the paper's
+        assert fitness_score(cfg) == ("relative" if name in ("quick", "cpu") else "target"), name
 
 
 @pytest.mark.parametrize("sets, match", [
