@@ -205,7 +205,7 @@ def main(argv=None) -> None:
              md_table(head, [table[n] for n in names]), "",
              "Spearman correlation of each fitness with the accuracy over the sets (lower fitness, better registration: "
              "rho < 0). Interval and p(bootstrap): instances and training seeds resampled, the fraction of draws with "
-             f"rho >= 0. p(order): the permutation test over the orderings of the sets ("
+             "rho >= 0. p(order): the permutation test over the orderings of the sets ("
              + (f"exact, all {len(names)}!" if len(names) <= 9 else "20,000 seeded random orderings") + ").", "",
              md_table(["fitness", "dataset", "metric", "Spearman rho [95% interval]", "p (bootstrap)", "p (order)"],
                       rho_rows)]
