@@ -46,18 +46,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from _common import machine, machine_line, md_table, save_json, write_section  # noqa: E402
 from machine_limit import describe, matmul_reference  # noqa: E402
-from table4_known import METRICS, permutation_p, pool, set_bootstrap  # noqa: E402
+from table4_known import correlations, pool  # noqa: E402
 
 #: seeds of the pairs made from D_syn and from the evaluation objects (any fixed values: every set shares them)
 PAIR_SEED, OBJECT_SEED = 1234, 777
 
 
-def view_features(meshes: list, pair_config, dense, count: int, seed: int, split: str) -> np.ndarray:
-    """(points, F) dense FPFH of the observed partial views of ``count`` pairs of ``meshes``."""
+def view_features(meshes: list, pair_config, dense, count: int, seed: int, split: str) -> list[np.ndarray]:
+    """The dense FPFH (points, F) of the observed partial view of each of ``count`` pairs of ``meshes``."""
     from autosynth.registration.pairs.datasets import PairDataset
 
     ds = PairDataset(meshes, pair_config, seed, split=split, features=dense)
-    return np.concatenate([ds.pair(i).features[1] for i in range(count)])
+    return [ds.pair(i).features[1] for i in range(count)]
 
 
 def coverage(syn: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
@@ -101,38 +101,27 @@ def main(argv=None) -> None:
         if not files:
             raise SystemExit(f"--models {spec}: no .ply models in {folder}")
         meshes = [normalise_mesh(load_mesh_file(f), what=str(f)) for f in files]
-        refs[name] = view_features(meshes, s.registration.pair_config, dense, args.views, OBJECT_SEED, "fitness-target")
+        refs[name] = np.concatenate(view_features(meshes, s.registration.pair_config, dense, args.views, OBJECT_SEED,
+                                                  "fitness-target"))
     values: dict[str, dict[str, float]] = {}
     for n, labels in pols.items():
         t1 = time.perf_counter()
         meshes = [normalise_mesh(g, what=f"policy {labels} shape {i}") for i, g in enumerate(
             generate_meshes(as_policy(labels), args.shapes, 0, space=s.space, union=s.union))]
-        syn = view_features(meshes, s.registration.pair_config, dense, args.shapes, PAIR_SEED, "train")
-        half = len(meshes) // 2
-        first = view_features(meshes[:half], s.registration.pair_config, dense, half, PAIR_SEED, "train")
-        second = view_features(meshes[half:], s.registration.pair_config, dense, len(meshes) - half, PAIR_SEED, "train")
-        rec = {"spread": coverage(first, second)[0]}
+        views = view_features(meshes, s.registration.pair_config, dense, args.shapes, PAIR_SEED, "train")
+        syn, half = np.concatenate(views), len(views) // 2
+        rec = {"spread": coverage(np.concatenate(views[:half]), np.concatenate(views[half:]))[0]}
         for r, f in refs.items():
             rec[f"cover_{r}"], rec[f"reach_{r}"] = coverage(syn, f)
         values[n] = rec
         print(f"{n} ({time.perf_counter() - t1:.0f} s): " + ", ".join(f"{k} {v:.2f}" for k, v in rec.items()), flush=True)
-    defs = list(next(iter(values.values())))
     names = list(pols)
     res = {"machine": m, "preset": preset, "accuracy_from": [str(p) for p in args.accuracy], "policies": pols,
            "shapes": args.shapes, "views": args.views, "references": {r: int(len(f)) for r, f in refs.items()},
-           "values": values, "datasets": {}}
-    rows = []
-    for ds, dsv in acc_doc["datasets"].items():
-        res["datasets"][ds] = {}
-        for metric in METRICS:
-            acc = dsv["metrics"][metric]["accuracy"]
-            res["datasets"][ds][metric] = {}
-            for d in defs:
-                x, y = [values[n][d] for n in names], [acc[n] for n in names]
-                rho, ci, kept = set_bootstrap(x, y, args.draws, seed=0)
-                p = permutation_p(x, y)
-                res["datasets"][ds][metric][d] = {"rho": rho, "ci": ci, "draws": kept, "p_permutation": p}
-                rows.append([d, ds, metric, f"{rho:+.2f} [{ci[0]:+.2f}, {ci[1]:+.2f}]", f"{p:.3f}"])
+           "values": values}
+    defs = list(next(iter(values.values())))
+    res["datasets"], rows = correlations({d: {n: values[n][d] for n in names} for d in defs}, names,
+                                         acc_doc["datasets"], args.draws)
     res["seconds"] = time.perf_counter() - t0
     res["machine_limit"] = {"start": limit_start, "end": matmul_reference()}
     cmd = "python experiments/fpfh_coverage.py " + " ".join(argv if argv is not None else sys.argv[1:])

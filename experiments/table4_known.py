@@ -61,6 +61,28 @@ def permutation_p(x, y, draws: int = 20000, seed: int = 0) -> float:
     return spearman_permutation_p(x, y, draws=draws, seed=seed)
 
 
+def correlations(values: dict[str, dict[str, float]], names: list[str], datasets: dict, draws: int
+                 ) -> tuple[dict, list[list]]:
+    """Per dataset, metric and definition of ``values`` ({definition: {set: value}}): the Spearman
+    rho with the sets' accuracy (``datasets`` as `pool` gives them), its interval over resampled
+    sets (`set_bootstrap`) and the permutation p; and the table rows (definition, dataset,
+    metric, "rho [interval]", p)."""
+    out: dict = {}
+    rows: list[list] = []
+    for ds, dsv in datasets.items():
+        out[ds] = {}
+        for metric in METRICS:
+            acc = dsv["metrics"][metric]["accuracy"]
+            out[ds][metric] = {}
+            for d, per_set in values.items():
+                x, y = [per_set[n] for n in names], [acc[n] for n in names]
+                rho, ci, kept = set_bootstrap(x, y, draws, seed=0)
+                p = permutation_p(x, y)
+                out[ds][metric][d] = {"rho": rho, "ci": ci, "draws": kept, "p_permutation": p}
+                rows.append([d, ds, metric, f"{rho:+.2f} [{ci[0]:+.2f}, {ci[1]:+.2f}]", f"{p:.3f}"])
+    return out, rows
+
+
 def pool(docs: list[dict]) -> dict:
     """One accuracy document from several (`table4_fitness.py` results): their sets side by
     side; the same preset and datasets required, a set name may appear once."""
@@ -155,21 +177,10 @@ def main(argv=None) -> None:
                                                           "registration": r.get("registration"),
                                                           "seconds": r["seconds"]} for k, r in sorted(recs.items())},
            "datasets": {}}
-    rho_rows = []
-    table = {n: [n, pols[n], *[fitness[d][n] for d in defs]] for n in names}
-    for ds, dsv in acc_doc["datasets"].items():
-        res["datasets"][ds] = {}
-        for metric in METRICS:
-            acc = dsv["metrics"][metric]["accuracy"]
-            for n in names:
-                table[n].append(acc[n])
-            res["datasets"][ds][metric] = {}
-            for d in defs:
-                x, y = [fitness[d][n] for n in names], [acc[n] for n in names]
-                rho, ci, kept = set_bootstrap(x, y, args.draws, seed=0)
-                p = permutation_p(x, y)
-                res["datasets"][ds][metric][d] = {"rho": rho, "ci": ci, "draws": kept, "p_permutation": p}
-                rho_rows.append([d, ds, metric, f"{rho:+.2f} [{ci[0]:+.2f}, {ci[1]:+.2f}]", f"{p:.3f}"])
+    table = {n: [n, pols[n], *[fitness[d][n] for d in defs],
+                 *[dsv["metrics"][mt]["accuracy"][n] for dsv in acc_doc["datasets"].values() for mt in METRICS]]
+             for n in names}
+    res["datasets"], rho_rows = correlations({d: fitness[d] for d in defs}, names, acc_doc["datasets"], args.draws)
     res["seconds"] = time.perf_counter() - t0
     res["machine_limit"] = {"start": limit_start, "end": matmul_reference()}
     cmd = "python experiments/table4_known.py " + " ".join(argv if argv is not None else sys.argv[1:])
