@@ -49,7 +49,7 @@ fitness:              # one trial
   score: relative     # target (D_tgt Chamfer x1e3, the paper's) | relative (D_tgt / held-out Chamfer; needs holdout)
                       # | holdout (the held-out Chamfer alone: a control, never a default) | registration (eq. 1, below).
                       # relative is the one definition whose Spearman with the cpu metric's AR is below 0 on both
-                      # datasets over 17 training sets (docs/results.md "Table 4"); seed to seed it agrees 0.99
+                      # datasets over 25 training sets (docs/results.md "Table 4"; it does not replicate on the last 8); seed to seed 0.98
   registration:       # fitness.score: registration (eq. 1): fitness.iterations steps of registration.<net> on D_syn(P)
     net: bpnet        # the network trained (its registration.<net> section, registration.train's batch / lr)
     views: 64         # partial views of the target object scored (target.seed: the same for every trial)
