@@ -179,7 +179,12 @@ def seeds_bootstrap(cells: dict[str, Any], reference: str | None = None, n: int 
     return out
 
 
-def spearman_permutation_p(x: Sequence[float], y: Sequence[float], draws: int = 20000, seed: int = 0) -> float:
+#: seeded random orderings of the permutation p beyond 9 values (`spearman_permutation_p`)
+PERMUTATION_DRAWS = 20000
+
+
+def spearman_permutation_p(x: Sequence[float], y: Sequence[float], draws: int = PERMUTATION_DRAWS,
+                           seed: int = 0) -> float:
     """One-sided permutation p of a negative Spearman rho: the fraction of the n!
     orderings of ``y`` whose rho with ``x`` is at most the observed one, exact for n <= 9;
     for more values, from ``draws`` seeded random orderings, (count + 1) / (draws + 1). It

@@ -23,7 +23,7 @@ D_syn's view features to the first half's (how diverse D_syn's own views are).
 
 Per definition, dataset and metric: the Spearman correlation with accuracy over the sets,
 its 95% interval with the sets resampled and the one-sided permutation p
-(`table4_known.set_bootstrap`, `table4_known.permutation_p`).
+(`table4_known.correlations`).
 
     python experiments/fpfh_coverage.py --accuracy experiments/results/table4_fitness.json \\
         --accuracy experiments/results/table4_fresh.json \\

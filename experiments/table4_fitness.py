@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, machine_line, md_table, run_cli, save_json, spearman_bootstrap, write_section  # noqa: E402
+from _common import PERMUTATION_DRAWS, machine, machine_line, md_table, run_cli, save_json, spearman_bootstrap, write_section  # noqa: E402
 from ladder import _rows as ladder_rows  # noqa: E402
 from ladder import _score  # noqa: E402
 
@@ -206,7 +206,7 @@ def main(argv=None) -> None:
              "Spearman correlation of each fitness with the accuracy over the sets (lower fitness, better registration: "
              "rho < 0). Interval and p(bootstrap): instances and training seeds resampled, the fraction of draws with "
              "rho >= 0. p(order): the permutation test over the orderings of the sets ("
-             + (f"exact, all {len(names)}!" if len(names) <= 9 else "20,000 seeded random orderings") + ").", "",
+             + (f"exact, all {len(names)}!" if len(names) <= 9 else f"{PERMUTATION_DRAWS:,} seeded random orderings") + ").", "",
              md_table(["fitness", "dataset", "metric", "Spearman rho [95% interval]", "p (bootstrap)", "p (order)"],
                       rho_rows)]
     save_json(args.key, res)

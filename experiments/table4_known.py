@@ -30,7 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from _common import machine, machine_line, md_table, save_json, spearman, spearman_permutation_p, write_section  # noqa: E402
+from _common import PERMUTATION_DRAWS, machine, machine_line, md_table, save_json, spearman, spearman_permutation_p, write_section  # noqa: E402
 from machine_limit import describe, matmul_reference  # noqa: E402
 from table4_fitness import ALL_VARIANTS as VARIANTS
 from table4_fitness import DERIVED, REGISTRATION_AT, fitness_trials  # noqa: E402
@@ -55,12 +55,6 @@ def set_bootstrap(x, y, n: int, seed: int) -> tuple[float, list[float], int]:
     return float(spearman(x, y)), ci, int(len(rhos))
 
 
-def permutation_p(x, y, draws: int = 20000, seed: int = 0) -> float:
-    """One-sided permutation p of a negative Spearman rho (`_common.spearman_permutation_p`:
-    exact over every ordering for up to 9 sets, else from ``draws`` seeded random orderings)."""
-    return spearman_permutation_p(x, y, draws=draws, seed=seed)
-
-
 def correlations(values: dict[str, dict[str, float]], names: list[str], datasets: dict, draws: int
                  ) -> tuple[dict, list[list]]:
     """Per dataset, metric and definition of ``values`` ({definition: {set: value}}): the Spearman
@@ -77,7 +71,7 @@ def correlations(values: dict[str, dict[str, float]], names: list[str], datasets
             for d, per_set in values.items():
                 x, y = [per_set[n] for n in names], [acc[n] for n in names]
                 rho, ci, kept = set_bootstrap(x, y, draws, seed=0)
-                p = permutation_p(x, y)
+                p = spearman_permutation_p(x, y)
                 out[ds][metric][d] = {"rho": rho, "ci": ci, "draws": kept, "p_permutation": p}
                 rows.append([d, ds, metric, f"{rho:+.2f} [{ci[0]:+.2f}, {ci[1]:+.2f}]", f"{p:.3f}"])
     return out, rows
@@ -199,7 +193,7 @@ def main(argv=None) -> None:
              md_table(head, [table[n] for n in names]), "",
              "Spearman correlation over the sets (lower fitness should mean better registration: rho < 0); interval: "
              "the sets resampled with replacement; p(order): the permutation test, one-sided (rho <= observed; exact up "
-             "to 9 sets, else 20,000 seeded orderings).",
+             f"to 9 sets, else {PERMUTATION_DRAWS:,} seeded orderings).",
              "", md_table(["fitness", "dataset", "metric", "Spearman rho [95% interval over sets]", "p (order)"], rho_rows),
              "", "Seed-to-seed agreement over the sets (Spearman of fitness seed 0 with seed 1) and seconds per trial "
              "(one thread, two trials side by side):", "",

@@ -94,6 +94,7 @@ def test_spearman_permutation_p_is_exact():
     obs = spearmanr(x, y).statistic
     want = np.mean([spearmanr(x, p).statistic <= obs + 1e-12 for p in itertools.permutations(y)])
     assert spearman_permutation_p(x, y) == pytest.approx(want)
+    assert spearman_permutation_p([1, 2, 3], [3, 2, 1]) == pytest.approx(1 / 6)  # only itself of 3!
     with pytest.raises(ValueError):
         spearman_permutation_p([1, 2], [2, 1])
 
@@ -109,3 +110,7 @@ def test_spearman_permutation_p_samples_orderings_beyond_nine_values():
     y = [3, 9, 0, 7, 5, 11, 1, 6, 10, 2, 8, 4]
     assert 0.2 < spearman_permutation_p(x, y, draws=2000) < 0.8
     assert spearman_permutation_p(x, y, draws=300, seed=1) == spearman_permutation_p(x, y, draws=300, seed=1)
+    # 11 sets, a perfect inverse order: the sampled p is its floor 1 / (draws + 1)
+    x = list(range(11))
+    assert spearman_permutation_p(x, x[::-1], draws=2000) == pytest.approx(1 / 2001)
+    assert spearman_permutation_p(x, x, draws=2000) == pytest.approx(1.0)

@@ -75,12 +75,3 @@ def test_accuracy_files_pool_their_sets_and_refuse_clashes():
         t4k.pool([a, a])
     with pytest.raises(SystemExit, match="two presets"):
         t4k.pool([a, {**b, "preset": "quick"}])
-
-
-def test_permutation_p_is_exact_for_few_sets_and_sampled_for_many():
-    assert t4k.permutation_p([1, 2, 3], [3, 2, 1]) == pytest.approx(1 / 6)
-    x = list(range(11))
-    # a perfect inverse order of 11 sets: only 1 in 11! orderings is as extreme, so the
-    # sampled p is its floor 1 / (draws + 1); the identity order is never extreme
-    assert t4k.permutation_p(x, x[::-1], draws=2000) == pytest.approx(1 / 2001)
-    assert t4k.permutation_p(x, x, draws=2000) == pytest.approx(1.0)
